@@ -1,0 +1,1 @@
+"""Reinforcement-learning components: policies, training loops and the CBF shield."""
