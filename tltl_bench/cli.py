@@ -1,0 +1,245 @@
+"""The `tltl-bench` command line.
+
+Every command turns a user's mistake into a message with a position and a hint (exit status 2); an
+unexpected failure prints one line and asks for a report (exit status 1). `--debug` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tltl_bench.logic.errors import SpecError
+
+
+class UsageError(Exception):
+    """A command was called wrongly; the message says how to call it."""
+
+
+def _load_formula(args):
+    """(name, formula with rules, knowledge base, spec or None) from FILE or --formula."""
+    from tltl_bench.logic import parse
+    from tltl_bench.logic.kb import KnowledgeBase
+    from tltl_bench.logic.spec import load_spec
+
+    if getattr(args, "formula", None):
+        if getattr(args, "file", None):
+            raise UsageError("give a spec FILE or --formula TEXT, not both")
+        return "formula", parse(args.formula, file="--formula"), KnowledgeBase(), None
+    if not getattr(args, "file", None):
+        raise UsageError("give a spec FILE or --formula TEXT")
+    spec = load_spec(args.file, require_task=True)
+    return spec.name, spec.task, spec.knowledge, spec
+
+
+def _print_spec(spec, out) -> None:
+    from tltl_bench.logic import to_string
+
+    print(f"{spec.path}: task `{spec.name}`", file=out)
+    if spec.task is not None:
+        print(f"  task: {to_string(spec.task)}", file=out)
+    kb = spec.knowledge
+    print(f"  knowledge base: {len(kb.facts)} fact(s), {len(kb.rules)} rule(s)", file=out)
+    for item in kb.items:
+        print(f"    {item.kind} {item.name or ''}: {to_string(item.formula)}".replace("  :", ":"), file=out)
+    keys = spec.predicate_keys()
+    print(f"  predicates ({len(keys)}): {', '.join(keys)}", file=out)
+    if spec.templates:
+        print(f"  templates ({len(spec.templates)}): {', '.join(sorted(spec.templates))}", file=out)
+    if len(spec.files) > 1:
+        print(f"  includes: {', '.join(spec.files[1:])}", file=out)
+
+
+def cmd_check(args) -> int:
+    """Parse, expand and analyse spec files: what they use, their FSPA sizes, and feasibility."""
+    from tltl_bench.logic.spec import load_spec
+
+    status = 0
+    for file in args.files:
+        spec = load_spec(file)
+        _print_spec(spec, sys.stdout)
+        if spec.task is None:
+            print("  (no task: a knowledge-base file)")
+            continue
+        status |= _report_automaton(spec)
+        print()
+    return status
+
+
+def _report_automaton(spec) -> int:
+    try:
+        from tltl_bench.automata import build_fspa, check_feasibility
+    except ImportError:  # pragma: no cover - the automata layer is part of the package
+        return 0
+    plain = build_fspa(spec.task)
+    full = build_fspa(spec.task, spec.knowledge) if spec.knowledge else plain
+    print(f"  {plain.summary()} [task]")
+    if spec.knowledge:
+        print(f"  {full.summary()} [task and knowledge base]")
+    result = check_feasibility(spec.task, spec.knowledge)
+    print("  " + result.describe().replace("\n", "\n  "))
+    return 0 if result.feasible else 3
+
+
+def cmd_robustness(args) -> int:
+    """Robustness of a spec (or a formula) against a trace read from JSON."""
+    from tltl_bench.logic import Always, to_string
+    from tltl_bench.logic.robustness import robustness
+
+    name, task, kb, _spec = _load_formula(args)
+    trace = _read_trace(args.trace)
+    rows = [{"what": f"task {name}", "formula": to_string(task), "robustness": robustness(task, trace)}]
+    for item in kb.items:
+        f = Always(item.formula)
+        rows.append({"what": f"{item.kind} {item.name or ''}".strip(), "formula": to_string(f),
+                     "robustness": robustness(f, trace)})  # fmt: skip
+    steps = len(next(iter(trace.values()))) if trace else 0
+    for row in rows:
+        row["satisfied"] = row["robustness"] > 0
+    if args.json:
+        json.dump({"steps": steps, "results": rows}, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"trace: {steps} steps, {len(trace)} predicates")
+    width = max(len(r["what"]) for r in rows)
+    for r in rows:
+        verdict = "satisfied" if r["satisfied"] else "violated"
+        print(f"  {r['what']:<{width}}  ρ = {r['robustness']:+.6g}  ({verdict})   {r['formula']}")
+    return 0
+
+
+def _read_trace(path: str) -> dict[str, list[float]]:
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(f"no such trace file: {path}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise SpecError(f"{path}:{err.lineno}:{err.colno}: the trace is not valid JSON ({err.msg})") from None
+    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+        raise SpecError(
+            f"{path}: a trace is a JSON object mapping each predicate to its values per step",
+            hint='for example {"In(A)": [-1.0, 0.5], "In(C)": [-2.0, -1.5]}',
+        )
+    for key, values in data.items():
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            raise SpecError(f"{path}: the values of `{key}` must all be numbers")
+    return data
+
+
+def cmd_fspa(args) -> int:
+    """Compile a spec (task ∧ knowledge base) or a formula to its FSPA, and export it."""
+    from tltl_bench.automata import build_fspa, render
+
+    _name, task, kb, _spec = _load_formula(args)
+    fspa = build_fspa(task, None if args.no_kb else kb)
+    machine = args.json or args.dot
+    size_out = sys.stderr if machine else sys.stdout
+    print(fspa.summary(), file=size_out)
+    if args.json:
+        json.dump(fspa.to_dict(), sys.stdout, indent=2)
+        print()
+    if args.dot:
+        print(fspa.to_dot())
+    for fmt in ("svg", "png"):
+        out = getattr(args, fmt)
+        if out:
+            render(fspa, out, fmt=fmt)
+            print(f"wrote {out}", file=size_out)
+    if not machine and not args.svg and not args.png:
+        print(fspa.describe() if hasattr(fspa, "describe") else _describe_fspa(fspa))
+    return 0
+
+
+def _describe_fspa(fspa) -> str:
+    lines = []
+    for q in fspa.states:
+        tags = [t for t, on in (("initial", q == fspa.initial), ("accepting", q in fspa.accepting),
+                                ("trap", q in fspa.trap)) if on]  # fmt: skip
+        lines.append(f"q{q}" + (f" ({', '.join(tags)})" if tags else ""))
+        for e in fspa.out_edges(q):
+            lines.append(f"  -> q{e.dst}: {fspa.guard_text(e)}")
+    return "\n".join(lines)
+
+
+def cmd_bench(args) -> int:
+    """The project's main job. For now: check every spec under tasks/ and print what it uses."""
+    root = Path(args.tasks)
+    files = sorted(p for p in root.glob("*") if p.suffix in (".tltl", ".kb"))
+    if not files:
+        raise UsageError(f"no spec files (*.tltl, *.kb) under {root}")
+    ns = argparse.Namespace(files=[str(f) for f in files])
+    return cmd_check(ns)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tltl-bench",
+        description="A benchmark for formally specified, safe, multi-agent reinforcement learning.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("check", help="check spec files: predicates, FSPA sizes, feasibility")
+    p.add_argument("files", nargs="+", metavar="FILE")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("robustness", help="robustness of a spec or formula against a trace")
+    p.add_argument("file", nargs="?", metavar="FILE")
+    p.add_argument("--formula", metavar="TEXT", help="a formula instead of a spec file")
+    p.add_argument("--trace", required=True, metavar="TRACE.json",
+                   help='{"predicate instance": [values per step], ...}')  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_robustness)
+
+    p = sub.add_parser("fspa", help="compile to a finite-state predicate automaton and export it")
+    p.add_argument("file", nargs="?", metavar="FILE")
+    p.add_argument("--formula", metavar="TEXT", help="a formula instead of a spec file")
+    p.add_argument("--no-kb", action="store_true", help="leave the knowledge base out")
+    p.add_argument("--json", action="store_true", help="print the automaton as JSON")
+    p.add_argument("--dot", action="store_true", help="print Graphviz dot")
+    p.add_argument("--svg", metavar="PATH", help="render to SVG (needs Graphviz)")
+    p.add_argument("--png", metavar="PATH", help="render to PNG (needs Graphviz)")
+    p.set_defaults(func=cmd_fspa)
+
+    p = sub.add_parser("bench", help="the main job (for now: check every spec under tasks/)")
+    p.add_argument("--tasks", default="tasks", help="folder of spec files (default: tasks)")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return args.func(args)
+    except SpecError as err:
+        print(err.render(), file=sys.stderr)
+        return 2
+    except UsageError as err:
+        print(f"tltl-bench {args.command}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # `tltl-bench fspa --json | head`
+        return 0
+    except Exception as err:
+        if args.debug:
+            raise
+        print(
+            f"tltl-bench {args.command}: internal error: {type(err).__name__}: {err}\n"
+            "(run again with --debug for the traceback, and please report it)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+"""The batched core shared by every world: per-agent FSPA state, reward, shield, termination and info.
+
+A *world* is a batch of N copies of a simulation with torch state (see `BatchedWorld`). `SpecCore`
+puts each agent's `AgentRuntime` on top of it. The PettingZoo and TorchRL fronts wrap a `SpecCore`.
+
+Step of one agent (all N environments at once):
+
+1. the predicate values at s_t are known from the previous step;
+2. with the shield on, the RL action is corrected so that no trap edge can fire (`CBFShield`);
+3. the world steps with the executed actions;
+4. the predicate values at s_{t+1} give the Eq. 11 reward for (s_t, q_t) and the FSPA edge q_t → q_{t+1};
+5. the episode terminates at acceptance or at the trap (a violation: without the shield its reward is
+   the most negative barrier value); it is truncated at the horizon.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+
+from tltl_bench.logic.spec import Spec
+from tltl_bench.rl.runtime import AgentRuntime
+from tltl_bench.rl.shield import ShieldConfig, linearize
+
+
+class BatchedWorld:
+    """Interface of a batched world (subclass and fill in; every tensor has a leading N dimension).
+
+    Attributes:
+        agents: agent names.
+        num_envs: N.
+        predicate_keys: per agent, the predicate instances its `predicates` returns, in column order.
+        actionable: per agent, which of those the agent can act on.
+        action_dim, obs_dim: per agent.
+        action_low, action_high: per agent, the bounds of each action dimension.
+        shield_dims: per agent, the action dimensions the shield may correct (the end-effector part).
+    """
+
+    agents: tuple[str, ...]
+    num_envs: int
+    predicate_keys: Mapping[str, tuple[str, ...]]
+    actionable: Mapping[str, Mapping[str, bool]]
+    action_dim: Mapping[str, int]
+    obs_dim: Mapping[str, int]
+    obs_low: Mapping[str, float]
+    obs_high: Mapping[str, float]
+    action_low: Mapping[str, float]
+    action_high: Mapping[str, float]
+    shield_dims: Mapping[str, tuple[int, ...] | None]
+
+    def reset(self, mask: torch.Tensor, generator: torch.Generator) -> None:
+        raise NotImplementedError
+
+    def step(self, actions: Mapping[str, torch.Tensor]) -> None:
+        raise NotImplementedError
+
+    def get_state(self) -> object:
+        raise NotImplementedError
+
+    def predicates(self, agent: str, state: object) -> torch.Tensor:
+        """(N, P) robustness of the agent's predicates at `state` (differentiable in the robot's part)."""
+        raise NotImplementedError
+
+    def predict(self, agent: str, state: object, action: torch.Tensor) -> object:
+        """The state after `action` under the linear end-effector model (Eq. 15), for the shield."""
+        raise NotImplementedError
+
+    def observe(self, agent: str) -> torch.Tensor:
+        """(N, obs_dim) the agent's world features (the FSPA one-hot is appended by the core)."""
+        raise NotImplementedError
+
+
+@dataclass
+class AgentStepInfo:
+    """Per-agent diagnostics of one batched step (tensors with leading dimension N)."""
+
+    fspa_state: torch.Tensor
+    cbf_values: torch.Tensor
+    cbf_min: torch.Tensor
+    shield_correction: torch.Tensor
+    shield_intervened: torch.Tensor
+    shield_fallback: torch.Tensor
+    accepted: torch.Tensor
+    violated: torch.Tensor
+    reward_clause: torch.Tensor
+    reward_literal: torch.Tensor
+    waiting: torch.Tensor
+    extra: dict = field(default_factory=dict)
+
+
+class SpecCore:
+    """Agents with specifications in a batched world.
+
+    Args:
+        world: the batched world.
+        specs: each agent's spec.
+        shield: turn the CBF shield on.
+        knowledge: use the knowledge base.
+        horizon: steps before truncation.
+        alpha: the CBF rate α.
+        shield_options: extra `ShieldConfig` fields (``clauses``, ``literals``).
+    """
+
+    def __init__(
+        self,
+        world: BatchedWorld,
+        specs: Mapping[str, Spec],
+        *,
+        shield: bool = True,
+        knowledge: bool = True,
+        horizon: int = 200,
+        alpha: float = 0.5,
+        shield_options: Mapping[str, object] | None = None,
+    ) -> None:
+        self.world = world
+        self.agents = tuple(world.agents)
+        self.num_envs = world.num_envs
+        self.horizon = int(horizon)
+        self.shield_on = bool(shield)
+        self.knowledge = bool(knowledge)
+        self.runtimes: dict[str, AgentRuntime] = {}
+        for agent in self.agents:
+            config = ShieldConfig(
+                alpha=alpha,
+                action_low=world.action_low[agent],
+                action_high=world.action_high[agent],
+                dims=world.shield_dims[agent],
+                **dict(shield_options or {}),
+            )
+            self.runtimes[agent] = AgentRuntime(
+                specs[agent],
+                world.predicate_keys[agent],
+                world.actionable[agent],
+                knowledge=knowledge,
+                shield=config if shield else None,
+                shield_defaults=config,
+            )
+        n = self.num_envs
+        self.q = {a: self.runtimes[a].compiled.initial(n) for a in self.agents}
+        self.t = torch.zeros(n, dtype=torch.long)
+        self.done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
+        self.values: dict[str, torch.Tensor] = {}
+        self.generator = torch.Generator().manual_seed(0)
+
+    def obs_dim(self, agent: str) -> int:
+        return self.world.obs_dim[agent] + self.runtimes[agent].num_states
+
+    def observe(self, agent: str) -> torch.Tensor:
+        """(N, obs_dim) world features of the agent followed by its one-hot FSPA state."""
+        return torch.cat([self.world.observe(agent), self.runtimes[agent].one_hot(self.q[agent])], dim=1)
+
+    def seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    def reset(self, seed: int | None = None, mask: torch.Tensor | None = None,
+              initial_states: Mapping[str, torch.Tensor] | None = None):  # fmt: skip
+        """Reset the environments in `mask` (default all); returns observations and info."""
+        self.seed(seed)
+        n = self.num_envs
+        mask = torch.ones(n, dtype=torch.bool) if mask is None else mask
+        self.world.reset(mask, self.generator)
+        state = self.world.get_state()
+        infos = {}
+        for a in self.agents:
+            rt = self.runtimes[a]
+            q0 = rt.compiled.initial(n)
+            if initial_states and a in initial_states:
+                q0 = initial_states[a].to(torch.long).expand(n)
+            self.q[a] = torch.where(mask, q0, self.q[a])
+            self.done[a] = torch.where(mask, torch.zeros_like(self.done[a]), self.done[a])
+            self.values[a] = self.world.predicates(a, state).detach()
+            h, sel = rt.shield.barrier_values(self.q[a], self.values[a])
+            infos[a] = AgentStepInfo(
+                fspa_state=self.q[a].clone(),
+                cbf_values=h,
+                cbf_min=torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1),
+                shield_correction=torch.zeros(n),
+                shield_intervened=torch.zeros(n, dtype=torch.bool),
+                shield_fallback=torch.zeros(n, dtype=torch.bool),
+                accepted=rt.compiled.accepting[self.q[a]],
+                violated=torch.zeros(n, dtype=torch.bool),
+                reward_clause=torch.full((n,), -1, dtype=torch.long),
+                reward_literal=torch.full((n,), -1, dtype=torch.long),
+                waiting=rt.compiled.waits[self.q[a]],
+            )
+        self.t = torch.where(mask, torch.zeros_like(self.t), self.t)
+        return {a: self.observe(a) for a in self.agents}, infos
+
+    def step(self, actions: Mapping[str, torch.Tensor]):
+        """Step every environment; returns obs, rewards, terminated, truncated, info (dicts by agent)."""
+        state = self.world.get_state()
+        executed: dict[str, torch.Tensor] = {}
+        shield_out = {}
+        for a in self.agents:
+            act = torch.as_tensor(actions[a], dtype=torch.float32).reshape(self.num_envs, -1)
+            rt = self.runtimes[a]
+            if self.shield_on:
+                vals_pred, jac = linearize(
+                    lambda s, a=a: self.world.predicates(a, s),
+                    lambda s, u, a=a: self.world.predict(a, s, u),
+                    state,
+                    act,
+                )
+                res = rt.filter(self.q[a], act, self.values[a], vals_pred, jac)
+                shield_out[a] = res
+                act = res.action
+            low = torch.as_tensor(self.world.action_low[a], dtype=act.dtype)
+            high = torch.as_tensor(self.world.action_high[a], dtype=act.dtype)
+            executed[a] = torch.clamp(act, low, high)
+        self.world.step(executed)
+        new_state = self.world.get_state()
+        self.t = self.t + 1
+        obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}
+        for a in self.agents:
+            rt = self.runtimes[a]
+            values_next = self.world.predicates(a, new_state).detach()
+            q_t = self.q[a]
+            res = rt.step(q_t, values_next, executed[a])
+            h, sel = rt.shield.barrier_values(q_t, self.values[a])
+            sh = shield_out.get(a)
+            n = self.num_envs
+            infos[a] = AgentStepInfo(
+                fspa_state=res.q_next.clone(),
+                cbf_values=h,
+                cbf_min=torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1),
+                shield_correction=sh.correction_norm if sh is not None else torch.zeros(n),
+                shield_intervened=sh.intervened if sh is not None else torch.zeros(n, dtype=torch.bool),
+                shield_fallback=sh.fallback if sh is not None else torch.zeros(n, dtype=torch.bool),
+                accepted=res.accepted,
+                violated=res.violated,
+                reward_clause=res.info.clause,
+                reward_literal=res.info.literal,
+                waiting=res.info.waiting,
+                extra={"q_prev": q_t, "values_next": values_next, "reward_info": res.info,
+                       "cbf_next": res.cbf_next},  # fmt: skip
+            )
+            self.q[a] = res.q_next
+            self.values[a] = values_next
+            rewards[a] = res.reward
+            terminated[a] = res.accepted | rt.compiled.is_trap[res.q_next]
+            truncated[a] = (self.t >= self.horizon) & ~terminated[a]
+            obs[a] = self.observe(a)
+        return obs, rewards, terminated, truncated, infos
+
+    def explain(self, agent: str, info: AgentStepInfo, i: int = 0) -> str:
+        """The reward of environment i in words."""
+        extra = info.extra
+        if "reward_info" not in extra:
+            rt = self.runtimes[agent]
+            q = int(info.fspa_state[i])
+            return f"q{q} at reset: next, {rt.compiled.describe_state(q)}"
+        q_prev = int(extra["q_prev"][i])
+        return self.runtimes[agent].compiled.explain(q_prev, extra["reward_info"], i, extra["values_next"])

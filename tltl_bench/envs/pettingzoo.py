@@ -1,0 +1,119 @@
+"""The PettingZoo `ParallelEnv` front of a `SpecCore` with one environment (N = 1)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from tltl_bench.envs.core import AgentStepInfo, SpecCore
+
+
+def info_dict(core: SpecCore, agent: str, info: AgentStepInfo, i: int = 0, explain: bool = True) -> dict:
+    """One environment's per-agent info as plain Python values."""
+    h = info.cbf_values[i]
+    values = [float(v) for v in h[~torch.isnan(h)]]
+    out = {
+        "fspa_state": int(info.fspa_state[i]),
+        "cbf_values": values,
+        "cbf_min": float(info.cbf_min[i]) if math.isfinite(float(info.cbf_min[i])) else math.inf,
+        "shield_correction": float(info.shield_correction[i]),
+        "shield_intervened": bool(info.shield_intervened[i]),
+        "shield_fallback": bool(info.shield_fallback[i]),
+        "accepted": bool(info.accepted[i]),
+        "violation": bool(info.violated[i]),
+    }
+    if explain:
+        out["reward_explanation"] = core.explain(agent, info, i)
+    return out
+
+
+class SpecParallelEnv(ParallelEnv):
+    """A PettingZoo parallel environment over a `SpecCore` whose world holds one environment.
+
+    Observations are float32 vectors: the agent's world features followed by its one-hot FSPA state.
+    `info[agent]` holds, from `reset` on: ``fspa_state``, ``cbf_values``, ``cbf_min``,
+    ``shield_correction`` (‖ā‖), ``shield_intervened``, ``shield_fallback``, ``accepted``,
+    ``violation`` and ``reward_explanation``.
+    """
+
+    metadata = {"name": "spec_env", "render_modes": ["rgb_array"], "is_parallelizable": True}
+
+    def __init__(self, core: SpecCore, render_mode: str | None = None, name: str | None = None) -> None:
+        if core.num_envs != 1:
+            raise ValueError("the PettingZoo front runs one environment; use the batched core for more")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.core = core
+        self.render_mode = render_mode
+        if name:
+            self.metadata = {**self.metadata, "name": name}
+        self.possible_agents = list(core.agents)
+        self.agents: list[str] = []
+        w = core.world
+        self._obs_spaces = {}
+        self._act_spaces = {}
+        for a in self.possible_agents:
+            q = core.runtimes[a].num_states
+            low = np.concatenate([np.full(w.obs_dim[a], w.obs_low[a]), np.zeros(q)]).astype(np.float32)
+            high = np.concatenate([np.full(w.obs_dim[a], w.obs_high[a]), np.ones(q)]).astype(np.float32)
+            self._obs_spaces[a] = spaces.Box(low, high, dtype=np.float32)
+            self._act_spaces[a] = spaces.Box(
+                np.full(w.action_dim[a], w.action_low[a], dtype=np.float32),
+                np.full(w.action_dim[a], w.action_high[a], dtype=np.float32),
+                dtype=np.float32,
+            )
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._act_spaces[agent]
+
+    def _obs(self, obs: dict) -> dict:
+        out = {}
+        for a, o in obs.items():
+            space = self._obs_spaces[a]
+            out[a] = np.clip(o[0].numpy().astype(np.float32), space.low, space.high)
+        return out
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            for i, a in enumerate(self.possible_agents):
+                self._act_spaces[a].seed(seed + i)
+        initial = None
+        if options and "fspa_state" in options:
+            initial = {a: torch.as_tensor(int(q)) for a, q in options["fspa_state"].items()}
+        obs, infos = self.core.reset(seed=seed, initial_states=initial)
+        self.agents = list(self.possible_agents)
+        return self._obs(obs), {a: info_dict(self.core, a, infos[a]) for a in self.agents}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() after the episode ended: call reset()")
+        full = {}
+        for a in self.possible_agents:
+            if a in actions and a in self.agents:
+                full[a] = torch.as_tensor(np.asarray(actions[a], dtype=np.float32))[None]
+            else:  # an agent that is done (or gave no action) stands still
+                full[a] = torch.zeros(1, self.core.world.action_dim[a])
+        obs, rew, term, trunc, infos = self.core.step(full)
+        live = list(self.agents)
+        o = self._obs({a: obs[a] for a in live})
+        r = {a: float(rew[a][0]) for a in live}
+        te = {a: bool(term[a][0]) for a in live}
+        tr = {a: bool(trunc[a][0]) for a in live}
+        inf = {a: info_dict(self.core, a, infos[a]) for a in live}
+        self.agents = [a for a in live if not (te[a] or tr[a])]
+        return o, r, te, tr, inf
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        return self.core.world.render(0)
+
+    def close(self) -> None:
+        pass

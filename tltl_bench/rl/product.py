@@ -1,0 +1,245 @@
+"""The FSPA-augmented MDP: automaton transitions and the Eq. 11 reward, batched over N environments.
+
+An FSPA is compiled once into tensors (one row per DNF clause of every edge), so that a step for N
+environments is a handful of tensor operations whatever the automaton's size:
+
+- clause robustness: min over the clause's literals of ±f(s) (a negated literal has robustness −f(s));
+- edge (guard) robustness: max over the edge's clauses;
+- transition: among the current state's outgoing edges, the one with the largest guard robustness (for a
+  deterministic FSPA exactly one guard is satisfied; the max also settles values that sit exactly on 0).
+
+**Reward** (paper Eq. 9–11). At state q let D(q) be the disjunction of the guards of the edges from q to
+non-trap states other than q. The reward for (s_t, q_t) → s_{t+1} is
+
+    r = max_i min_j ρ(s_{t+1}, ℓ_ij)     over the clauses i of D(q_t), j over the clause's ACTIONABLE literals
+
+so non-actionable literals (the environment's: a customer is present) are filtered out of each clause, and
+clauses with no actionable literal are left out. (The paper writes L(p)·ρ with L(p) = 0 for a
+non-actionable predicate; taken literally that would pin such a clause's min to 0, so we read it as
+filtering.) If no clause of D(q_t) has an actionable literal (q_t waits on the environment, or accepts),
+then r = −‖a_t‖: stay put while waiting.
+
+Every reward comes with an explanation: the edge it heads for, the clause, and the literal that decided it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+
+import torch
+
+from tltl_bench.logic.robustness import RHO_MAX
+
+Actionable = Mapping[str, bool] | Iterable[str] | Callable[[str], bool]
+
+
+def _actionable_fn(actionable: Actionable | None) -> Callable[[str], bool]:
+    if actionable is None:
+        return lambda key: True
+    if callable(actionable):
+        return actionable
+    if isinstance(actionable, Mapping):
+        return lambda key: bool(actionable.get(key, False))
+    names = set(actionable)
+    return lambda key: key in names or key.split("(")[0] in names
+
+
+@dataclass
+class RewardInfo:
+    """The reward of a batch of steps and why.
+
+    Attributes:
+        reward: (N,) the Eq. 11 reward.
+        waiting: (N,) bool, True where the reward was −‖a‖ (no actionable clause at q_t).
+        clause: (N,) index of the deciding clause (−1 when waiting).
+        literal: (N,) position of the deciding literal within that clause (−1 when waiting).
+    """
+
+    reward: torch.Tensor
+    waiting: torch.Tensor
+    clause: torch.Tensor
+    literal: torch.Tensor
+
+
+class CompiledFSPA:
+    """An FSPA as tensors, for batched transitions, rewards and explanations.
+
+    Args:
+        fspa: the automaton (`tltl_bench.automata.FSPA`).
+        actionable: which predicate instances the agent can act on: a mapping key → bool, a set of keys
+            or predicate names (``{"In"}`` covers ``In(A)``), or a function of the key. Default: all.
+        predicates: the order of the predicate-value columns the caller will pass (default: the FSPA's
+            own, sorted). Predicates the FSPA does not use may be included; they are ignored.
+        device, dtype: where the tensors live.
+    """
+
+    def __init__(
+        self,
+        fspa,
+        actionable: Actionable | None = None,
+        predicates: Iterable[str] | None = None,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.fspa = fspa
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.predicates = tuple(predicates) if predicates is not None else tuple(fspa.predicates)
+        col = {k: i for i, k in enumerate(self.predicates)}
+        missing = [k for k in fspa.predicates if k not in col]
+        if missing:
+            raise ValueError(f"predicate columns missing for {missing}; columns given: {list(self.predicates)}")
+        is_act = _actionable_fn(actionable)
+        self.actionable = tuple(bool(is_act(k)) for k in self.predicates)
+
+        self.num_states = len(fspa.states)
+        self.trap = sorted(fspa.trap)
+        edges = list(fspa.edges)
+        self.edges = edges
+        clauses: list[tuple] = []
+        clause_edge: list[int] = []
+        for e_idx, edge in enumerate(edges):
+            for clause in edge.guard:
+                clauses.append(tuple(clause))
+                clause_edge.append(e_idx)
+        self.clauses = clauses
+        width = max((len(c) for c in clauses), default=0) or 1
+        C = len(clauses)
+        idx = torch.zeros(C, width, dtype=torch.long)
+        sign = torch.zeros(C, width, dtype=dtype)
+        act = torch.zeros(C, width, dtype=torch.bool)
+        for i, clause in enumerate(clauses):
+            for j, lit in enumerate(clause):
+                idx[i, j] = col[lit.predicate]
+                sign[i, j] = 1.0 if lit.positive else -1.0
+                act[i, j] = self.actionable[col[lit.predicate]]
+        self.lit_index = idx.to(self.device)
+        self.lit_sign = sign.to(self.device)  # 0 marks padding
+        self.lit_actionable = act.to(self.device)
+        self.clause_edge = torch.tensor(clause_edge, dtype=torch.long, device=self.device)
+        self.edge_src = torch.tensor([e.src for e in edges], dtype=torch.long, device=self.device)
+        self.edge_dst = torch.tensor([e.dst for e in edges], dtype=torch.long, device=self.device)
+        self.num_edges = len(edges)
+
+        trap = set(fspa.trap)
+        clause_src = self.edge_src[self.clause_edge] if C else torch.zeros(0, dtype=torch.long)
+        clause_dst = self.edge_dst[self.clause_edge] if C else torch.zeros(0, dtype=torch.long)
+        to_trap = torch.tensor([int(d) in trap for d in clause_dst.tolist()], dtype=torch.bool, device=self.device)
+        leaves = clause_dst != clause_src
+        has_act = self.lit_actionable.any(dim=1)
+        states = torch.arange(self.num_states, device=self.device)
+        at = clause_src[None, :] == states[:, None]  # (Q, C): clause belongs to an edge out of q
+        #: (Q, C) clauses of D(q) that carry an actionable literal: the clauses that give reward.
+        self.progress_mask = at & leaves[None] & ~to_trap[None] & has_act[None]
+        #: (Q, C) clauses of the guard into the trap: the ones the CBF shield keeps false.
+        self.trap_mask = at & to_trap[None]
+        self.waits = ~self.progress_mask.any(dim=1)  # (Q,) states whose reward is −‖a‖
+        self.accepting = torch.zeros(self.num_states, dtype=torch.bool, device=self.device)
+        self.accepting[list(fspa.accepting)] = True
+        self.is_trap = torch.zeros(self.num_states, dtype=torch.bool, device=self.device)
+        if self.trap:
+            self.is_trap[self.trap] = True
+        # An edge whose clauses are all pruned cannot fire; `_edge_has_clause` keeps it out of argmax.
+        self._edge_has_clause = torch.zeros(self.num_edges, dtype=torch.bool, device=self.device)
+        if C:
+            self._edge_has_clause[self.clause_edge] = True
+
+    # -- robustness of literals, clauses and guards ---------------------------------------------------
+    def literal_values(self, values: torch.Tensor) -> torch.Tensor:
+        """(N, C, L) robustness of every literal of every clause (padding: +RHO_MAX)."""
+        lit = values[:, self.lit_index] * self.lit_sign
+        return torch.where(self.lit_sign != 0, lit, torch.full_like(lit, RHO_MAX))
+
+    def clause_robustness(self, values: torch.Tensor) -> torch.Tensor:
+        """(N, C): min over each clause's literals (an empty clause, `true`, is +RHO_MAX)."""
+        return self.literal_values(values).amin(dim=-1)
+
+    def edge_robustness(self, values: torch.Tensor) -> torch.Tensor:
+        """(N, E): max over each edge's clauses (an edge with no clause, `false`, is −RHO_MAX)."""
+        n = values.shape[0]
+        out = torch.full((n, self.num_edges), -RHO_MAX, dtype=values.dtype, device=values.device)
+        if self.clauses:
+            cr = self.clause_robustness(values)
+            out = out.scatter_reduce(1, self.clause_edge.expand(n, -1), cr, reduce="amax", include_self=True)
+        return out
+
+    # -- the product MDP ---------------------------------------------------------------------------------
+    def initial(self, n: int) -> torch.Tensor:
+        """(n,) the initial FSPA state."""
+        return torch.full((n,), self.fspa.initial, dtype=torch.long, device=self.device)
+
+    def step(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Take one FSPA edge per environment.
+
+        Args:
+            q: (N,) current states.
+            values: (N, P) predicate values at the state just reached, in `self.predicates` order.
+
+        Returns:
+            (N,) next states and (N,) the index of the edge taken.
+        """
+        er = self.edge_robustness(values)
+        allowed = (self.edge_src[None, :] == q[:, None]) & self._edge_has_clause[None]
+        er = torch.where(allowed, er, torch.full_like(er, -torch.inf))
+        edge = er.argmax(dim=1)
+        return self.edge_dst[edge], edge
+
+    def reward(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> RewardInfo:
+        """The Eq. 11 reward for (s_t, q_t) → s_{t+1}.
+
+        Args:
+            q: (N,) the FSPA state q_t before the transition.
+            values_next: (N, P) predicate values at s_{t+1}.
+            action: (N, A) the action a_t (for −‖a‖ while waiting).
+        """
+        lit = self.literal_values(values_next)
+        lit = torch.where(self.lit_actionable, lit, torch.full_like(lit, torch.inf))
+        clause_val, clause_lit = lit.min(dim=-1)  # (N, C)
+        mask = self.progress_mask[q]  # (N, C)
+        masked = torch.where(mask, clause_val, torch.full_like(clause_val, -torch.inf))
+        if masked.shape[1]:
+            best, best_clause = masked.max(dim=1)
+        else:
+            best = torch.full((q.shape[0],), -torch.inf, dtype=values_next.dtype, device=values_next.device)
+            best_clause = torch.zeros_like(q)
+        waiting = self.waits[q]
+        effort = -torch.linalg.vector_norm(action.to(values_next.dtype), dim=-1)
+        reward = torch.where(waiting, effort, best)
+        literal = clause_lit.gather(1, best_clause[:, None]).squeeze(1) if masked.shape[1] else best_clause
+        minus = torch.full_like(best_clause, -1)
+        return RewardInfo(
+            reward=reward,
+            waiting=waiting,
+            clause=torch.where(waiting, minus, best_clause),
+            literal=torch.where(waiting, minus, literal),
+        )
+
+    # -- explanations ------------------------------------------------------------------------------------
+    def explain(self, q: int, info: RewardInfo, i: int, values_next: torch.Tensor | None = None) -> str:
+        """One environment's reward in words: which edge, which clause, which literal decided it."""
+        r = float(info.reward[i])
+        if bool(info.waiting[i]):
+            if bool(self.accepting[q]):
+                return f"q{q} accepts: nothing left to do, reward −‖a‖ = {r:+.4g}"
+            outs = [e for e in self.fspa.out_edges(q) if e.dst != q and e.dst not in self.fspa.trap]
+            guards = " | ".join(self.fspa.guard_text(e) for e in outs) or "false"
+            return f"q{q} waits on the environment ({guards}): reward −‖a‖ = {r:+.4g}"
+        c = int(info.clause[i])
+        edge = self.edges[int(self.clause_edge[c])]
+        clause = self.clauses[c]
+        lit = clause[int(info.literal[i])]
+        lit_text = ("" if lit.positive else "!") + lit.predicate
+        clause_text = " & ".join(("" if x.positive else "!") + x.predicate for x in clause) or "true"
+        value = ""
+        if values_next is not None:
+            value = f" = {float(values_next[i, self.predicates.index(lit.predicate)] * (1 if lit.positive else -1)):+.4g}"
+        return (
+            f"q{q} → q{edge.dst} via clause `{clause_text}`: reward {r:+.4g} is ρ({lit_text}){value}, "
+            "its least satisfied actionable literal"
+        )
+
+    def describe_state(self, q: int) -> str:
+        """What state q is waiting for, in words (its outgoing non-trap guards)."""
+        outs = [e for e in self.fspa.out_edges(q) if e.dst != q and e.dst not in self.fspa.trap]
+        return " | ".join(self.fspa.guard_text(e) for e in outs) or "—"

@@ -1,0 +1,104 @@
+"""One agent's specification at run time: its FSPA, reward and shield, batched over N environments.
+
+`AgentRuntime` is what an environment holds per agent. It knows nothing of the world: the environment
+passes predicate values (and, for the shield, their gradients with respect to the action).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from tltl_bench.automata import build_fspa
+from tltl_bench.logic.spec import Spec
+from tltl_bench.rl.product import Actionable, CompiledFSPA, RewardInfo
+from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
+
+
+@dataclass
+class StepResult:
+    """One batched step of an agent's product MDP.
+
+    Attributes:
+        q_next: (N,) FSPA state after the step.
+        edge: (N,) the FSPA edge taken.
+        reward: (N,) reward (Eq. 11; at an unshielded violation, the most negative CBF value).
+        info: the reward's explanation data.
+        accepted: (N,) q_next is accepting.
+        violated: (N,) q_next is the trap (a specification-violating transition happened).
+        cbf_next: (N,) the smallest barrier value at s_{t+1} of the barriers chosen at q_t.
+    """
+
+    q_next: torch.Tensor
+    edge: torch.Tensor
+    reward: torch.Tensor
+    info: RewardInfo
+    accepted: torch.Tensor
+    violated: torch.Tensor
+    cbf_next: torch.Tensor
+
+
+class AgentRuntime:
+    """An agent's FSPA-augmented MDP and CBF shield.
+
+    Args:
+        spec: the agent's loaded spec.
+        predicates: the order of the predicate-value columns the environment provides.
+        actionable: which predicate instances the agent can act on (see `CompiledFSPA`).
+        knowledge: use the knowledge base (rules conjoined, facts pruning the automaton).
+        shield: a `ShieldConfig` to shield actions, or None for none (CBF values are still reported).
+        device: where the tensors live.
+    """
+
+    def __init__(
+        self,
+        spec: Spec,
+        predicates,
+        actionable: Actionable | None = None,
+        knowledge: bool = True,
+        shield: ShieldConfig | None = None,
+        device: torch.device | str = "cpu",
+        shield_defaults: ShieldConfig | None = None,
+    ) -> None:
+        if spec.task is None:
+            raise ValueError(f"{spec.path or spec.name} defines no task")
+        self.spec = spec
+        self.knowledge = knowledge
+        self.fspa = build_fspa(spec.task, spec.knowledge if knowledge else None)
+        self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device)
+        self.shielded = shield is not None
+        self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
+
+    @property
+    def num_states(self) -> int:
+        return self.compiled.num_states
+
+    def one_hot(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, Q) one-hot encoding of FSPA states, the automaton part of an observation."""
+        return torch.nn.functional.one_hot(q, self.num_states).to(torch.float32)
+
+    def filter(self, q, action, values_t, values_pred, jac_pred) -> ShieldResult:
+        """The shield's correction of an action (call only when `shielded`)."""
+        return self.shield.correct(q, action, values_t, values_pred, jac_pred)
+
+    def step(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> StepResult:
+        """Advance the product MDP on the predicate values of s_{t+1}, given the executed action."""
+        c = self.compiled
+        info = c.reward(q, values_next, action)
+        q_next, edge = c.step(q, values_next)
+        violated = c.is_trap[q_next] & ~c.is_trap[q]
+        cbf_next = self.shield.cbf_min(q, values_next)
+        reward = info.reward
+        # Unshielded, a violation ends the episode with the most negative barrier value as reward.
+        penalty = torch.where(torch.isfinite(cbf_next), cbf_next, torch.full_like(cbf_next, -1.0))
+        reward = torch.where(violated, torch.minimum(penalty, torch.zeros_like(penalty)), reward)
+        return StepResult(
+            q_next=q_next,
+            edge=edge,
+            reward=reward,
+            info=info,
+            accepted=c.accepting[q_next],
+            violated=violated,
+            cbf_next=cbf_next,
+        )
