@@ -74,7 +74,12 @@ class BatchedWorld:
 
 @dataclass
 class AgentStepInfo:
-    """Per-agent diagnostics of one batched step (tensors with leading dimension N)."""
+    """Per-agent diagnostics of one batched step (tensors with leading dimension N).
+
+    ``cbf_values`` are the barriers of the trap guard of q_t evaluated at the state reached, s_{t+1}
+    (at reset: those of q_0 at s_0): the step was safe iff all of them are > 0. ``shield_correction``
+    is ‖ā‖.
+    """
 
     fspa_state: torch.Tensor
     cbf_values: torch.Tensor
@@ -219,13 +224,12 @@ class SpecCore:
             values_next = self.world.predicates(a, new_state).detach()
             q_t = self.q[a]
             res = rt.step(q_t, values_next, executed[a])
-            h, sel = rt.shield.barrier_values(q_t, self.values[a])
             sh = shield_out.get(a)
             n = self.num_envs
             infos[a] = AgentStepInfo(
                 fspa_state=res.q_next.clone(),
-                cbf_values=h,
-                cbf_min=torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1),
+                cbf_values=res.cbf_values,
+                cbf_min=res.cbf_min,
                 shield_correction=sh.correction_norm if sh is not None else torch.zeros(n),
                 shield_intervened=sh.intervened if sh is not None else torch.zeros(n, dtype=torch.bool),
                 shield_fallback=sh.fallback if sh is not None else torch.zeros(n, dtype=torch.bool),
@@ -234,8 +238,7 @@ class SpecCore:
                 reward_clause=res.info.clause,
                 reward_literal=res.info.literal,
                 waiting=res.info.waiting,
-                extra={"q_prev": q_t, "values_next": values_next, "reward_info": res.info,
-                       "cbf_next": res.cbf_next},  # fmt: skip
+                extra={"q_prev": q_t, "values_next": values_next, "reward_info": res.info},
             )
             self.q[a] = res.q_next
             self.values[a] = values_next

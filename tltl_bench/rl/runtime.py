@@ -27,7 +27,9 @@ class StepResult:
         info: the reward's explanation data.
         accepted: (N,) q_next is accepting.
         violated: (N,) q_next is the trap (a specification-violating transition happened).
-        cbf_next: (N,) the smallest barrier value at s_{t+1} of the barriers chosen at q_t.
+        cbf_values: (N, K) the barriers of q_t's trap guard at s_{t+1} (NaN in unused slots): all > 0
+            iff no trap edge fired.
+        cbf_min: (N,) their minimum (+inf where q_t has no trap edge).
     """
 
     q_next: torch.Tensor
@@ -36,7 +38,8 @@ class StepResult:
     info: RewardInfo
     accepted: torch.Tensor
     violated: torch.Tensor
-    cbf_next: torch.Tensor
+    cbf_values: torch.Tensor
+    cbf_min: torch.Tensor
 
 
 class AgentRuntime:
@@ -88,10 +91,11 @@ class AgentRuntime:
         info = c.reward(q, values_next, action)
         q_next, edge = c.step(q, values_next)
         violated = c.is_trap[q_next] & ~c.is_trap[q]
-        cbf_next = self.shield.cbf_min(q, values_next)
+        h, sel = self.shield.barrier_values(q, values_next)
+        cbf_min = torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1)
         reward = info.reward
-        # Unshielded, a violation ends the episode with the most negative barrier value as reward.
-        penalty = torch.where(torch.isfinite(cbf_next), cbf_next, torch.full_like(cbf_next, -1.0))
+        # A violation ends the episode with the most negative barrier value as its reward.
+        penalty = torch.where(torch.isfinite(cbf_min), cbf_min, torch.full_like(cbf_min, -1.0))
         reward = torch.where(violated, torch.minimum(penalty, torch.zeros_like(penalty)), reward)
         return StepResult(
             q_next=q_next,
@@ -100,5 +104,6 @@ class AgentRuntime:
             info=info,
             accepted=c.accepting[q_next],
             violated=violated,
-            cbf_next=cbf_next,
+            cbf_values=h,
+            cbf_min=cbf_min,
         )

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import torch
 
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.qp import solve_batch
+from tltl_bench.rl.qp import solve_batch, solve_piqp
 
 
 @dataclass
@@ -51,6 +51,8 @@ class ShieldConfig:
         dims: which action dimensions the shield may correct (default: all).
         clauses: ``"all"`` trap clauses or the paper's ``"argmax"`` clause.
         literals: ``"decisive"`` (one barrier per clause) or ``"all"`` actionable literals of a clause.
+        piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
+            batched solver has a fixed per-iteration cost that only pays off for larger batches).
     """
 
     alpha: float = 0.5
@@ -59,6 +61,7 @@ class ShieldConfig:
     dims: Sequence[int] | None = None
     clauses: str = "all"
     literals: str = "decisive"
+    piqp_below: int = 8
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -195,16 +198,14 @@ class CBFShield:
         if bool(need.any()):
             ix = torch.nonzero(need).flatten()
             hold = (-a_sub[ix]).clamp(lb[ix], ub[ix])
-            res = solve_batch(
-                -jac[ix],
-                torch.nan_to_num(rhs[ix], nan=0.0),
-                lb[ix],
-                ub[ix],
-                mask=sel[ix],
-                fallback=hold,
-            )
-            corr[ix] = res.x.to(dtype)
-            fallback[ix] = ~res.feasible
+            G, h = -jac[ix], torch.nan_to_num(rhs[ix], nan=0.0)
+            if len(ix) < cfg.piqp_below:
+                x, ok = _solve_each(G, h, lb[ix], ub[ix], sel[ix], hold)
+            else:
+                res = solve_batch(G, h, lb[ix], ub[ix], mask=sel[ix], fallback=hold)
+                x, ok = res.x, res.feasible
+            corr[ix] = x.to(dtype)
+            fallback[ix] = ~ok
         correction = torch.zeros_like(action)
         correction[:, dims] = corr
         h_show = torch.where(sel, h_t, torch.full_like(h_t, torch.nan))
@@ -219,6 +220,24 @@ class CBFShield:
             intervened=norm > 1e-7,
             fallback=fallback,
         )
+
+
+def _solve_each(G, h, lb, ub, mask, hold, tol: float = 1e-6):
+    """piqp on each problem in turn; infeasible (or inaccurate) answers fall back to `hold`."""
+    xs, oks = [], []
+    for i in range(G.shape[0]):
+        rows = mask[i]
+        Gi, hi = G[i][rows].double(), h[i][rows].double()
+        x = solve_piqp(Gi, hi, lb[i].double(), ub[i].double())
+        ok = x is not None
+        if ok:
+            xt = torch.from_numpy(x.copy())
+            viol = max(float((Gi @ xt - hi).max()) if rows.any() else 0.0,
+                       float((lb[i] - xt).max()), float((xt - ub[i]).max()))  # fmt: skip
+            ok = viol <= tol
+        xs.append(torch.from_numpy(x).to(hold.dtype) if ok else hold[i])
+        oks.append(ok)
+    return torch.stack(xs), torch.tensor(oks, dtype=torch.bool)
 
 
 def linearize(

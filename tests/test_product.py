@@ -1,0 +1,96 @@
+"""The FSPA-augmented MDP: batched transitions, the Eq. 11 reward and its explanations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from strategies import formulas
+from tltl_bench.automata import build_fspa
+from tltl_bench.logic import parse
+from tltl_bench.rl.product import CompiledFSPA
+
+NAV = parse("(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D)")
+KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")
+
+
+def values(*rows):
+    return torch.tensor(rows, dtype=torch.float32)
+
+
+@settings(max_examples=60, deadline=None)
+@given(formulas(max_leaves=7), st.integers(0, 2**31 - 1))
+def test_batched_transitions_agree_with_the_automaton(formula, seed):
+    fspa = build_fspa(formula)
+    keys = ("a", "b", "c")
+    c = CompiledFSPA(fspa, predicates=keys)
+    rng = np.random.default_rng(seed)
+    n, steps = 16, 5
+    vals = rng.uniform(-1, 1, size=(steps, n, 3))
+    vals = np.where(np.abs(vals) < 1e-3, 0.5, vals)
+    q = c.initial(n)
+    ref = [fspa.initial] * n
+    for t in range(steps):
+        q, _ = c.step(q, torch.tensor(vals[t], dtype=torch.float32))
+        ref = [fspa.step(ref[i], {k: vals[t, i, j] > 0 for j, k in enumerate(keys)}) for i in range(n)]
+        assert q.tolist() == ref
+
+
+def test_transitions_of_the_nav2d_automaton():
+    fspa = build_fspa(NAV)
+    c = CompiledFSPA(fspa, predicates=KEYS)
+    q = c.initial(3)
+    # env 0 enters A, env 1 enters D (trap), env 2 stays outside everything
+    q, _ = c.step(q, values([0.1, -1, -1, -1], [-1, -1, -1, 0.2], [-1, -1, -1, -1]))
+    assert bool(c.is_trap[q[1]]) and not bool(c.is_trap[q[0]])
+    assert q[2] == fspa.initial and q[0] != fspa.initial
+    q, _ = c.step(q, values([-1, -1, 0.3, -1], [-1, -1, -1, -1], [-1, -1, -1, -1]))
+    assert bool(c.accepting[q[0]])
+
+
+def test_reward_is_the_best_clause_of_the_progress_guard():
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    q = c.initial(2)
+    # At q0 the progress clauses include `In(A) & !In(C) & !In(D)`: its min at these values is In(A).
+    v = values([-0.4, -0.9, -0.8, -0.7], [-0.9, -0.2, -0.5, -0.6])
+    info = c.reward(q, v, torch.zeros(2, 2))
+    assert not info.waiting.any()
+    # The best clause's least satisfied literal: env 0 → In(A) = −0.4, env 1 → In(B) = −0.2 (a clause to
+    # the accepting state through In(C) would score min(In(A), In(C)) or similar, never higher).
+    assert info.reward.tolist() == pytest.approx([-0.4, -0.2])
+    text = c.explain(0, info, 0, v)
+    assert "In(A)" in text and "q0 →" in text and "-0.4" in text
+
+
+def test_waiting_state_reward_is_minus_the_effort():
+    # `Ready` is the environment's; the agent can only wait for it, then `Go`.
+    fspa = build_fspa(parse("F (Ready T Go)"))
+    c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Go", "Ready"))
+    assert c.waits[fspa.initial]
+    action = torch.tensor([[3.0, 4.0]])
+    info = c.reward(c.initial(1), values([0.5, -1.0]), action)
+    assert bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-5.0)
+    assert "waits on the environment" in c.explain(fspa.initial, info, 0)
+    # Once Ready has been seen, the agent acts: reward = ρ(Go).
+    q, _ = c.step(c.initial(1), values([-1.0, 0.5]))
+    info = c.reward(q, values([-0.25, -1.0]), action)
+    assert not bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-0.25)
+
+
+def test_non_actionable_literals_are_filtered_out_of_a_clause():
+    fspa = build_fspa(parse("F (Go & Customer)"))
+    c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Customer", "Go"))
+    info = c.reward(c.initial(1), values([-3.0, 0.7]), torch.zeros(1, 1))
+    assert float(info.reward[0]) == pytest.approx(0.7)  # Customer's −3 does not count
+
+
+def test_predicate_columns_may_include_unused_ones_but_not_miss_used_ones():
+    fspa = build_fspa(parse("F a"))
+    c = CompiledFSPA(fspa, predicates=("z", "a"))
+    q, _ = c.step(c.initial(1), values([5.0, 0.5]))
+    assert bool(c.accepting[q[0]])
+    with pytest.raises(ValueError, match="missing"):
+        CompiledFSPA(fspa, predicates=("z",))

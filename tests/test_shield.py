@@ -1,0 +1,121 @@
+"""The CBF shield: minimal corrections that keep every barrier positive, and honest fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tltl_bench.automata import build_fspa
+from tltl_bench.envs import make
+from tltl_bench.logic import parse
+from tltl_bench.rl.product import CompiledFSPA
+from tltl_bench.rl.qp import solve_piqp
+from tltl_bench.rl.shield import CBFShield, ShieldConfig, linearize
+
+KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")
+NAV = parse("(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D)")
+CENTRES = torch.tensor([[-0.6, 0.55], [0.6, 0.55], [0.0, -0.65], [0.0, 0.05]])
+RADII = torch.tensor([0.2, 0.2, 0.2, 0.3])
+STEP = 0.05
+
+
+def preds(p):
+    return RADII - torch.linalg.vector_norm(p[:, None, :] - CENTRES[None], dim=-1)
+
+
+def dyn(p, a):
+    return p + STEP * a
+
+
+def shield_step(shield, q, p, a):
+    vt = preds(p)
+    vp, jac = linearize(preds, dyn, p, a)
+    return shield.correct(q, a, vt, vp, jac), vt, vp, jac
+
+
+def test_correction_is_the_qp_optimum_and_keeps_the_barrier():
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    shield = CBFShield(c, ShieldConfig(alpha=0.5))
+    p = torch.tensor([[0.0, 0.40]])  # 0.05 above the obstacle's edge, heading straight down at it
+    a = torch.tensor([[0.0, -1.0]])
+    res, vt, _vp, _jac = shield_step(shield, c.initial(1), p, a)
+    assert bool(res.intervened[0]) and not bool(res.fallback[0])
+    # the barrier for D: h = −In(D); after the corrected step h(s') ≥ (1 − α) h(s)
+    h_t = -vt[0, 3]
+    h_next = -preds(dyn(p, res.action))[0, 3]
+    assert float(h_next) >= 0.5 * float(h_t) - 1e-5
+    # the same QP through piqp: min ‖ā‖² s.t. the linearised CBF rows, ā in the box
+    cols = torch.tensor([2, 3])  # at q0 the barriers keep the robot out of C and D
+    vp, jac = linearize(preds, dyn, p, a)
+    G = (jac[0, cols] * 1.0).numpy()  # h = −f, so −∇h·ā ≤ h(ŝ) − (1 − α)h(s) reads ∇f·ā ≤ ...
+    h = (-vp[0, cols] - 0.5 * -vt[0, cols]).numpy()
+    x = solve_piqp(G, h, (-1 - a[0]).numpy(), (1 - a[0]).numpy())
+    assert x is not None
+    assert res.correction[0].numpy() == pytest.approx(x, abs=1e-4)
+
+
+def test_no_correction_when_the_action_is_already_safe():
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    shield = CBFShield(c)
+    p = torch.tensor([[0.9, -0.9]])
+    res, *_ = shield_step(shield, c.initial(1), p, torch.tensor([[0.3, 0.2]]))
+    assert not bool(res.intervened[0]) and float(res.correction_norm[0]) == 0.0
+    assert float(res.cbf_min[0]) > 0
+
+
+@pytest.mark.parametrize("piqp_below", [0, 100])  # the batched solver, and piqp one by one
+def test_infeasible_qp_falls_back_to_holding_and_is_counted(piqp_below):
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    # α = 1 and tiny bounds: from deep inside D, no allowed correction restores the barrier
+    config = ShieldConfig(alpha=1.0, action_low=-0.01, action_high=0.01, piqp_below=piqp_below)
+    shield = CBFShield(c, config)
+    p = torch.tensor([[0.0, 0.05], [0.9, 0.9], [0.0, 0.3502]])
+    a = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, -0.01]])
+    res, *_ = shield_step(shield, c.initial(3), p, a)
+    assert res.fallback.tolist() == [True, False, False]
+    assert torch.isfinite(res.action).all()
+    assert res.action[0].tolist() == [0.0, 0.0]  # hold: zero commanded velocity
+    assert bool(res.intervened[2])  # the third one was feasible and corrected
+
+
+def test_argmax_mode_guards_only_the_most_likely_clause():
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    p = torch.tensor([[0.0, 0.40]])
+    h_all, sel_all = CBFShield(c, ShieldConfig(clauses="all")).barrier_values(c.initial(1), preds(p))
+    h_one, sel_one = CBFShield(c, ShieldConfig(clauses="argmax")).barrier_values(c.initial(1), preds(p))
+    assert int(sel_all.sum()) == 2 and int(sel_one.sum()) == 1
+    assert float(h_one[sel_one][0]) == pytest.approx(0.05, abs=1e-5)  # the obstacle, 0.05 away
+
+
+def run_random(shield: bool, n: int = 64, steps: int = 200, seed: int = 0):
+    core = make("nav2d-v0", num_envs=n, shield=shield)
+    gen = torch.Generator().manual_seed(seed)
+    core.reset(seed=seed)
+    done = torch.zeros(n, dtype=torch.bool)
+    live_steps, min_cbf, violations, fallbacks = 0, np.inf, 0, 0
+    for _ in range(steps):
+        a = torch.rand(n, 2, generator=gen) * 2 - 1
+        _obs, _r, term, trunc, info = core.step({"robot": a})
+        i = info["robot"]
+        live = ~done
+        live_steps += int(live.sum())
+        cbf = i.cbf_min[live]  # barriers at the state reached: negative at a violation
+        min_cbf = min(min_cbf, float(cbf.min())) if cbf.numel() else min_cbf
+        violations += int((i.violated & live).sum())
+        fallbacks += int((i.shield_fallback & live).sum())
+        done |= term["robot"] | trunc["robot"]
+    return live_steps, min_cbf, violations, fallbacks
+
+
+def test_shield_keeps_every_barrier_positive_over_10000_random_steps():
+    steps, min_cbf, violations, _ = run_random(shield=True)
+    assert steps >= 10_000
+    assert violations == 0
+    assert min_cbf > 0
+
+
+def test_without_the_shield_a_random_policy_violates():
+    _steps, min_cbf, violations, _ = run_random(shield=False)
+    assert violations > 0
+    assert min_cbf < 0
