@@ -32,8 +32,9 @@ def test_nav2d_spec_loads():
     assert spec.predicate_keys(with_knowledge=False) == ("In(A)", "In(B)", "In(C)", "In(D)")
     assert [i.name for i in spec.knowledge.facts] == ["disjoint"]
     assert [i.name for i in spec.knowledge.rules] == ["walls"]
+    walls = "Inside(west) & Inside(east) & Inside(south) & Inside(north)"
     assert spec.formula() == parse(
-        "(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D) & G InArena"
+        f"(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D) & G ({walls})"
     )
 
 

@@ -235,7 +235,7 @@ def _solve_each(G, h, lb, ub, mask, hold, tol: float = 1e-6):
             viol = max(float((Gi @ xt - hi).max()) if rows.any() else 0.0,
                        float((lb[i] - xt).max()), float((xt - ub[i]).max()))  # fmt: skip
             ok = viol <= tol
-        xs.append(torch.from_numpy(x).to(hold.dtype) if ok else hold[i])
+        xs.append(torch.from_numpy(x.copy()).to(hold.dtype) if ok else hold[i])
         oks.append(ok)
     return torch.stack(xs), torch.tensor(oks, dtype=torch.bool)
 
