@@ -7,8 +7,6 @@ import json
 import time
 
 import pytest
-import strategies
-from conftest import TASKS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -27,6 +25,9 @@ from tltl_bench.logic import ast, parse
 from tltl_bench.logic.kb import KBItem, KnowledgeBase
 from tltl_bench.logic.robustness import robustness
 from tltl_bench.logic.spec import load_spec
+
+import strategies
+from conftest import TASKS
 
 NAV2D = "(F A | F B) & F C & (!C U (A | B)) & G !D"
 GRASPED = "F(Reached & Open) & F Closed & (!Closed U (Reached & Open))"

@@ -99,5 +99,5 @@ def test_batched_core_matches_the_pettingzoo_front():
     core = make("nav2d-v0", num_envs=4)
     obs, _ = core.reset(seed=5)
     assert obs["robot"].shape == (4, core.obs_dim("robot"))
-    _o, rew, term, trunc, info = core.step({"robot": torch.zeros(4, 2)})
+    _o, rew, term, _trunc, _info = core.step({"robot": torch.zeros(4, 2)})
     assert rew["robot"].shape == (4,) and term["robot"].dtype == torch.bool

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, settings
 
-from strategies import formulas
 from tltl_bench.logic import (
     FALSE,
     TRUE,
@@ -23,6 +22,8 @@ from tltl_bench.logic import (
     parse,
     to_string,
 )
+
+from strategies import formulas
 
 a, b, c, d = Atom("a"), Atom("b"), Atom("c"), Atom("d")
 
@@ -81,7 +82,9 @@ def test_keywords_and_aliases(ascii_text, other):
 
 def test_atoms_with_arguments():
     f = parse("Reached(sausage, grill) & GripperOpen & Near(x1, 0.5)")
-    assert f == And(And(Atom("Reached", ("sausage", "grill")), Atom("GripperOpen")), Atom("Near", ("x1", "0.5")))
+    assert f == And(
+        And(Atom("Reached", ("sausage", "grill")), Atom("GripperOpen")), Atom("Near", ("x1", "0.5"))
+    )
     assert Atom("Reached", ("sausage", "grill")).key == "Reached(sausage, grill)"
 
 

@@ -8,10 +8,11 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from strategies import formulas
 from tltl_bench.automata import build_fspa
 from tltl_bench.logic import parse
 from tltl_bench.rl.product import CompiledFSPA
+
+from strategies import formulas
 
 NAV = parse("(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D)")
 KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")

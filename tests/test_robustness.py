@@ -10,7 +10,6 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from strategies import formulas, traces
 
 from tltl_bench.logic import ast, parse
 from tltl_bench.logic.errors import SpecError
@@ -22,6 +21,8 @@ from tltl_bench.logic.robustness import (
     robustness_signal,
     satisfies,
 )
+
+from strategies import formulas, traces
 
 A = [1.0, -2.0, 3.0, -0.5]
 B = [-1.0, 0.5, -3.0, 2.0]

@@ -82,7 +82,7 @@ def test_infeasible_qp_falls_back_to_holding_and_is_counted(piqp_below):
 def test_argmax_mode_guards_only_the_most_likely_clause():
     c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
     p = torch.tensor([[0.0, 0.40]])
-    h_all, sel_all = CBFShield(c, ShieldConfig(clauses="all")).barrier_values(c.initial(1), preds(p))
+    _h_all, sel_all = CBFShield(c, ShieldConfig(clauses="all")).barrier_values(c.initial(1), preds(p))
     h_one, sel_one = CBFShield(c, ShieldConfig(clauses="argmax")).barrier_values(c.initial(1), preds(p))
     assert int(sel_all.sum()) == 2 and int(sel_one.sum()) == 1
     assert float(h_one[sel_one][0]) == pytest.approx(0.05, abs=1e-5)  # the obstacle, 0.05 away

@@ -6,9 +6,10 @@ import textwrap
 
 import pytest
 
-from conftest import TASKS
 from tltl_bench.logic import Atom, SpecError, parse
 from tltl_bench.logic.spec import load_spec, loads_spec
+
+from conftest import TASKS
 
 KITCHEN_KB = """\
 predicate Reached(obj) "the end effector is at obj"
@@ -94,13 +95,29 @@ MALFORMED = [
     ("predicate a\ntask t: a &\n", "ends in the middle", "needs a formula", 2, 11),
     ("predicate a\ntask t: a a\n", "unexpected name `a`", "side by side", 2, 11),
     ("predicate a\ntask t: f a\n", "after `f`", "did you mean `F`", 2, 9),
-    ("predicate Reached(o)\ntemplate Grasped(o) := F Reached(o)\ntask t: Grapsed(x)\n",
-     "unknown name `Grapsed`", "did you mean the template `Grasped`", 3, 9),
+    (
+        "predicate Reached(o)\ntemplate Grasped(o) := F Reached(o)\ntask t: Grapsed(x)\n",
+        "unknown name `Grapsed`",
+        "did you mean the template `Grasped`",
+        3,
+        9,
+    ),
     ("predicate Reached(o)\ntask t: F Reachd(x)\n", "unknown name `Reachd`", "predicate `Reached`", 2, 11),
-    ("predicate Reached(o)\ntemplate G2(o) := F Reached(o)\ntask t: G2(a, b)\n",
-     "takes 1 argument (o), given 2", None, 3, 9),
+    (
+        "predicate Reached(o)\ntemplate G2(o) := F Reached(o)\ntask t: G2(a, b)\n",
+        "takes 1 argument (o), given 2",
+        None,
+        3,
+        9,
+    ),
     ("predicate Reached(o)\ntask t: F Reached\n", "takes 1 argument (o), given 0", None, 2, 11),
-    ("predicate p\ntemplate A := F B\ntemplate B := G A\ntask t: A\n", "recursive (A → B → A)", "cannot call", 3, 17),
+    (
+        "predicate p\ntemplate A := F B\ntemplate B := G A\ntask t: A\n",
+        "recursive (A → B → A)",
+        "cannot call",
+        3,
+        17,
+    ),
     ("task t: F ghost\n", "unknown name `ghost`", "declare the predicates", 1, 11),
     ("predicate a\nfact f: F a\ntask t: a\n", "uses a temporal operator", "G is implied", 2, 1),
     ("predicate a\ntask t: a\ntask u: a\n", "defines one task", None, 3, 1),

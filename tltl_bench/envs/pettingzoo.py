@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -40,7 +41,7 @@ class SpecParallelEnv(ParallelEnv):
     ``violation`` and ``reward_explanation``.
     """
 
-    metadata = {"name": "spec_env", "render_modes": ["rgb_array"], "is_parallelizable": True}
+    metadata: ClassVar[dict] = {"name": "spec_env", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, core: SpecCore, render_mode: str | None = None, name: str | None = None) -> None:
         if core.num_envs != 1:

@@ -11,7 +11,6 @@ Operations over formulas (printing, robustness, automaton construction) live in 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Union
 
 
 @dataclass(frozen=True)
@@ -184,8 +183,8 @@ class Then(Formula):
 TRUE = Constant(True)
 FALSE = Constant(False)
 
-Unary = Union[Not, Next, Eventually, Always]
-Binary = Union[And, Or, Implies, Until, Then]
+Unary = Not | Next | Eventually | Always
+Binary = And | Or | Implies | Until | Then
 
 
 def atoms(formula: Formula) -> tuple[Atom, ...]:

@@ -280,7 +280,9 @@ def _translate(err: UnexpectedInput, text: str, file: str | None, start: str) ->
                 "`fact`, `rule` and `task` take `:`",
             )
         if ch == "~":
-            return SpecError("unknown operator `~`", span, source=text, hint="write `!` or `not` for negation")
+            return SpecError(
+                "unknown operator `~`", span, source=text, hint="write `!` or `not` for negation"
+            )
         if ch == "'":
             return SpecError("unexpected `'`", span, source=text, hint='file names are quoted with `"`')
         return SpecError(f"unexpected character `{ch}`", span, source=text)
@@ -330,7 +332,12 @@ def _translate(err: UnexpectedInput, text: str, file: str | None, start: str) ->
             fix = {"&": "write `&` (or `&&`, `and`)", "|": "write `|` (or `||`, `or`)"}.get(
                 sym, "use `&` for and, `|` for or"
             )
-            return SpecError(f"unknown operator `{run}`", ast.Span(line, column - len(run) + len(value), file=file), source=text, hint=fix)
+            return SpecError(
+                f"unknown operator `{run}`",
+                ast.Span(line, column - len(run) + len(value), file=file),
+                source=text,
+                hint=fix,
+            )
     if prev is not None and prev.type == "NAME":
         hint = _keyword_hint(str(prev))
         if hint:

@@ -197,7 +197,9 @@ class _Loader:
         if key in {str(Path(f).resolve()) for f in self.files}:
             return  # already read (a diamond of includes): its definitions are in
         if not path.exists():
-            near = closest(path.name, [p.name for p in path.parent.glob("*")]) if path.parent.exists() else None
+            near = (
+                closest(path.name, [p.name for p in path.parent.glob("*")]) if path.parent.exists() else None
+            )
             hint = f'did you mean "{near}"?' if near else "the path is relative to the including file"
             raise self.error(f'cannot include "{target}": no such file ({path})', span, hint=hint)
         rel = _display_path(path, file)
@@ -317,7 +319,9 @@ class _Loader:
             hint = f"declare the predicates a spec uses, e.g. `predicate {atom.name}`"
         else:
             hint = f"declare it with `predicate {atom.name}`, or define a template of that name"
-        raise self.error(f"unknown name `{atom.name}`: not a template or a declared predicate", atom.span, hint=hint)
+        raise self.error(
+            f"unknown name `{atom.name}`: not a template or a declared predicate", atom.span, hint=hint
+        )
 
 
 def _count(params: tuple[str, ...]) -> str:

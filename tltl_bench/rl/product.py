@@ -89,7 +89,9 @@ class CompiledFSPA:
         col = {k: i for i, k in enumerate(self.predicates)}
         missing = [k for k in fspa.predicates if k not in col]
         if missing:
-            raise ValueError(f"predicate columns missing for {missing}; columns given: {list(self.predicates)}")
+            raise ValueError(
+                f"predicate columns missing for {missing}; columns given: {list(self.predicates)}"
+            )
         is_act = _actionable_fn(actionable)
         self.actionable = tuple(bool(is_act(k)) for k in self.predicates)
 
@@ -125,7 +127,9 @@ class CompiledFSPA:
         trap = set(fspa.trap)
         clause_src = self.edge_src[self.clause_edge] if C else torch.zeros(0, dtype=torch.long)
         clause_dst = self.edge_dst[self.clause_edge] if C else torch.zeros(0, dtype=torch.long)
-        to_trap = torch.tensor([int(d) in trap for d in clause_dst.tolist()], dtype=torch.bool, device=self.device)
+        to_trap = torch.tensor(
+            [int(d) in trap for d in clause_dst.tolist()], dtype=torch.bool, device=self.device
+        )
         leaves = clause_dst != clause_src
         has_act = self.lit_actionable.any(dim=1)
         states = torch.arange(self.num_states, device=self.device)

@@ -263,6 +263,8 @@ def linearize(
         values = predicates(dynamics(state, a))
         grads = []
         for p in range(values.shape[1]):
-            (g,) = torch.autograd.grad(values[:, p].sum(), a, retain_graph=p + 1 < values.shape[1], allow_unused=True)
+            (g,) = torch.autograd.grad(
+                values[:, p].sum(), a, retain_graph=p + 1 < values.shape[1], allow_unused=True
+            )
             grads.append(torch.zeros_like(a) if g is None else g)
     return values.detach(), torch.stack(grads, dim=1)
