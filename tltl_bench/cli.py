@@ -85,21 +85,26 @@ def _report_automaton(spec) -> int:
 
 def cmd_robustness(args) -> int:
     """Robustness of a spec (or a formula) against a trace read from JSON."""
-    from tltl_bench.logic import Always, to_string
+    from tltl_bench.logic import Always, predicate_keys, to_string
     from tltl_bench.logic.robustness import robustness
 
     name, task, kb, _spec = _load_formula(args)
     trace = _read_trace(args.trace)
     rows = [{"what": f"task {name}", "formula": to_string(task), "robustness": robustness(task, trace)}]
+    skipped = []
     for item in kb.items:
         f = Always(item.formula)
-        rows.append({"what": f"{item.kind} {item.name or ''}".strip(), "formula": to_string(f),
-                     "robustness": robustness(f, trace)})  # fmt: skip
+        label = f"{item.kind} {item.name or ''}".strip()
+        missing = [k for k in predicate_keys(f) if k not in trace]
+        if missing:  # the task was evaluable; a KB item about other predicates is reported, not fatal
+            skipped.append({"what": label, "missing": missing})
+            continue
+        rows.append({"what": label, "formula": to_string(f), "robustness": robustness(f, trace)})
     steps = len(next(iter(trace.values()))) if trace else 0
     for row in rows:
         row["satisfied"] = row["robustness"] > 0
     if args.json:
-        json.dump({"steps": steps, "results": rows}, sys.stdout, indent=2)
+        json.dump({"steps": steps, "results": rows, "skipped": skipped}, sys.stdout, indent=2)
         print()
         return 0
     print(f"trace: {steps} steps, {len(trace)} predicates")
@@ -107,6 +112,8 @@ def cmd_robustness(args) -> int:
     for r in rows:
         verdict = "satisfied" if r["satisfied"] else "violated"
         print(f"  {r['what']:<{width}}  ρ = {r['robustness']:+.6g}  ({verdict})   {r['formula']}")
+    for r in skipped:
+        print(f"  {r['what']:<{width}}  skipped: the trace has no values for {', '.join(r['missing'])}")
     return 0
 
 
@@ -138,7 +145,8 @@ def cmd_fspa(args) -> int:
     fspa = build_fspa(task, None if args.no_kb else kb)
     machine = args.json or args.dot
     size_out = sys.stderr if machine else sys.stdout
-    print(fspa.summary(), file=size_out)
+    if machine or args.svg or args.png:
+        print(fspa.summary(), file=size_out)  # the size line, on every run
     if args.json:
         json.dump(fspa.to_dict(), sys.stdout, indent=2)
         print()
@@ -150,19 +158,8 @@ def cmd_fspa(args) -> int:
             render(fspa, out, fmt=fmt)
             print(f"wrote {out}", file=size_out)
     if not machine and not args.svg and not args.png:
-        print(fspa.describe() if hasattr(fspa, "describe") else _describe_fspa(fspa))
+        print(fspa.describe())
     return 0
-
-
-def _describe_fspa(fspa) -> str:
-    lines = []
-    for q in fspa.states:
-        tags = [t for t, on in (("initial", q == fspa.initial), ("accepting", q in fspa.accepting),
-                                ("trap", q in fspa.trap)) if on]  # fmt: skip
-        lines.append(f"q{q}" + (f" ({', '.join(tags)})" if tags else ""))
-        for e in fspa.out_edges(q):
-            lines.append(f"  -> q{e.dst}: {fspa.guard_text(e)}")
-    return "\n".join(lines)
 
 
 def cmd_bench(args) -> int:

@@ -346,7 +346,14 @@ class FSPA:
                 ]
             lines.append(f"  q{q} [{', '.join(attrs)}];")
         for e in self.edges:
-            attrs = [f"label={quote(guard_text(e.guard, style))}"]
+            # One clause per line keeps long guards readable, as in the paper's figures.
+            clauses = (
+                [guard_text((c,), style) for c in e.guard]
+                if len(e.guard) > 1
+                else [guard_text(e.guard, style)]
+            )
+            label = " |\\n".join(quote(c)[1:-1] for c in clauses)  # dot's \n: a line break in a label
+            attrs = [f'label="{label}"']
             if e.dst in self.trap:
                 attrs += ["color=red", "fontcolor=red"]
             lines.append(f"  q{e.src} -> q{e.dst} [{', '.join(attrs)}];")
