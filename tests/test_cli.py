@@ -7,8 +7,9 @@ import shutil
 
 import pytest
 
-from conftest import TASKS
 from tltl_bench.cli import main
+
+from conftest import TASKS
 
 NAV = str(TASKS / "nav2d.tltl")
 

@@ -172,6 +172,20 @@ def cmd_bench(args) -> int:
     return cmd_check(ns)
 
 
+def cmd_figure(args) -> int:
+    """Draw one of the project's figures from fresh runs."""
+    import torch
+
+    from tltl_bench.bench.figures import nav2d_shield_figure
+
+    torch.set_num_threads(1)  # small tensors: one thread is fastest
+    summary = nav2d_shield_figure(args.out, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    print(f"wrote {args.out}")
+    for k, v in summary.items():
+        print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tltl-bench",
@@ -201,6 +215,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--svg", metavar="PATH", help="render to SVG (needs Graphviz)")
     p.add_argument("--png", metavar="PATH", help="render to PNG (needs Graphviz)")
     p.set_defaults(func=cmd_fspa)
+
+    p = sub.add_parser("figure", help="draw a figure from fresh runs (nav2d-shield: paper Fig. 7)")
+    p.add_argument("name", choices=["nav2d-shield"])
+    p.add_argument("--out", default="results/nav2d_shield.png")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_figure)
 
     p = sub.add_parser("bench", help="the main job (for now: check every spec under tasks/)")
     p.add_argument("--tasks", default="tasks", help="folder of spec files (default: tasks)")

@@ -23,7 +23,8 @@ Arguments (`tltl_bench.envs.make("nav2d-v0", ...)`):
     horizon (int, 200): steps before truncation.
     alpha (float, 0.5): the CBF rate.
     step_size (float, 0.05): distance per step at full speed.
-    num_envs (int, 1): N > 1 returns the batched core (`SpecCore`) instead of the PettingZoo env.
+    num_envs (int, 1): N > 1 (or ``batched=True``) returns the batched core (`SpecCore`, torch tensors
+        with a leading N dimension) instead of the PettingZoo env.
     render_mode (None | "rgb_array").
 
 Reset: the start position is uniform over the arena outside every region (margin 0.05).
@@ -158,6 +159,7 @@ def make_nav2d(
     render_mode: str | None = None,
     spec: str | Path | None = None,
     shield_options: dict | None = None,
+    batched: bool = False,
 ):
     """Make nav2d-v0 (see the module docstring for every option)."""
     loaded = load_spec(spec or task_path("nav2d.tltl"), require_task=True)
@@ -171,6 +173,6 @@ def make_nav2d(
         alpha=alpha,
         shield_options=shield_options,
     )
-    if num_envs != 1:
+    if batched or num_envs != 1:
         return core
     return SpecParallelEnv(core, render_mode=render_mode, name="nav2d_v0")

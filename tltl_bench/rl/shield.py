@@ -18,6 +18,8 @@ under the RL action, ŝ = W1 s_t + W2 a_rl (exact for affine h):
 
     ā* = argmin ‖ā‖²   s.t.   h(ŝ) + ∇_a h(ŝ) ā ≥ (1 − α) h(s_t),    a_min − a_rl ≤ ā ≤ a_max − a_rl
 
+(applied to h − δ for a small margin δ, `ShieldConfig.margin`, so that barriers stay at least δ > 0)
+
 solved for the whole batch by `tltl_bench.rl.qp.solve_batch` (checked against piqp). Environments whose
 RL action already satisfies every condition are not sent to the solver (ā = 0).
 
@@ -51,6 +53,9 @@ class ShieldConfig:
         dims: which action dimensions the shield may correct (default: all).
         clauses: ``"all"`` trap clauses or the paper's ``"argmax"`` clause.
         literals: ``"decisive"`` (one barrier per clause) or ``"all"`` actionable literals of a clause.
+        margin: the shield keeps each barrier above this small δ ≥ 0 rather than above 0, i.e. it
+            enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
+            and, in floating point, reach it exactly (a robot pressed against a wall).
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
             batched solver has a fixed per-iteration cost that only pays off for larger batches).
     """
@@ -61,6 +66,7 @@ class ShieldConfig:
     dims: Sequence[int] | None = None
     clauses: str = "all"
     literals: str = "decisive"
+    margin: float = 1e-3
     piqp_below: int = 8
 
     def __post_init__(self) -> None:
@@ -181,7 +187,8 @@ class CBFShield:
         h_pred = values_pred.gather(1, cols) * sign
         jac = jac_pred.gather(1, cols[..., None].expand(-1, -1, a_dim)) * sign[..., None]  # (N, K, A)
         jac = jac[..., dims]
-        rhs = h_pred - (1.0 - cfg.alpha) * h_t  # need: jac·ā ≥ −rhs
+        delta = cfg.margin
+        rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
         dtype = action.dtype
         low = torch.as_tensor(cfg.action_low, dtype=dtype, device=action.device).expand(len(dims))
         high = torch.as_tensor(cfg.action_high, dtype=dtype, device=action.device).expand(len(dims))

@@ -1,0 +1,74 @@
+"""Reward and shield cost per environment-step on nav2d, at N = 1, 64 and 4096 environments.
+
+Rows: the FSPA transition + Eq. 11 reward (`CompiledFSPA`), the barrier linearisation (autograd), the CBF
+shield with its QPs (batched interior point, piqp below `piqp_below`), and a whole `SpecCore.step`
+(world, reward, shield, bookkeeping). Random positions over the arena, random actions, so that a share
+of the environments need a correction. Times are medians of repeated runs, in µs per environment-step.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import torch
+
+from tltl_bench.envs import make
+
+
+def _time(fn, repeat: int) -> float:
+    fn()  # warm-up
+    samples = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return statistics.median(samples)
+
+
+def main() -> None:
+    torch.manual_seed(0)
+    print("| N | reward + transition | linearise | shield QP | whole env step | share corrected |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for n in (1, 64, 4096):
+        core = make("nav2d-v0", num_envs=n, batched=True)
+        core.reset(seed=0)
+        world = core.world
+        rt = core.runtimes["robot"]
+        world.pos = (torch.rand(n, 2) * 2 - 1) * 0.95
+        action = torch.rand(n, 2) * 2 - 1
+        state = world.get_state()
+        values = world.predicates("robot", state)
+        q = rt.compiled.initial(n)
+        from tltl_bench.rl.shield import linearize
+
+        def lin(state=state, action=action):
+            return linearize(
+                lambda s: world.predicates("robot", s),
+                lambda s, u: world.predict("robot", s, u),
+                state,
+                action,
+            )
+
+        vp, jac = lin()
+        repeat = 20 if n < 4096 else 5
+        t_reward = _time(
+            lambda q=q, v=values, a=action: (rt.compiled.reward(q, v, a), rt.compiled.step(q, v)), repeat
+        )
+        t_lin = _time(lin, repeat)
+        t_shield = _time(lambda: rt.filter(q, action, values, vp, jac), repeat)
+        corrected = float(rt.filter(q, action, values, vp, jac).intervened.float().mean())
+
+        def env_step(core=core, action=action):
+            core.step({"robot": action})
+            core.reset(seed=1)
+
+        t_env = _time(env_step, repeat)
+        per = 1e6 / n
+        print(f"| {n} | {t_reward * per:.2f} µs | {t_lin * per:.2f} µs | {t_shield * per:.2f} µs | "
+              f"{t_env * per:.2f} µs | {corrected:.0%} |")  # fmt: skip
+    print(f"\ntorch threads: {torch.get_num_threads()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Benchmarking: runs, evaluation, leaderboards and figures, computed from recorded results."""

@@ -1,0 +1,131 @@
+"""Figures drawn from runs of the environments (matplotlib, written to files)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Rollouts:
+    """Random-policy rollouts of nav2d: positions (T+1, N, 2), FSPA states (T+1, N), barrier minima
+    (T, N), and per-environment masks of the steps that were still live."""
+
+    pos: np.ndarray
+    q: np.ndarray
+    cbf_min: np.ndarray
+    live: np.ndarray
+    violated: np.ndarray
+    accepting: set
+    trap: set
+
+
+def random_rollouts(shield: bool, episodes: int = 30, steps: int = 200, seed: int = 0, smooth: float = 0.85):
+    """Roll out a smoothed random policy (a_t = smooth·a_{t−1} + noise, clipped) in nav2d.
+
+    A smoothed random walk travels across the arena, where independent uniform actions would jitter in
+    place; it is still a policy that knows nothing of the task.
+    """
+    from tltl_bench.envs import make
+
+    core = make("nav2d-v0", num_envs=episodes, shield=shield, batched=True, horizon=steps)
+    core.reset(seed=seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    a = torch.zeros(episodes, 2)
+    pos = [core.world.pos.clone().numpy()]
+    qs = [core.q["robot"].clone().numpy()]
+    cbf, live, viol = [], [], []
+    done = torch.zeros(episodes, dtype=torch.bool)
+    for _ in range(steps):
+        a = (smooth * a + (1 - smooth) * 3.0 * (torch.rand(episodes, 2, generator=gen) * 2 - 1)).clamp(-1, 1)
+        _o, _r, term, trunc, info = core.step({"robot": a})
+        i = info["robot"]
+        live.append((~done).numpy())
+        cbf.append(i.cbf_min.numpy())
+        viol.append((i.violated & ~done).numpy())
+        done = done | term["robot"] | trunc["robot"]
+        pos.append(core.world.pos.clone().numpy())
+        qs.append(core.q["robot"].clone().numpy())
+    fspa = core.runtimes["robot"].fspa
+    return Rollouts(np.stack(pos), np.stack(qs), np.stack(cbf), np.stack(live), np.stack(viol),
+                    set(fspa.accepting), set(fspa.trap))  # fmt: skip
+
+
+def nav2d_shield_figure(out: str | Path, episodes: int = 30, steps: int = 200, seed: int = 0) -> dict:
+    """Paper Fig. 7 A–C for nav2d: random trajectories without and with the CBF shield, and the
+    smallest barrier value over time.
+
+    Returns the numbers the figure shows (violations, minimum barrier values, steps).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
+    from tltl_bench.envs.nav2d import Layout
+
+    layout = Layout()
+    runs = {s: random_rollouts(s, episodes, steps, seed) for s in (False, True)}
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    colours = {"A": "#78aaff", "B": "#78dc96", "C": "#ffc85a", "D": "#5a5a5a"}
+
+    def arena(ax, title):
+        for name, (cx, cy), r in zip(layout.names, layout.centres, layout.radii):
+            ax.add_patch(Circle((cx, cy), r, color=colours[name], alpha=0.6, zorder=1))
+            ax.text(cx, cy, name, ha="center", va="center", fontsize=14, weight="bold", zorder=5)
+        ax.set_xlim(-1, 1)
+        ax.set_ylim(-1, 1)
+        ax.set_aspect("equal")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+
+    state_colour = {0: "#1f77b4", 1: "#ff7f0e"}
+    summary = {}
+    for ax, shield in zip(axes[:2], (False, True)):
+        r = runs[shield]
+        n_viol = int(r.violated.sum())
+        label = "with the CBF shield" if shield else "without a shield"
+        arena(ax, f"{'B' if shield else 'A'}. random policy {label}: {n_viol} violation(s)")
+        for k in range(episodes):
+            steps_live = int(r.live[:, k].sum())
+            p, q = r.pos[: steps_live + 1, k], r.q[: steps_live + 1, k]
+            for t in range(steps_live):
+                qq = int(q[t])
+                c = "#2ca02c" if qq in r.accepting else state_colour.get(qq, "#d62728")
+                ax.plot(p[t : t + 2, 0], p[t : t + 2, 1], color=c, lw=1.0, alpha=0.8, zorder=3)
+            if r.violated[:, k].any():
+                t = int(np.argmax(r.violated[:, k]))
+                ax.plot(*r.pos[t + 1, k], "x", color="#d62728", ms=9, mew=2.5, zorder=6)
+        summary["violations_shielded" if shield else "violations_unshielded"] = n_viol
+    axes[1].plot([], [], color=state_colour[0], label="q0: visit A or B (C, D blocked)")
+    axes[1].plot([], [], color=state_colour[1], label="q1: visit C (D blocked)")
+    axes[1].plot([], [], color="#2ca02c", label="qf: done (D blocked)")
+    axes[0].plot([], [], "x", color="#d62728", label="violation (trap)")
+    axes[0].legend(loc="lower left", fontsize=8)
+    axes[1].legend(loc="lower left", fontsize=8)
+
+    ax = axes[2]
+    for shield, colour in ((False, "#d62728"), (True, "#1f77b4")):
+        r = runs[shield]
+        vals = np.where(r.live & np.isfinite(r.cbf_min), r.cbf_min, np.inf)
+        lo = np.where(np.isfinite(vals).any(axis=1), vals.min(axis=1), np.nan)
+        ax.plot(lo, color=colour, label=f"{'shield' if shield else 'no shield'}: min over runs")
+        summary["min_cbf_shielded" if shield else "min_cbf_unshielded"] = float(np.nanmin(lo))
+        summary["steps_shielded" if shield else "steps_unshielded"] = int(r.live.sum())
+    ax.axhline(0, color="black", lw=0.8)
+    ax.set_yscale("symlog", linthresh=1e-3)  # the shielded minimum sits just above 0
+    ax.set_xlabel("step")
+    ax.set_ylabel("smallest barrier value h")
+    ax.set_title("C. smallest CBF value over time")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return summary
