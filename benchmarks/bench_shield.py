@@ -14,6 +14,7 @@ import time
 import torch
 
 from tltl_bench.envs import make
+from tltl_bench.rl.shield import linearize
 
 
 def _time(fn, repeat: int) -> float:
@@ -40,9 +41,8 @@ def main() -> None:
         state = world.get_state()
         values = world.predicates("robot", state)
         q = rt.compiled.initial(n)
-        from tltl_bench.rl.shield import linearize
 
-        def lin(state=state, action=action):
+        def lin(world=world, state=state, action=action):
             return linearize(
                 lambda s: world.predicates("robot", s),
                 lambda s, u: world.predict("robot", s, u),
@@ -50,19 +50,23 @@ def main() -> None:
                 action,
             )
 
+        def reward(rt=rt, q=q, values=values, action=action):
+            return rt.compiled.reward(q, values, action), rt.compiled.step(q, values)
+
         vp, jac = lin()
-        repeat = 20 if n < 4096 else 5
-        t_reward = _time(
-            lambda q=q, v=values, a=action: (rt.compiled.reward(q, v, a), rt.compiled.step(q, v)), repeat
-        )
-        t_lin = _time(lin, repeat)
-        t_shield = _time(lambda: rt.filter(q, action, values, vp, jac), repeat)
-        corrected = float(rt.filter(q, action, values, vp, jac).intervened.float().mean())
+
+        def shield(rt=rt, q=q, action=action, values=values, vp=vp, jac=jac):
+            return rt.filter(q, action, values, vp, jac)
 
         def env_step(core=core, action=action):
             core.step({"robot": action})
             core.reset(seed=1)
 
+        repeat = 20 if n < 4096 else 5
+        t_reward = _time(reward, repeat)
+        t_lin = _time(lin, repeat)
+        t_shield = _time(shield, repeat)
+        corrected = float(shield().intervened.float().mean())
         t_env = _time(env_step, repeat)
         per = 1e6 / n
         print(f"| {n} | {t_reward * per:.2f} µs | {t_lin * per:.2f} µs | {t_shield * per:.2f} µs | "

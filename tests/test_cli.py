@@ -109,7 +109,7 @@ def test_fspa_dot_and_text(capsys):
 @pytest.mark.skipif(shutil.which("dot") is None, reason="Graphviz is not installed")
 def test_fspa_svg(capsys, tmp_path):
     out_file = tmp_path / "nav.svg"
-    code, out, _ = run(capsys, "fspa", NAV, "--svg", str(out_file))
+    code, _out, _ = run(capsys, "fspa", NAV, "--svg", str(out_file))
     assert code == 0 and out_file.read_text().lstrip().startswith("<?xml")
 
 

@@ -49,7 +49,8 @@ def test_correction_is_the_qp_optimum_and_keeps_the_barrier():
     cols = torch.tensor([2, 3])  # at q0 the barriers keep the robot out of C and D
     vp, jac = linearize(preds, dyn, p, a)
     G = (jac[0, cols] * 1.0).numpy()  # h = −f, so −∇h·ā ≤ h(ŝ) − (1 − α)h(s) reads ∇f·ā ≤ ...
-    h = (-vp[0, cols] - 0.5 * -vt[0, cols]).numpy()
+    d = shield.config.margin  # the CBF condition is kept on h − δ
+    h = ((-vp[0, cols] - d) - 0.5 * (-vt[0, cols] - d)).numpy()
     x = solve_piqp(G, h, (-1 - a[0]).numpy(), (1 - a[0]).numpy())
     assert x is not None
     assert res.correction[0].numpy() == pytest.approx(x, abs=1e-4)
@@ -70,7 +71,7 @@ def test_infeasible_qp_falls_back_to_holding_and_is_counted(piqp_below):
     # α = 1 and tiny bounds: from deep inside D, no allowed correction restores the barrier
     config = ShieldConfig(alpha=1.0, action_low=-0.01, action_high=0.01, piqp_below=piqp_below)
     shield = CBFShield(c, config)
-    p = torch.tensor([[0.0, 0.05], [0.9, 0.9], [0.0, 0.3502]])
+    p = torch.tensor([[0.0, 0.05], [0.9, 0.9], [0.0, 0.3512]])
     a = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, -0.01]])
     res, *_ = shield_step(shield, c.initial(3), p, a)
     assert res.fallback.tolist() == [True, False, False]
