@@ -41,6 +41,11 @@ _STEP_TO_BOUNDARY = 0.99
 # only misfire on problems whose feasible points all lie beyond 1e8, far outside any actuator box.
 _FARKAS_TOL = 1e-8
 
+# Backtracking factors tried by the step-length safeguard, largest step first.
+_BACKTRACK = tuple(0.8**k for k in range(12))
+# Sufficient decrease of the complementarity gap demanded of a step (Armijo-like).
+_GAP_DECREASE = 0.01
+
 # The feasibility test on the returned point allows this multiple of the solver tolerance, to
 # absorb the final clamp to the box.
 _FEAS_SLACK = 10.0
@@ -243,7 +248,8 @@ def solve_batch(
         A, b, w = _stack_constraints(
             G_w[idx], h_w[idx], lb_w[idx], ub_w[idx], real[idx], row_norm[idx]
         )
-        x_i, converged, certified, iterations = _ipm(A, b, w, Pd[idx], q_w[idx], tol, max_iter)
+        x_i, converged, certified, steps = _ipm(A, b, w, Pd[idx], q_w[idx], tol, max_iter)
+        iterations = int(steps.max())
         # Clamp to the box: the shield's actuator limits then hold exactly, and the change is
         # within the solver tolerance for a converged problem.
         x_i = x_i.clamp(min=lb_w[idx]).clamp(max=ub_w[idx])
@@ -372,7 +378,8 @@ def _ipm(
     Rows with ``w = 0`` are held at ``s = 1, z = 0`` with zero directions, i.e. absent.
 
     Returns:
-        ``(x, converged, certified_infeasible, iterations)``.
+        ``(x, converged, certified_infeasible, steps)`` where ``steps`` is the ``(B,)`` number of
+        iterations each problem took.
     """
     B, _, n = A.shape
     At = A.transpose(1, 2)
@@ -412,6 +419,7 @@ def _ipm(
     converged = torch.zeros(B, dtype=torch.bool, device=A.device)
     certified = torch.zeros_like(converged)
     stalled = torch.zeros_like(converged)
+    steps = torch.zeros(B, dtype=torch.long, device=A.device)
     it = 0
     while True:
         rp = (mv(A, x) + s - b) * w
@@ -420,8 +428,14 @@ def _ipm(
         rd = Px + q + Atz
         mu = (s * z * w).sum(1) / n_real
         d_scale = 1.0 + torch.maximum(torch.maximum(q.abs().amax(1), Px.abs().amax(1)), Atz.abs().amax(1))
+        # Complementarity is tested row by row: each row must be either tight (s ≤ tol) or have a
+        # negligible multiplier (z ≤ tol). Then x is the exact solution of a QP whose b and q
+        # differ from the true ones by O(tol), so x is accurate to O(tol) as well. The usual
+        # average-gap test (μ ≤ tol) is not enough: a row with s = 1e-3 and z = 1e-4 passes it and
+        # still moves x by 1e-4.
+        row_done = (s <= tol * b_scale.unsqueeze(1)) | (z <= tol * d_scale.unsqueeze(1)) | ~live
         converged |= (
-            (rp.abs().amax(1) <= tol * b_scale) & (rd.abs().amax(1) <= tol * d_scale) & (mu <= tol * d_scale)
+            (rp.abs().amax(1) <= tol * b_scale) & (rd.abs().amax(1) <= tol * d_scale) & row_done.all(1)
         )
         # Farkas: y ≥ 0 with Aᵀy = 0 and bᵀy < 0 proves {Ax ≤ b} empty. On an infeasible problem
         # the dual iterate grows along such a y while Aᵀz stays bounded, so z itself becomes one.
@@ -436,6 +450,7 @@ def _ipm(
         L, info = factor(w * z / s)
         stalled |= info != 0
         active &= info == 0
+        steps += active
 
         def newton(rc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             # Eliminate ds = -rp - A dx and dz = (Z (rp + A dx) - rc) / S from the KKT system;
@@ -456,7 +471,7 @@ def _ipm(
         rc = (s * z + ds * dz - (sigma * mu).unsqueeze(1)) * w
         dx, ds, dz = newton(rc)
         alpha_max = torch.minimum(step_to_boundary(s, ds), step_to_boundary(z, dz))
-        alpha = (_STEP_TO_BOUNDARY * alpha_max).clamp(max=1.0)
+        alpha = _safeguarded_step((_STEP_TO_BOUNDARY * alpha_max).clamp(max=1.0), s, ds, z, dz, w, mu, n_real)
         # torch.where, not multiplication by 0, so that NaN from a failed factorisation is dropped.
         alpha = torch.where(active, alpha, 0.0).unsqueeze(1)
         keep = active.unsqueeze(1)
@@ -464,4 +479,34 @@ def _ipm(
         s = torch.where(keep, s + alpha * ds, s)
         z = torch.where(keep, z + alpha * dz, z)
 
-    return x, converged, certified, it
+    return x, converged, certified, steps
+
+
+def _safeguarded_step(
+    alpha0: torch.Tensor,
+    s: torch.Tensor,
+    ds: torch.Tensor,
+    z: torch.Tensor,
+    dz: torch.Tensor,
+    w: torch.Tensor,
+    mu: torch.Tensor,
+    n_real: torch.Tensor,
+) -> torch.Tensor:
+    """Largest step ``alpha0 · 0.8ᵏ`` along which the complementarity gap decreases enough.
+
+    Plain Mehrotra can cycle on QPs: unlike in LPs, ``dsᵀdz = dxᵀ P dx ≥ 0`` along a feasible
+    Newton direction, so a long step can raise the gap ``sᵀz`` and the iterates can jump between
+    two regions indefinitely (seen on about 1 in 3000 random 2-variable problems). Requiring
+    ``μ(α) ≤ (1 - 0.01 α) μ`` removes that. The candidates are evaluated at once, for the whole
+    batch; if none qualifies, the shortest one is taken.
+    """
+    factors = torch.tensor(_BACKTRACK, dtype=s.dtype, device=s.device)
+    cand = alpha0.unsqueeze(1) * factors  # (B, K)
+    a = cand.unsqueeze(2)
+    mu_c = ((s.unsqueeze(1) + a * ds.unsqueeze(1)) * (z.unsqueeze(1) + a * dz.unsqueeze(1)) * w.unsqueeze(1)).sum(
+        2
+    ) / n_real.unsqueeze(1)
+    ok = mu_c <= (1.0 - _GAP_DECREASE * cand) * mu.unsqueeze(1)
+    k = len(_BACKTRACK)
+    first = torch.where(ok, torch.arange(k, device=s.device), k - 1).amin(1, keepdim=True)
+    return cand.gather(1, first).squeeze(1)
