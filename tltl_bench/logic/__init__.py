@@ -27,9 +27,12 @@ from tltl_bench.logic.ast import (
 from tltl_bench.logic.errors import SpecError
 from tltl_bench.logic.parser import parse
 from tltl_bench.logic.printer import to_string
+from tltl_bench.logic.robustness import RHO_MAX, batch_robustness, robustness, robustness_signal, satisfies
+from tltl_bench.logic.spec import Spec, load_spec, loads_spec
 
 __all__ = [
     "FALSE",
+    "RHO_MAX",
     "TRUE",
     "Always",
     "And",
@@ -42,13 +45,20 @@ __all__ = [
     "Not",
     "Or",
     "Span",
+    "Spec",
     "SpecError",
     "Then",
     "Until",
     "atoms",
+    "batch_robustness",
     "conjunction",
     "disjunction",
+    "load_spec",
+    "loads_spec",
     "parse",
     "predicate_keys",
+    "robustness",
+    "robustness_signal",
+    "satisfies",
     "to_string",
 ]

@@ -1,1 +1,9 @@
-"""Reinforcement-learning components: policies, training loops and the CBF shield."""
+"""The FSPA-augmented MDP (reward, transitions, explanations) and the CBF shield, batched in torch.
+
+This layer sees predicate values and their gradients only: it never imports a simulator.
+"""
+
+from tltl_bench.rl.product import CompiledFSPA, RewardInfo
+from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult, linearize
+
+__all__ = ["CBFShield", "CompiledFSPA", "RewardInfo", "ShieldConfig", "ShieldResult", "linearize"]
