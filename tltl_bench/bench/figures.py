@@ -129,3 +129,62 @@ def nav2d_shield_figure(out: str | Path, episodes: int = 30, steps: int = 200, s
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return summary
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def success_bars(rows: list[dict], out: str | Path) -> None:
+    """Success rate per method, one panel per (task, evaluation, agent) (paper Fig. 4C/D)."""
+    plt = _plt()
+    panels = sorted({(r["task"], r["eval"], r["agent"]) for r in rows})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    for ax, (task, label, agent) in zip(axes[0], panels):
+        sel = [r for r in rows if (r["task"], r["eval"], r["agent"]) == (task, label, agent)]
+        names = [r["method"] for r in sel]
+        means = np.array([r["success_mean"] for r in sel])
+        err = np.array([[m - r["ci_low"], r["ci_high"] - m] for m, r in zip(means, sel)]).T
+        ax.bar(range(len(sel)), means, yerr=err, capsize=4, color="#4c72b0")
+        ax.set_xticks(range(len(sel)))
+        ax.set_xticklabels(names, rotation=35, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_title(
+            f"{task} / {agent}" + (f" ({label})" if label not in ("default", task) else ""), fontsize=10
+        )
+        ax.set_ylabel("success rate")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def cbf_over_training(records: list[dict], out: str | Path) -> None:
+    """Smallest CBF value seen per training iteration against training time (paper Fig. 4A/B)."""
+    plt = _plt()
+    panels = sorted({(r["task"], a) for r in records for c in r["curves"][:1] for a in c.get("agents", {})})
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    methods = sorted({r["method"] for r in records})
+    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    for ax, (task, agent) in zip(axes[0], panels):
+        for rec in (r for r in records if r["task"] == task):
+            t = [c["wall_time"] / 60 for c in rec["curves"]]
+            v = [c["agents"].get(agent, {}).get("min_cbf") for c in rec["curves"]]
+            v = [np.nan if x is None else x for x in v]
+            ax.plot(t, v, color=colours[rec["method"]], alpha=0.8, lw=1.2,
+                    label=rec["method"] if rec["seed"] == min(r["seed"] for r in records if r["method"] == rec["method"]) else None)  # fmt: skip
+        ax.axhline(0, color="black", lw=0.8)
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_xlabel("training time (min)")
+        ax.set_ylabel("minimum CBF value")
+        ax.set_title(f"{task} / {agent}", fontsize=10)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

@@ -5,6 +5,7 @@ puts each agent's `AgentRuntime` on top of it. The PettingZoo and TorchRL fronts
 
 Step of one agent (all N environments at once):
 
+0. at reset the automaton reads s_0 (it takes its first edge on the initial state);
 1. the predicate values at s_t are known from the previous step;
 2. with the shield on, the RL action is corrected so that no trap edge can fire (`CBFShield`);
 3. the world steps with the executed actions;
@@ -171,12 +172,13 @@ class SpecCore:
         infos = {}
         for a in self.agents:
             rt = self.runtimes[a]
-            q0 = rt.compiled.initial(n)
+            self.values[a] = self.world.predicates(a, state).detach()
+            # The automaton reads s_0 first: the state after reset has already taken its edge on s_0.
+            q0, _ = rt.compiled.step(rt.compiled.initial(n), self.values[a])
             if initial_states and a in initial_states:
                 q0 = initial_states[a].to(torch.long).expand(n)
             self.q[a] = torch.where(mask, q0, self.q[a])
             self.done[a] = torch.where(mask, torch.zeros_like(self.done[a]), self.done[a])
-            self.values[a] = self.world.predicates(a, state).detach()
             h, sel = rt.shield.barrier_values(self.q[a], self.values[a])
             infos[a] = AgentStepInfo(
                 fspa_state=self.q[a].clone(),

@@ -1,0 +1,137 @@
+"""Leaderboards and comparison figures, computed from run records only.
+
+`results/leaderboard.csv` starts with ``task, agent, method, seeds, success_mean, success_std, ci_low,
+ci_high`` (success as a fraction in [0, 1]). The 95% interval is over seeds (Student's t on the per-seed
+success rates); with a single seed it is the Wilson score interval of that seed's trials, and says so in
+the `interval` column.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from tltl_bench.bench.records import load_records
+
+COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
+           "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
+           "shield_interventions", "commit", "machine"]  # fmt: skip
+
+# Two-sided 95% Student t quantiles for 1..30 degrees of freedom (no scipy needed at run time).
+_T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042]  # fmt: skip
+
+
+def t_interval(rates: list[float]) -> tuple[float, float]:
+    n = len(rates)
+    mean = float(np.mean(rates))
+    sd = float(np.std(rates, ddof=1))
+    t = _T95[min(n - 1, len(_T95)) - 1] if n - 1 <= len(_T95) else 1.96
+    half = t * sd / math.sqrt(n)
+    return max(0.0, mean - half), min(1.0, mean + half)
+
+
+def wilson(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rows_from_records(records: list[dict]) -> list[dict]:
+    """One row per (task, evaluation, agent, method), aggregated over seeds."""
+    groups: dict[tuple, list[tuple[dict, dict]]] = defaultdict(list)
+    for rec in records:
+        for ev in rec.get("evaluation", []):
+            for agent, res in ev["agents"].items():
+                groups[(rec["task"], ev["label"], agent, rec["method"])].append((rec, res))
+    rows = []
+    for (task, label, agent, method), items in sorted(groups.items()):
+        rates = [res["success_rate"] for _, res in items]
+        n = len(rates)
+        mean = float(np.mean(rates))
+        if n >= 2:
+            lo, hi = t_interval(rates)
+            interval = "t over seeds"
+        else:
+            res = items[0][1]
+            lo, hi = wilson(res["successes"], res["trials"])
+            interval = "Wilson (1 seed)"
+        mins = [res["min_cbf"] for _, res in items if res.get("min_cbf") is not None]
+        recs = [r for r, _ in items]
+        rows.append({
+            "task": task,
+            "agent": agent,
+            "method": method,
+            "seeds": n,
+            "success_mean": round(mean, 4),
+            "success_std": round(float(np.std(rates, ddof=1)) if n >= 2 else 0.0, 4),
+            "ci_low": round(lo, 4),
+            "ci_high": round(hi, 4),
+            "interval": interval,
+            "eval": label,
+            "trials": sum(res["trials"] for _, res in items),
+            "frames": int(np.mean([r["config"].get("frames", 0) for r in recs])),
+            "train_minutes": round(float(np.mean([r.get("train_seconds", 0.0) for r in recs])) / 60, 2),
+            "min_cbf": round(min(mins), 5) if mins else "",
+            "violations": sum(res.get("violations", 0) for _, res in items),
+            "shield_interventions": sum(res.get("shield_interventions", 0) for _, res in items),
+            "commit": ",".join(sorted({str(r.get("commit")) for r in recs})),
+            "machine": ",".join(sorted({f"{r['machine'].get('machine')}×{r['machine'].get('cpus')}" for r in recs})),
+        })  # fmt: skip
+    return rows
+
+
+def write_leaderboard(runs: str | Path, out: str | Path, command: str | None = None) -> list[dict]:
+    """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`."""
+    records = load_records(runs)
+    rows = rows_from_records(records)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "leaderboard.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "leaderboard.md").write_text(markdown(rows, records, command))
+    if records:
+        from tltl_bench.bench.figures import cbf_over_training, success_bars
+
+        success_bars(rows, out / "success.png")
+        cbf_over_training(records, out / "min_cbf.png")
+    return rows
+
+
+def markdown(rows: list[dict], records: list[dict], command: str | None = None) -> str:
+    lines = ["# Leaderboard", ""]
+    if not rows:
+        return "\n".join([*lines, "No finished runs yet: `tltl-bench run --suite quick` makes some.", ""])
+    lines += [
+        "Success = the trajectory's TLTL robustness against the agent's task is > 0, over the evaluation "
+        "trials; mean ± std and a 95% interval over seeds.",
+        "",
+        "| task | eval | agent | method | seeds | success | 95% interval | min CBF | violations | frames | train min |",
+        "|---|---|---|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['eval']} | {r['agent']} | {r['method']} | {r['seeds']} | "
+            f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
+            f"| {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
+        )
+    commits = sorted({str(r.get("commit")) for r in records})
+    machines = sorted({f"{r['machine'].get('system')} {r['machine'].get('machine')}, {r['machine'].get('cpus')} CPUs"
+                       for r in records})  # fmt: skip
+    cmds = sorted({r.get("command", "") for r in records if r.get("command")})
+    lines += ["", f"Commit(s): {', '.join(commits)}. Machine(s): {'; '.join(machines)}.", ""]
+    lines += ["Made by:", "", *[f"    {c}" for c in cmds]]
+    if command:
+        lines += [f"    {command}"]
+    return "\n".join(lines) + "\n"
