@@ -28,12 +28,16 @@ def main(argv: list[str]) -> int:
         sys.modules[path.stem] = module
         print(f"## {path.stem}\n")
         start = time.perf_counter()
+        saved_argv = sys.argv
+        sys.argv = [str(path)]  # each benchmark parses its own (empty) command line
         try:
             spec.loader.exec_module(module)
             module.main()
-        except Exception as err:  # one broken benchmark should not hide the others
+        except (Exception, SystemExit) as err:  # one broken benchmark should not hide the others
             print(f"FAILED: {type(err).__name__}: {err}")
             status = 1
+        finally:
+            sys.argv = saved_argv
         print(f"\n({path.name}: {time.perf_counter() - start:.1f} s)\n")
     return status
 

@@ -82,7 +82,7 @@ class Atom(Formula):
 
 
 @dataclass(frozen=True)
-class Not(Formula):
+class _Unary(Formula):
     arg: Formula
     span: Span | None = _span_field()
 
@@ -92,92 +92,62 @@ class Not(Formula):
 
 
 @dataclass(frozen=True)
-class Next(Formula):
+class _Binary(Formula):
+    left: Formula
+    right: Formula
+    span: Span | None = _span_field()
+
+    @property
+    def children(self) -> tuple[Formula, ...]:
+        return (self.left, self.right)
+
+
+# Equality compares the class too, so `Not(a) != Next(a)` although both hold one `arg`.
+
+
+@dataclass(frozen=True)
+class Not(_Unary):
+    """¬φ: robustness −ρ(φ)."""
+
+
+@dataclass(frozen=True)
+class Next(_Unary):
     """Strong next: false at the last position of a trace."""
 
-    arg: Formula
-    span: Span | None = _span_field()
 
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.arg,)
+@dataclass(frozen=True)
+class Eventually(_Unary):
+    """F φ: max over the rest of the trace."""
 
 
 @dataclass(frozen=True)
-class Eventually(Formula):
-    arg: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.arg,)
+class Always(_Unary):
+    """G φ: min over the rest of the trace."""
 
 
 @dataclass(frozen=True)
-class Always(Formula):
-    arg: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.arg,)
+class And(_Binary):
+    """φ ∧ ψ: min."""
 
 
 @dataclass(frozen=True)
-class And(Formula):
-    left: Formula
-    right: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.left, self.right)
+class Or(_Binary):
+    """φ ∨ ψ: max."""
 
 
 @dataclass(frozen=True)
-class Or(Formula):
-    left: Formula
-    right: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.left, self.right)
+class Implies(_Binary):
+    """φ → ψ: max(−ρ(φ), ρ(ψ))."""
 
 
 @dataclass(frozen=True)
-class Implies(Formula):
-    left: Formula
-    right: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.left, self.right)
+class Until(_Binary):
+    """φ U ψ: ψ at some step, φ at every step before it."""
 
 
 @dataclass(frozen=True)
-class Until(Formula):
-    left: Formula
-    right: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.left, self.right)
-
-
-@dataclass(frozen=True)
-class Then(Formula):
+class Then(_Binary):
     """`φ T ψ` = φ ∧ X F ψ: φ now, and ψ at some later step."""
-
-    left: Formula
-    right: Formula
-    span: Span | None = _span_field()
-
-    @property
-    def children(self) -> tuple[Formula, ...]:
-        return (self.left, self.right)
 
 
 TRUE = Constant(True)

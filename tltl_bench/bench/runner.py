@@ -1,0 +1,153 @@
+"""The benchmark runner: tasks × methods × seeds, each run resumable, each writing one JSON record.
+
+A run lives in ``RUNS/<task>/<method>/seed<k>/``: ``record.json`` (written atomically after every
+training iteration and at the end) and the trainer's checkpoint. Calling the runner again skips finished
+runs and resumes unfinished ones from their checkpoint, so a killed suite loses at most one iteration.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from tltl_bench.bench.evaluate import evaluate
+from tltl_bench.bench.records import new_record, read_json, write_json_atomic
+from tltl_bench.bench.tasks import get_task
+from tltl_bench.logic.errors import closest
+
+BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    description: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+
+
+def load_suites(path: str | Path | None = None) -> dict[str, Suite]:
+    data = tomllib.loads(Path(path or BASELINES / "suites.toml").read_text())
+    return {
+        name: Suite(name, body.get("description", ""), tuple(body["tasks"]), tuple(body["methods"]),
+                    tuple(int(s) for s in body["seeds"]))  # fmt: skip
+        for name, body in data.items()
+    }
+
+
+def get_suite(name: str) -> Suite:
+    suites = load_suites()
+    if name not in suites:
+        guess = closest(name, suites)
+        hint = f" Did you mean {guess!r}?" if guess else ""
+        raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(suites))}.{hint}")
+    return suites[name]
+
+
+def _curve_point(metrics: dict) -> dict:
+    """A training-curve point in the record's shape: frames, wall time, and per-agent metrics."""
+    agents = metrics.get("agents")
+    if agents is None:  # flat {"robot/return": ...} or {"return": {...}} shapes are normalised here
+        agents = {}
+        for key, value in metrics.items():
+            if "/" in key:
+                agent, name = key.split("/", 1)
+                agents.setdefault(agent, {})[name] = value
+    return {"frames": int(metrics.get("frames", 0)), "wall_time": float(metrics.get("wall_time", 0.0)),
+            "iteration": int(metrics.get("iteration", 0)), "agents": agents}  # fmt: skip
+
+
+def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
+            command: str = "", progress: Callable[[dict], None] | None = None) -> dict:  # fmt: skip
+    """Train, evaluate and record one (task, method, seed); resume or skip as the record says."""
+    from tltl_bench.algos.config import load_method
+
+    task = get_task(task_name)
+    method = load_method(method_name)
+    if not method.supports(task_name):
+        raise ValueError(f"method {method_name} does not support task {task_name}")
+    run_dir = Path(runs) / task_name / method_name / f"seed{seed}"
+    rec_path = run_dir / "record.json"
+    if rec_path.exists():
+        record = read_json(rec_path)
+        if record.get("status") == "done":
+            return record
+    else:
+        record = None
+    trainer = method.trainer(task_name, frames=frames)
+    config = {"task": task_name, "method": method.to_dict(), **trainer.describe()}
+    if record is None or record.get("config") != config:
+        record = new_record(task_name, method_name, seed, config, command)
+    write_json_atomic(rec_path, record)
+    t0 = time.perf_counter() - float(record.get("train_seconds", 0.0))
+
+    def on_iteration(metrics: dict) -> None:
+        point = _curve_point(metrics)
+        # After a resume, points past the checkpoint were recorded by the killed run: replace them.
+        record["curves"] = [c for c in record["curves"] if c["frames"] < point["frames"]] + [point]
+        record["train_seconds"] = time.perf_counter() - t0
+        write_json_atomic(rec_path, record)
+        if progress:
+            progress(point)
+
+    result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
+                           checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration)  # fmt: skip
+    record["train_seconds"] = time.perf_counter() - t0
+    record["evaluation"] = []
+    for ev in task.evals:
+        options = {**ev.options, **method.env_options()}
+        results = evaluate(result.act, ev.env_id, options, trials=task.trials, steps=task.steps, seed=10_000 + seed)
+        record["evaluation"].append({"label": ev.label, "env": ev.env_id, "options": options,
+                                     "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
+    record["status"] = "done"
+    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    write_json_atomic(rec_path, record)
+    return record
+
+
+def run_suite(
+    suite: Suite,
+    runs: str | Path,
+    *,
+    tasks: Iterable[str] | None = None,
+    methods: Iterable[str] | None = None,
+    seeds: Iterable[int] | None = None,
+    frames: int | None = None,
+    show_progress: bool = True,
+) -> list[dict]:
+    """Run every (task, method, seed) of a suite (optionally narrowed), with a progress bar."""
+    from tqdm import tqdm
+
+    from tltl_bench.algos.config import load_method
+
+    tasks = tuple(tasks or suite.tasks)
+    methods = tuple(methods or suite.methods)
+    seeds = tuple(seeds if seeds is not None else suite.seeds)
+    for t in tasks:
+        get_task(t)  # unknown names fail before anything runs
+    for m in methods:
+        load_method(m)
+    command = "tltl-bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
+    jobs = [(t, m, s) for t in tasks for m in methods for s in seeds]
+    records = []
+    bar = tqdm(jobs, desc=f"suite {suite.name}", unit="run", disable=not show_progress, dynamic_ncols=True)
+    for task_name, method_name, seed in bar:
+        bar.set_postfix_str(f"{task_name} {method_name} seed {seed}")
+        inner = tqdm(desc="  frames", unit="frame", leave=False, disable=not show_progress, dynamic_ncols=True)
+
+        def progress(point, inner=inner):
+            inner.n = point["frames"]
+            inner.refresh()
+
+        rec = run_one(task_name, method_name, seed, runs, frames=frames, command=command, progress=progress)
+        inner.close()
+        records.append(rec)
+        summary = ", ".join(f"{a} {r['success_rate']:.0%}" for ev in rec["evaluation"] for a, r in ev["agents"].items())
+        bar.write(f"{task_name} / {method_name} / seed {seed}: success {summary}")
+    return records
