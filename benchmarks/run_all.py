@@ -7,6 +7,7 @@ because the machines that run this are shared and noisy.
 from __future__ import annotations
 
 import importlib.util
+import os
 import platform
 import sys
 import time
@@ -16,6 +17,10 @@ import torch
 
 
 def main(argv: list[str]) -> int:
+    # The workloads here are many small tensor operations, for which torch's intra-op threads cost more
+    # than they give on a small machine (measured: 5-40x slower at 2 threads on 2 cores). TORCH_THREADS
+    # overrides.
+    torch.set_num_threads(int(os.environ.get("TORCH_THREADS", "1")))
     here = Path(__file__).resolve().parent
     only = set(argv)
     scripts = sorted(p for p in here.glob("bench_*.py") if not only or p.stem.removeprefix("bench_") in only)

@@ -54,6 +54,19 @@ class BatchedWorld:
     def reset(self, mask: torch.Tensor, generator: torch.Generator) -> None:
         raise NotImplementedError
 
+    def consistent_reset(
+        self, mask: torch.Tensor, generator: torch.Generator, agent_states: Mapping[str, torch.Tensor]
+    ) -> None:
+        """Reset the environments in `mask` to world states consistent with the agents' FSPA states.
+
+        `agent_states` maps each agent to an (N,) tensor of the FSPA states its episodes start in (the
+        curriculum over task stages, paper "Training"): a world whose start distribution depends on the
+        stage (an object already on the grill in a later cooking stage) overrides this. The default is
+        the plain `reset`, right for worlds that are consistent with every non-trap, non-accepting stage
+        (nav2d).
+        """
+        self.reset(mask, generator)
+
     def step(self, actions: Mapping[str, torch.Tensor]) -> None:
         raise NotImplementedError
 
@@ -167,7 +180,13 @@ class SpecCore:
         self.seed(seed)
         n = self.num_envs
         mask = torch.ones(n, dtype=torch.bool) if mask is None else mask
-        self.world.reset(mask, self.generator)
+        if initial_states:
+            initial_states = {
+                a: torch.as_tensor(q, dtype=torch.long).expand(n) for a, q in initial_states.items()
+            }
+            self.world.consistent_reset(mask, self.generator, initial_states)
+        else:
+            self.world.reset(mask, self.generator)
         state = self.world.get_state()
         infos = {}
         for a in self.agents:

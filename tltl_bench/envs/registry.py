@@ -49,3 +49,4 @@ def make(env_id: str, **options) -> object:
 def _load_builtin() -> None:
     # Importing the modules runs their @register decorators.
     from tltl_bench.envs import nav2d  # noqa: F401
+    from tltl_bench.envs.kitchen import cook_serve  # noqa: F401

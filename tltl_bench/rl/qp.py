@@ -41,10 +41,25 @@ _STEP_TO_BOUNDARY = 0.99
 # only misfire on problems whose feasible points all lie beyond 1e8, far outside any actuator box.
 _FARKAS_TOL = 1e-8
 
-# Backtracking factors tried by the step-length safeguard, largest step first.
-_BACKTRACK = tuple(0.8**k for k in range(12))
-# Sufficient decrease of the complementarity gap demanded of a step (Armijo-like).
+# Relative rounding margin of the exact (box) infeasibility certificate.
+_CERT_MARGIN = 1e-9
+
+# Ratio max(z/s) / min(P) beyond which the normal equations are factorised by QR (see `_ipm`).
+_QR_SWITCH = 1e8
+
+# Iterative-refinement steps per Newton solve (see `_ipm`).
+_REFINE_STEPS = 1
+
+# Sufficient decrease of the complementarity gap demanded of a step (Armijo-like), and the
+# fraction of the maximal step taken when no step achieves it (see `_safeguarded_step`).
 _GAP_DECREASE = 0.01
+_SHORT_STEP = 0.1
+
+# Finite stand-in for infinity in the iteration (bounds, masked maxima).
+_HUGE = 1e300
+
+# PIQP settings of the reference solver (see solve_piqp).
+_PIQP_TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "eps_duality_gap_abs": 1e-14, "eps_duality_gap_rel": 1e-14}
 
 # The feasibility test on the returned point allows this multiple of the solver tolerance, to
 # absorb the final clamp to the box.
@@ -59,7 +74,8 @@ class QPResult:
         x: ``(N, n)`` solutions, in the dtype of the inputs. For problems that are not
             ``feasible`` this is the fallback.
         feasible: ``(N,)`` bool, ``True`` where the solver converged (primal and dual residuals
-            and duality gap below ``tol``) to a point that satisfies the constraints.
+            and the complementarity of every row below ``tol``) to a point that satisfies the
+            constraints to within ``10 tol`` (relative to the scale of ``h`` and the box).
         iterations: number of interior-point iterations run for the batch (the slowest problem's
             count; 0 when no problem needed the iterative solver).
         max_violation: ``(N,)`` ``max(Gx - h, lb - x, x - ub, 0)`` over real rows at the returned
@@ -107,9 +123,10 @@ def max_violation(
             row_viol = torch.where(torch.as_tensor(mask, device=x.device), row_viol, 0.0)
         viol = torch.maximum(viol, row_viol.amax(1))
     # inf - inf (e.g. an infinite bound met by an infinite fallback) must not surface as NaN.
-    return torch.nan_to_num(viol, nan=float("inf"))
+    return torch.nan_to_num(viol, nan=float("inf"), posinf=float("inf"))
 
 
+@torch.no_grad()
 def solve_batch(
     G: torch.Tensor | None,
     h: torch.Tensor | None,
@@ -130,7 +147,9 @@ def solve_batch(
     Masked-out rows play no part at all, so a padded problem is the same problem as the unpadded
     one. Problems without real rows are solved in closed form (the box projection of the
     unconstrained minimiser ``-q / P_diag``); the rest by a batched Mehrotra predictor-corrector
-    interior-point method whose n×n normal equations are factorised with batched Cholesky.
+    interior-point method whose n×n normal equations are factorised with batched Cholesky (by QR
+    of their square root for the problems where forming them would lose too many digits). The
+    computation is float64 whatever the input dtype, and is not differentiable.
 
     Problems are flagged infeasible (and get the fallback) when their data are contradictory
     outright (``lb > ub``, a zero row with ``h < 0``, ``h = -inf``), when the dual iterate becomes
@@ -149,15 +168,20 @@ def solve_batch(
             ``½‖x‖²``).
         fallback: ``(N, n)`` or ``(n,)`` point returned for infeasible problems; default zeros
             clipped to the box.
-        tol: relative tolerance on the primal and dual residuals and the duality gap.
-        max_iter: iteration limit of the interior-point method.
+        tol: relative tolerance on the primal and dual residuals and on the complementarity of
+            each row; the solution is accurate to about ``tol`` (relative). Below ~1e-10 float64
+            rounding makes it unattainable on some degenerate problems, which are then reported
+            infeasible.
+        max_iter: iteration limit of the interior-point method (15-25 iterations are typical
+            for n ≤ 8, m ≤ 16).
 
     Returns:
         A :class:`QPResult`; ``x`` and ``max_violation`` have the floating dtype of the inputs
         (float64 for integer inputs) and live on the device of ``lb``.
 
     Raises:
-        ValueError: if shapes are inconsistent, or ``P_diag`` is not finite and positive.
+        ValueError: if shapes are inconsistent, ``P_diag`` is not finite and positive, ``tol``
+            is not positive or ``max_iter`` is negative.
     """
     lb_in = torch.as_tensor(lb)
     device = lb_in.device
@@ -168,6 +192,8 @@ def solve_batch(
         raise ValueError("problems must have at least one variable")
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+    if not tol > 0:
+        raise ValueError(f"tol must be positive, got {tol}")
     raw = [t for t in (G, h, lb, ub) if t is not None]
     out_dtype = _output_dtype([torch.as_tensor(t) for t in raw])
 
@@ -245,18 +271,17 @@ def solve_batch(
     iterations = 0
     if bool(need_ipm.any()):
         idx = need_ipm.nonzero().squeeze(1)
-        A, b, w = _stack_constraints(
-            G_w[idx], h_w[idx], lb_w[idx], ub_w[idx], real[idx], row_norm[idx]
+        A, b, w = _stack_constraints(G_w[idx], h_w[idx], lb_w[idx], ub_w[idx], real[idx], row_norm[idx])
+        x_i, converged, certified, steps = _ipm(
+            A, b, w, m, lb_w[idx], ub_w[idx], Pd[idx], q_w[idx], tol, max_iter
         )
-        x_i, converged, certified, steps = _ipm(A, b, w, Pd[idx], q_w[idx], tol, max_iter)
         iterations = int(steps.max())
         # Clamp to the box: the shield's actuator limits then hold exactly, and the change is
         # within the solver tolerance for a converged problem.
         x_i = x_i.clamp(min=lb_w[idx]).clamp(max=ub_w[idx])
         # Accept only points that really satisfy the (row-normalised) constraints.
-        viol = ((A @ x_i.unsqueeze(-1)).squeeze(-1) - b).mul(w).amax(1).clamp_min(0.0)
-        b_scale = 1.0 + (b.abs() * w).amax(1)
-        ok = converged & ~certified & (viol <= _FEAS_SLACK * tol * b_scale) & torch.isfinite(x_i).all(1)
+        excess = ((A @ x_i.unsqueeze(-1)).squeeze(-1) - b - _FEAS_SLACK * tol * (1.0 + b.abs())) * w
+        ok = converged & ~certified & (excess.amax(1) <= 0) & torch.isfinite(x_i).all(1)
         x_sol[idx] = torch.where(ok.unsqueeze(1), x_i, 0.0)
         feasible[idx] = ok
 
@@ -300,14 +325,14 @@ def solve_piqp(
     h_np = _np(h) if h is not None else None
     if G_np is not None and G_np.shape[0] == 0:
         G_np = h_np = None
-    # Tighter than PIQP's defaults (1e-8 absolute) so that the reference is not the limiting
-    # accuracy when the batched solver is compared to it.
-    x = qpsolvers.solve_qp(
-        P, q_np, G_np, h_np, lb=lb_np, ub=ub_np, solver="piqp", eps_abs=1e-10, eps_rel=1e-10
-    )
-    if x is None or not np.all(np.isfinite(x)):
-        return None
-    return np.asarray(x, dtype=np.float64)
+    # PIQP's default tolerances stop on the average duality gap, which leaves x off by up to
+    # ~1e-5 when a row is nearly active; the tight settings make the reference accurate to ~1e-10.
+    # If they cannot be met (degenerate problems), fall back to the defaults before giving up.
+    for settings in (_PIQP_TIGHT, {}):
+        x = qpsolvers.solve_qp(P, q_np, G_np, h_np, lb=lb_np, ub=ub_np, solver="piqp", **settings)
+        if x is not None and np.all(np.isfinite(x)):
+            return np.asarray(x, dtype=np.float64)
+    return None
 
 
 # --- Internals ------------------------------------------------------------------------------------
@@ -327,9 +352,7 @@ def _output_dtype(tensors: list[torch.Tensor]) -> torch.dtype:
     return _WORK_DTYPE if dtype is None else dtype
 
 
-def _batched_vector(
-    v: Any, default: float, N: int, n: int, device: torch.device, name: str
-) -> torch.Tensor:
+def _batched_vector(v: Any, default: float, N: int, n: int, device: torch.device, name: str) -> torch.Tensor:
     if v is None:
         return torch.full((N, n), default, dtype=_WORK_DTYPE, device=device)
     t = torch.as_tensor(v, device=device).to(_WORK_DTYPE)
@@ -368,145 +391,294 @@ def _ipm(
     A: torch.Tensor,
     b: torch.Tensor,
     w: torch.Tensor,
+    m: int,
+    lb: torch.Tensor,
+    ub: torch.Tensor,
     Pd: torch.Tensor,
     q: torch.Tensor,
     tol: float,
     max_iter: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Mehrotra predictor-corrector for ``min ½xᵀPx + qᵀx s.t. Ax + s = b, s ≥ 0`` (batched).
 
-    Rows with ``w = 0`` are held at ``s = 1, z = 0`` with zero directions, i.e. absent.
+    ``A`` (B, M, n) is laid out by `_stack_constraints`: ``m`` normalised rows of G, then ``I``
+    (upper bounds) and ``-I`` (lower bounds); ``w`` marks the rows that exist. Rows with ``w = 0``
+    are absent: they are held at ``A = 0, b = 1, s = 1, z = 0``, where their residual and Newton
+    directions vanish identically.
+
+    Internally every array is stored batch-last, e.g. ``s`` as (M, B) and ``G`` as (m, n, B): the
+    matrices are tiny, so each operation is then an elementwise pass over contiguous length-B
+    vectors (reductions over rows become vector adds), which on CPU is several times faster than
+    batched small-matrix kernels; boolean masks and ``torch.where`` are kept out of the loop for
+    the same reason. Only the G block of A is stored; the box blocks are applied elementwise.
+    Problems leave the working set as soon as they converge or are certified infeasible.
 
     Returns:
-        ``(x, converged, certified_infeasible, steps)`` where ``steps`` is the ``(B,)`` number of
-        iterations each problem took.
+        ``(x, converged, certified_infeasible, steps)`` in batch-first layout, where ``steps`` is
+        the ``(B,)`` number of iterations each problem took.
     """
     B, _, n = A.shape
-    At = A.transpose(1, 2)
-    n_real = w.sum(1).clamp_min(1.0)
-    live = w > 0
-    b_scale = 1.0 + (b.abs() * w).amax(1)
-
-    def mv(mat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return (mat @ v.unsqueeze(-1)).squeeze(-1)
-
-    def factor(row_weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        H = At @ (row_weight.unsqueeze(-1) * A)
-        H.diagonal(dim1=1, dim2=2).add_(Pd)
-        # cholesky_ex: a failed factorisation is reported per problem instead of raising.
-        return torch.linalg.cholesky_ex(H)
-
-    def solve(L: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
-        return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    dev, dt = A.device, A.dtype
+    G = A[:, :m].permute(1, 2, 0).contiguous()  # (m, n, B)
+    live = w.t().contiguous()  # (M, B), 1.0 for rows that exist
+    dead = 1.0 - live
+    hu, hl = live[m : m + n], live[m + n :]  # (n, B) box-row masks
+    b_init = b.t().contiguous()  # zero on absent rows
+    b = b_init + dead  # absent rows: b = 1, so that s = 1 gives a zero residual
+    n_real = live.sum(0).clamp_min(1.0)
+    # Slack and primal residual of each row are measured against that row's own scale.
+    row_tol = tol * (1.0 + b.abs())
+    lb, ub = lb.t().contiguous(), ub.t().contiguous()
+    # Finite stand-ins for infinite bounds in the box certificate (c·(-1e300) stays "no proof"
+    # without producing 0·inf = NaN).
+    lb_c, ub_c = lb.clamp(min=-_HUGE), ub.clamp(max=_HUGE)
+    # The approximate Farkas test is only needed where the box does not bound x.
+    unbounded = bool((~torch.isfinite(lb) | ~torch.isfinite(ub)).any())
+    Pd, q = Pd.t().contiguous(), q.t().contiguous()
+    sqrt_P = Pd.sqrt()
+    q_inf = q.abs().amax(0)
 
     # Initial point (as in CVXOPT): the least-squares solution of the KKT system without
     # complementarity, then s and z shifted into the positive orthant where needed.
-    L0, _ = factor(w)
-    x = solve(L0, -q + mv(At, b))
-    r = mv(A, x) - b
-    s, z = -r, r.clone()
-    neg_inf = torch.tensor(-float("inf"), dtype=A.dtype, device=A.device)
-    for v in (s, z):
-        worst = torch.where(live, -v, neg_inf).amax(1, keepdim=True)
-        v.copy_(torch.where(worst >= 0, v + 1.0 + worst, v))
-    s = torch.where(live, s, 1.0)
-    z = torch.where(live, z, 0.0)
+    Li = _factor(G, live, Pd, sqrt_P, m)
+    x = _solve(Li, _At_mul(G, b_init, m, n) - q)
+    r = _A_mul(G, hu, hl, x) - b
+    worst_s = (r - _HUGE * dead).amax(0)  # max over existing rows of -s
+    worst_z = (-r - _HUGE * dead).amax(0)
+    s = (-r + (worst_s >= 0).to(dt) * (1.0 + worst_s)) * live + dead
+    z = (r + (worst_z >= 0).to(dt) * (1.0 + worst_z)) * live
+    stalled = torch.zeros(B, dtype=torch.bool, device=dev)
 
-    def step_to_boundary(v: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
-        ratio = torch.where(live & (dv < 0), -v / dv, float("inf"))
-        return ratio.amin(1)
-
-    converged = torch.zeros(B, dtype=torch.bool, device=A.device)
-    certified = torch.zeros_like(converged)
-    stalled = torch.zeros_like(converged)
-    steps = torch.zeros(B, dtype=torch.long, device=A.device)
+    # Results, filled in as problems leave the working set; `wid` maps working columns to problems.
+    x_out = torch.zeros(n, B, dtype=dt, device=dev)
+    conv_out = torch.zeros(B, dtype=torch.bool, device=dev)
+    cert_out = torch.zeros(B, dtype=torch.bool, device=dev)
+    steps_out = torch.zeros(B, dtype=torch.long, device=dev)
+    wid = torch.arange(B, device=dev)
     it = 0
     while True:
-        rp = (mv(A, x) + s - b) * w
-        Atz = mv(At, z)
+        rp = _A_mul(G, hu, hl, x) + s - b
+        zG = z[:m]
+        GTz = (G * zG.unsqueeze(1)).sum(0)  # (n, B)
+        Atz = GTz + z[m : m + n] - z[m + n :]
         Px = Pd * x
         rd = Px + q + Atz
-        mu = (s * z * w).sum(1) / n_real
-        d_scale = 1.0 + torch.maximum(torch.maximum(q.abs().amax(1), Px.abs().amax(1)), Atz.abs().amax(1))
+        td = tol * (1.0 + torch.maximum(torch.maximum(q_inf, Px.abs().amax(0)), Atz.abs().amax(0)))
         # Complementarity is tested row by row: each row must be either tight (s ≤ tol) or have a
         # negligible multiplier (z ≤ tol). Then x is the exact solution of a QP whose b and q
         # differ from the true ones by O(tol), so x is accurate to O(tol) as well. The usual
         # average-gap test (μ ≤ tol) is not enough: a row with s = 1e-3 and z = 1e-4 passes it and
         # still moves x by 1e-4.
-        row_done = (s <= tol * b_scale.unsqueeze(1)) | (z <= tol * d_scale.unsqueeze(1)) | ~live
-        converged |= (
-            (rp.abs().amax(1) <= tol * b_scale) & (rd.abs().amax(1) <= tol * d_scale) & row_done.all(1)
+        conv = (
+            ((rp.abs() - row_tol).amax(0) <= 0)
+            & (rd.abs().amax(0) <= td)
+            & (torch.minimum(s - row_tol, z - td).amax(0) <= 0)
         )
-        # Farkas: y ≥ 0 with Aᵀy = 0 and bᵀy < 0 proves {Ax ≤ b} empty. On an infeasible problem
-        # the dual iterate grows along such a y while Aᵀz stays bounded, so z itself becomes one.
-        y = z * w
-        bty = (b * y).sum(1)
-        certified |= ~converged & (bty < 0) & (mv(At, y).abs().amax(1) <= _FARKAS_TOL * -bty)
-        active = ~(converged | certified | stalled)
-        if it >= max_iter or not bool(active.any()):
-            break
+        # Infeasibility certificates. On an infeasible problem the dual iterate z grows along a
+        # Farkas direction, so z itself soon proves infeasibility:
+        # (1) exact, with the box: for y ≥ 0, every x with Gx ≤ h has yᵀGx ≤ yᵀh, so if the
+        #     minimum over the box of (Gᵀy)ᵀx exceeds yᵀh, no point of the box satisfies Gx ≤ h;
+        # (2) approximate, for unbounded boxes: y ≥ 0 with ‖Aᵀy‖ ≤ ε(-bᵀy) (see _FARKAS_TOL).
+        box_min = GTz.clamp(min=0.0) * lb_c + GTz.clamp(max=0.0) * ub_c
+        yh = zG * b[:m]
+        # The margin covers rounding in the two sums; the proof is otherwise exact.
+        margin = _CERT_MARGIN * (box_min.abs().sum(0) + yh.abs().sum(0))
+        cert = box_min.sum(0) - yh.sum(0) > margin
+        if unbounded:
+            bty = (b * z).sum(0)
+            cert |= (bty < 0) & (Atz.abs().amax(0) <= _FARKAS_TOL * -bty)
+        cert &= ~conv
+        finished = conv | cert | stalled
+        if it >= max_iter:
+            finished = torch.ones_like(finished)
+        if bool(finished.any()):
+            done = finished.nonzero().squeeze(1)
+            ids = wid[done]
+            x_out[:, ids] = x[:, done]
+            conv_out[ids] = conv[done]
+            cert_out[ids] = cert[done]
+            steps_out[ids] = it
+            if done.numel() == wid.numel():
+                break
+            keep = (~finished).nonzero().squeeze(1)
+            wid = wid[keep]
+            G, live, dead, hu, hl, b, n_real, row_tol, lb_c, ub_c, Pd, sqrt_P, q, q_inf = (
+                t.index_select(-1, keep)
+                for t in (G, live, dead, hu, hl, b, n_real, row_tol, lb_c, ub_c, Pd, sqrt_P, q, q_inf)
+            )
+            x, s, z, rp, rd, stalled = (t.index_select(-1, keep) for t in (x, s, z, rp, rd, stalled))
         it += 1
 
-        L, info = factor(w * z / s)
-        stalled |= info != 0
-        active &= info == 0
-        steps += active
+        W = z / s
+        Li = _factor(G, W, Pd, sqrt_P, m)
+        z_den = z + dead  # absent rows have z = dz = 0; keeps -dz/z finite there
+        # Predictor: the pure Newton (affine-scaling) direction, rc = s∘z (passed as rc / s).
+        dx, ds, dz = _newton(Li, G, hu, hl, Pd, W, rp, rd, z, refine=0)
+        alpha_aff = _max_step(s, z_den, ds, dz).clamp(max=1.0)
+        mu, g1, g2 = _gap_poly(s, z, ds, dz, n_real)
+        mu_aff = mu + alpha_aff * (g1 + alpha_aff * g2)
+        sigma = (mu_aff / mu.clamp_min(torch.finfo(dt).tiny)).clamp(0.0, 1.0) ** 3
+        # Corrector: centre by σμ and cancel the predictor's second-order term, i.e.
+        # rc = s∘z + ds∘dz - σμ (σμ on existing rows only, so absent rows keep zero directions).
+        rc_over_s = z + (ds * dz - (sigma * mu) * live) / s
+        dx, ds, dz = _newton(Li, G, hu, hl, Pd, W, rp, rd, rc_over_s, refine=_REFINE_STEPS)
+        alpha0 = (_STEP_TO_BOUNDARY * _max_step(s, z_den, ds, dz)).clamp(max=1.0)
+        _, g1, g2 = _gap_poly(s, z, ds, dz, n_real)
+        alpha = _safeguarded_step(alpha0, mu, g1, g2)
+        # A non-finite direction (overflow in a hopeless problem) freezes the problem; the next
+        # check retires it as neither converged nor certified.
+        bad = ~torch.isfinite(alpha + dx.sum(0) + g1 + g2)
+        if bool(bad.any()):
+            stalled = stalled | bad
+            alpha = torch.where(bad, 0.0, alpha)
+            dx, ds, dz = (torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0) for d in (dx, ds, dz))
+        x = x + alpha * dx
+        s = s + alpha * ds
+        z = z + alpha * dz
 
-        def newton(rc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            # Eliminate ds = -rp - A dx and dz = (Z (rp + A dx) - rc) / S from the KKT system;
-            # what is left is the n×n system (P + Aᵀ S⁻¹Z A) dx = -rd - Aᵀ S⁻¹ (Z rp - rc).
-            dx = solve(L, -rd - mv(At, (z * rp - rc) / s))
-            Adx = mv(A, dx)
-            ds = (-rp - Adx) * w
-            dz = (z * (rp + Adx) - rc) / s * w
-            return dx, ds, dz
-
-        # Predictor: the pure Newton (affine-scaling) direction.
-        dx, ds, dz = newton(s * z * w)
-        alpha = torch.minimum(step_to_boundary(s, ds), step_to_boundary(z, dz)).clamp(max=1.0)
-        a = alpha.unsqueeze(1)
-        mu_aff = ((s + a * ds) * (z + a * dz) * w).sum(1) / n_real
-        sigma = (mu_aff / mu.clamp_min(torch.finfo(A.dtype).tiny)).clamp(0.0, 1.0) ** 3
-        # Corrector: centre by σμ and cancel the second-order term of the predictor.
-        rc = (s * z + ds * dz - (sigma * mu).unsqueeze(1)) * w
-        dx, ds, dz = newton(rc)
-        alpha_max = torch.minimum(step_to_boundary(s, ds), step_to_boundary(z, dz))
-        alpha = _safeguarded_step((_STEP_TO_BOUNDARY * alpha_max).clamp(max=1.0), s, ds, z, dz, w, mu, n_real)
-        # torch.where, not multiplication by 0, so that NaN from a failed factorisation is dropped.
-        alpha = torch.where(active, alpha, 0.0).unsqueeze(1)
-        keep = active.unsqueeze(1)
-        x = torch.where(keep, x + alpha * dx, x)
-        s = torch.where(keep, s + alpha * ds, s)
-        z = torch.where(keep, z + alpha * dz, z)
-
-    return x, converged, certified, steps
+    return x_out.t(), conv_out, cert_out, steps_out
 
 
-def _safeguarded_step(
-    alpha0: torch.Tensor,
-    s: torch.Tensor,
-    ds: torch.Tensor,
-    z: torch.Tensor,
-    dz: torch.Tensor,
-    w: torch.Tensor,
-    mu: torch.Tensor,
-    n_real: torch.Tensor,
-) -> torch.Tensor:
-    """Largest step ``alpha0 · 0.8ᵏ`` along which the complementarity gap decreases enough.
+# Batch-last helpers of `_ipm`: vectors are (rows, B), G is (m, n, B), triangular factors (n, n, B).
+
+
+def _A_mul(G: torch.Tensor, hu: torch.Tensor, hl: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``A x`` for ``A = [G; I; -I]``, with absent box rows zeroed by the masks ``hu``, ``hl``."""
+    return torch.cat([(G * x.unsqueeze(0)).sum(1), x * hu, -x * hl], dim=0)
+
+
+def _At_mul(G: torch.Tensor, v: torch.Tensor, m: int, n: int) -> torch.Tensor:
+    """``Aᵀ v`` for ``v`` that vanishes on absent rows (true of z, dz and the Newton right sides)."""
+    return (G * v[:m].unsqueeze(1)).sum(0) + v[m : m + n] - v[m + n :]
+
+
+def _factor(G: torch.Tensor, W: torch.Tensor, Pd: torch.Tensor, sqrt_P: torch.Tensor, m: int) -> torch.Tensor:
+    """``L⁻¹`` for the Cholesky factor ``L Lᵀ = H = P + Aᵀ diag(W) A`` (batch-last, (n, n, B)).
+
+    With ``A = [G; I; -I]``, ``H = Gᵀ diag(W_G) G + diag(P + W_ub + W_lb)``. The factorisation is
+    written out column by column (n ≤ 8), each step vectorised over the batch.
+    """
+    n = G.shape[1]
+    GW = G * W[:m].unsqueeze(1)
+    diag = Pd + W[m : m + n] + W[m + n :]
+    L = torch.zeros(n, n, G.shape[2], dtype=G.dtype, device=G.device)
+    min_pivot = torch.full_like(diag[0], float("inf"))
+    for j in range(n):
+        # Column j of the lower triangle of H, then the usual left-looking update.
+        col = (GW[:, j:] * G[:, j : j + 1]).sum(0)  # H[j:, j] without the diagonal term
+        col[0] += diag[j]
+        if j:
+            col = col - (L[j:, :j] * L[j, :j].unsqueeze(0)).sum(1)
+        min_pivot = torch.minimum(min_pivot, col[0])
+        ljj = col[0].clamp_min(torch.finfo(G.dtype).tiny).sqrt()
+        L[j:, j] = col / ljj
+    # Forming H squares the condition number: once z/s exceeds ~1e8·P, its rounding error swamps
+    # P in the directions the nearly active rows do not span, and on degenerate problems (e.g.
+    # two opposite rows, i.e. an equality) the Newton steps go wrong and the dual residual grows.
+    # For those problems (and any with a non-positive pivot) factorise the square root instead:
+    # H = CᵀC with C = [√P; √W_G G; √W_ub I; √W_lb I], and the R of a QR of C is the same
+    # triangular factor computed without squaring. QR is dearer, so it is used only where needed.
+    redo = ~(min_pivot > 0) | (W.amax(0) > _QR_SWITCH * Pd.amin(0))
+    if bool(redo.any()):
+        idx = redo.nonzero().squeeze(1)
+        Wi = W[:, idx].sqrt().t()  # (b, M), batch-first for torch.linalg.qr
+        C = torch.cat(
+            [
+                torch.diag_embed(sqrt_P[:, idx].t()),
+                Wi[:, :m].unsqueeze(-1) * G[:, :, idx].permute(2, 0, 1),
+                torch.diag_embed(Wi[:, m : m + n]),
+                torch.diag_embed(Wi[:, m + n :]),
+            ],
+            dim=1,
+        )
+        R = torch.linalg.qr(C, mode="r")[1]  # (b, n, n), Rᵀ R = H
+        # A negative diagonal in R is harmless: Rᵀ is still a triangular factor of H.
+        L[:, :, idx] = R.permute(2, 1, 0)
+    return _tri_inv(L)
+
+
+def _tri_inv(L: torch.Tensor) -> torch.Tensor:
+    """Inverse of a batch-last lower-triangular ``L`` by forward substitution, row by row."""
+    n = L.shape[0]
+    X = torch.zeros_like(L)
+    inv_d = 1.0 / L.diagonal(dim1=0, dim2=1).t()  # (n, B)
+    for i in range(n):
+        X[i, i] = inv_d[i]
+        if i:
+            X[i, :i] = -(L[i, :i].unsqueeze(1) * X[:i, :i]).sum(0) * inv_d[i]
+    return X
+
+
+def _solve(Li: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """``H⁻¹ r = L⁻ᵀ (L⁻¹ r)`` from ``Li = L⁻¹`` ((n, n, B) and (n, B))."""
+    y = (Li * r.unsqueeze(0)).sum(1)
+    return (Li * y.unsqueeze(1)).sum(0)
+
+
+def _newton(
+    Li: torch.Tensor,
+    G: torch.Tensor,
+    hu: torch.Tensor,
+    hl: torch.Tensor,
+    Pd: torch.Tensor,
+    W: torch.Tensor,
+    rp: torch.Tensor,
+    rd: torch.Tensor,
+    rc_over_s: torch.Tensor,
+    refine: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Newton direction of the KKT system for complementarity residual ``rc`` (given as rc / s).
+
+    Eliminating ``ds = -rp - A dx`` and ``dz = (Z (rp + A dx) - rc) / S`` leaves the n×n system
+    ``(P + Aᵀ W A) dx = -rd - Aᵀ (W rp - rc / s)`` with ``W = z / s``.
+    """
+    m, n = G.shape[0], G.shape[1]
+    dx = _solve(Li, -rd - _At_mul(G, W * rp - rc_over_s, m, n))
+    Adx = _A_mul(G, hu, hl, dx)
+    ds = -rp - Adx
+    dz = W * (rp + Adx) - rc_over_s
+    for _ in range(refine):
+        # Iterative refinement on the first KKT block: near the solution z/s ~ 1e15, and the
+        # rounding error of A dx, amplified by z/s in dz, would otherwise leave P dx + Aᵀ dz ≠ -rd
+        # and make the dual residual grow instead of shrink.
+        cx = _solve(Li, -rd - Pd * dx - _At_mul(G, dz, m, n))
+        Acx = _A_mul(G, hu, hl, cx)
+        dx = dx + cx
+        ds = ds - Acx
+        dz = dz + W * Acx
+    return dx, ds, dz
+
+
+def _max_step(s: torch.Tensor, z_den: torch.Tensor, ds: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
+    """Largest ``α`` with ``s + α ds ≥ 0`` and ``z + α dz ≥ 0`` (huge when nothing limits it)."""
+    ratio = torch.maximum((-ds / s).amax(0), (-dz / z_den).amax(0))
+    return 1.0 / ratio.clamp_min(1.0 / _HUGE)
+
+
+def _gap_poly(
+    s: torch.Tensor, z: torch.Tensor, ds: torch.Tensor, dz: torch.Tensor, n_real: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Coefficients of ``μ(α) = μ + g1 α + g2 α²``, the mean complementarity along a direction."""
+    mu = (s * z).sum(0) / n_real
+    g1 = (s * dz + z * ds).sum(0) / n_real
+    g2 = (ds * dz).sum(0) / n_real
+    return mu, g1, g2
+
+
+def _safeguarded_step(alpha0: torch.Tensor, mu: torch.Tensor, g1: torch.Tensor, g2: torch.Tensor) -> torch.Tensor:
+    """Longest step ``α ≤ alpha0`` along which the complementarity gap decreases enough.
 
     Plain Mehrotra can cycle on QPs: unlike in LPs, ``dsᵀdz = dxᵀ P dx ≥ 0`` along a feasible
     Newton direction, so a long step can raise the gap ``sᵀz`` and the iterates can jump between
     two regions indefinitely (seen on about 1 in 3000 random 2-variable problems). Requiring
-    ``μ(α) ≤ (1 - 0.01 α) μ`` removes that. The candidates are evaluated at once, for the whole
-    batch; if none qualifies, the shortest one is taken.
+    ``μ(α) ≤ (1 - κ α) μ`` (κ = _GAP_DECREASE) removes that. With ``μ(α) = μ + g1 α + g2 α²`` exact,
+    the condition is ``g2 α ≤ -(g1 + κ μ)``, solved in closed form; where no ``α ≤ alpha0``
+    satisfies it, a short step ``_SHORT_STEP · alpha0`` is taken.
     """
-    factors = torch.tensor(_BACKTRACK, dtype=s.dtype, device=s.device)
-    cand = alpha0.unsqueeze(1) * factors  # (B, K)
-    a = cand.unsqueeze(2)
-    mu_c = ((s.unsqueeze(1) + a * ds.unsqueeze(1)) * (z.unsqueeze(1) + a * dz.unsqueeze(1)) * w.unsqueeze(1)).sum(
-        2
-    ) / n_real.unsqueeze(1)
-    ok = mu_c <= (1.0 - _GAP_DECREASE * cand) * mu.unsqueeze(1)
-    k = len(_BACKTRACK)
-    first = torch.where(ok, torch.arange(k, device=s.device), k - 1).amin(1, keepdim=True)
-    return cand.gather(1, first).squeeze(1)
+    c = g1 + _GAP_DECREASE * mu
+    ok0 = g2 * alpha0 <= -c  # the full step already qualifies
+    # Otherwise the largest qualifying step, when g2 > 0 and c < 0: α = -c / g2 (< alpha0 here).
+    cut = -c / g2.clamp_min(torch.finfo(mu.dtype).tiny)
+    can_cut = (g2 > 0) & (c < 0) & (cut >= _SHORT_STEP * alpha0)
+    short = _SHORT_STEP * alpha0
+    return torch.where(ok0, alpha0, torch.where(can_cut, cut.clamp(max=1.0) * (1.0 - 1e-12), short))

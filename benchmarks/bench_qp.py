@@ -1,0 +1,114 @@
+"""Benchmark: batched CBF-shield QP solver versus PIQP (via qpsolvers) in a Python loop.
+
+Run with ``.venv/bin/python benchmarks/bench_qp.py``. Prints a markdown table for batches of
+N = 1, 64 and 4096 problems with n = 4 variables and m = 6 rows (plus the box). The problems
+look like a shield's: project a nominal action u onto the safe set,
+``min ½‖x - u‖² s.t. Gx ≤ h, lb ≤ x ≤ ub``, with rows drawn so that a known point is feasible.
+
+PIQP is timed with its default settings, one ``qpsolvers.solve_qp`` call per problem, on at most
+256 problems per batch size and scaled up to the batch. The accuracy column compares the
+batched solution with :func:`tltl_bench.rl.qp.solve_piqp` (PIQP with tight tolerances) on those
+problems. torch's thread count is left at its default.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import qpsolvers
+import torch
+
+from tltl_bench.rl.qp import solve_batch, solve_piqp
+
+N_VARS = 4
+N_ROWS = 6
+BATCH_SIZES = (1, 64, 4096)
+PIQP_SUBSET = 256  # problems timed with PIQP per batch size
+
+
+def make_problems(rng: np.random.Generator, N: int, n: int, m: int) -> dict[str, np.ndarray]:
+    """Random shield-like problems, feasible by construction (x0 satisfies every row)."""
+    x0 = rng.uniform(-0.5, 0.5, size=(N, n))
+    G = rng.normal(size=(N, m, n))
+    h = np.einsum("bmn,bn->bm", G, x0) + rng.uniform(0.0, 1.0, size=(N, m))
+    lb, ub = np.full((N, n), -1.0), np.full((N, n), 1.0)
+    u = rng.normal(size=(N, n))  # nominal action; ½‖x - u‖² = ½‖x‖² - uᵀx + const
+    return {"G": G, "h": h, "lb": lb, "ub": ub, "P_diag": np.ones((N, n)), "q": -u}
+
+
+def time_batched(t: dict[str, torch.Tensor], repeats: int) -> tuple[float, object]:
+    """Median wall time of one solve_batch call over ``repeats`` calls (after a warm-up)."""
+    args = (t["G"], t["h"], t["lb"], t["ub"])
+    kwargs = {"P_diag": t["P_diag"], "q": t["q"]}
+    res = solve_batch(*args, **kwargs)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        res = solve_batch(*args, **kwargs)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), res
+
+
+def time_piqp(p: dict[str, np.ndarray], k: int) -> float:
+    """Mean wall time of one qpsolvers/PIQP call over the first ``k`` problems."""
+    n = p["lb"].shape[1]
+    P = np.eye(n)
+    qpsolvers.solve_qp(P, p["q"][0], p["G"][0], p["h"][0], lb=p["lb"][0], ub=p["ub"][0], solver="piqp")
+    start = time.perf_counter()
+    for i in range(k):
+        qpsolvers.solve_qp(P, p["q"][i], p["G"][i], p["h"][i], lb=p["lb"][i], ub=p["ub"][i], solver="piqp")
+    return (time.perf_counter() - start) / k
+
+
+def fmt_time(seconds: float) -> str:
+    if seconds >= 1.0:
+        return f"{seconds:.2f} s"
+    if seconds >= 1e-3:
+        return f"{seconds * 1e3:.2f} ms"
+    return f"{seconds * 1e6:.1f} µs"
+
+
+def main() -> None:
+    """Run the benchmark and print the markdown table."""
+    rng = np.random.default_rng(0)
+    print(
+        f"Batched QP solver (torch {torch.__version__}, {torch.get_num_threads()} threads, float64, CPU)"
+        f" vs PIQP {_piqp_version()} via qpsolvers {qpsolvers.__version__}; n = {N_VARS}, m = {N_ROWS}\n"
+    )
+    print(
+        "| N | batched: per batch | batched: per problem | iterations | PIQP loop: per problem"
+        " | PIQP loop: per batch | speed-up | PIQP problems | max abs(x_batch - x_piqp) |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for N in BATCH_SIZES:
+        p = make_problems(rng, N, N_VARS, N_ROWS)
+        t = {key: torch.as_tensor(v) for key, v in p.items()}
+        repeats = 50 if N <= 64 else 5
+        t_batch, res = time_batched(t, repeats)
+        k = min(N, PIQP_SUBSET)
+        t_piqp = time_piqp(p, k)
+        err = 0.0
+        for i in range(k):
+            ref = solve_piqp(p["G"][i], p["h"][i], p["lb"][i], p["ub"][i], q=p["q"][i])
+            if ref is None or not bool(res.feasible[i]):
+                err = float("inf")  # cannot happen: every problem is feasible by construction
+                continue
+            err = max(err, float(np.abs(res.x[i].numpy() - ref).max()))
+        piqp_batch = t_piqp * N
+        print(
+            f"| {N} | {fmt_time(t_batch)} | {fmt_time(t_batch / N)} | {res.iterations} | {fmt_time(t_piqp)}"
+            f" | {fmt_time(piqp_batch)}{'' if k == N else ' (scaled)'} | {piqp_batch / t_batch:.1f}x"
+            f" | {k} | {err:.1e} |"
+        )
+
+
+def _piqp_version() -> str:
+    import piqp
+
+    return getattr(piqp, "__version__", "?")
+
+
+if __name__ == "__main__":
+    main()

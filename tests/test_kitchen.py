@@ -1,0 +1,292 @@
+"""cook_serve-v0: the kitchen's predicates, specs, shield model, modelling rules and PettingZoo API.
+
+The predicate and spec tests need no simulator. The environment tests share one robosuite kitchen (a
+build takes seconds) and keep their rollouts short; the long ones are marked `slow`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+from torchrl.envs import check_env_specs
+
+from tltl_bench.automata import build_fspa, check_feasibility
+from tltl_bench.envs import make, registered
+from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
+from tltl_bench.envs.kitchen.predicates import (
+    BOUND,
+    FAMILIES,
+    PredicateLibrary,
+    all_keys,
+    is_actionable,
+    linearised,
+)
+from tltl_bench.envs.kitchen.state import KitchenState
+from tltl_bench.envs.torchrl import SpecTorchEnv
+from tltl_bench.logic.spec import load_spec
+from tltl_bench.rl.shield import linearize
+
+from conftest import TASKS
+
+HOMES = {"jaco": (-0.163, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
+NON_ACTIONABLE = {"Holding", "Cooked", "KetchupApplied", "HotDogReady", "CustomerPresent"}
+
+
+def random_state(n: int, seed: int = 0, held: int = -1) -> KitchenState:
+    """A batch of plausible kitchen states (positions over the counter, unit quaternions)."""
+    g = torch.Generator().manual_seed(seed)
+    u = lambda *shape: torch.rand(*shape, generator=g)  # noqa: E731
+    box = lambda *shape: torch.tensor([-0.4, -0.6, 0.8]) + u(*shape, 3) * torch.tensor([0.8, 1.2, 0.5])  # noqa: E731
+    quat = lambda *shape: torch.nn.functional.normalize(u(*shape, 4) * 2 - 1, dim=-1)  # noqa: E731
+    k = len(OBJECTS)
+    attached = torch.zeros(n, k)
+    if held >= 0:
+        attached[:, held] = 1.0
+    return KitchenState(
+        eef_pos={a: box(n) for a in AGENTS},
+        eef_quat={a: quat(n) for a in AGENTS},
+        eef_vel={a: (u(n, 3) - 0.5) * 0.4 for a in AGENTS},
+        gripper={a: u(n) for a in AGENTS},
+        attached={"jaco": attached, "baxter": torch.zeros(n, k)},
+        held={"jaco": torch.full((n,), held), "baxter": torch.full((n,), -1)},
+        obj_pos=box(n, k),
+        obj_quat=quat(n, k),
+        switch_angle=u(n) * 1.3,
+        knob_pos=box(n),
+        stand_pos=box(n),
+        cook_time=(u(n) * 80).round(),
+        ketchup_time=(u(n) * 20).round(),
+        hotdog_ready=(u(n) > 0.5).float(),
+        customer_time=torch.full((n,), 100.0),
+        t=(u(n) * 500).round(),
+    )
+
+
+@pytest.fixture(scope="module")
+def library() -> PredicateLibrary:
+    return PredicateLibrary(Layout(), HOMES)
+
+
+# -- predicates ----------------------------------------------------------------------------------------
+def test_every_predicate_is_finite_bounded_and_batched(library):
+    keys = all_keys()
+    state = random_state(7)
+    for agent in AGENTS:
+        values = library.evaluate(state, agent, keys)
+        assert values.shape == (7, len(keys))
+        assert torch.isfinite(values).all()
+        assert (values.abs() <= BOUND).all()
+        # one instance at a time gives the same columns as the whole plan
+        for j in (0, len(keys) // 2, len(keys) - 1):
+            assert torch.equal(library.evaluate(state, agent, [keys[j]])[:, 0], values[:, j])
+    assert {name for name, f in FAMILIES.items() if not f.actionable} == NON_ACTIONABLE
+
+
+def test_predicates_mean_what_the_knowledge_base_says(library):
+    lay = library.layout
+    s = random_state(1)
+    at_home = replace(
+        s,
+        eef_pos={**s.eef_pos, "jaco": torch.tensor([HOMES["jaco"]])},
+        gripper={**s.gripper, "jaco": torch.zeros(1)},
+    )
+    v = dict(zip(("home", "open", "closed"), library.evaluate(at_home, "jaco", ["Reached(home)", "GripperOpen", "GripperClosed"])[0].tolist()))  # fmt: skip
+    assert v["home"] == pytest.approx(lay.home_radius) and v["open"] > 0 > v["closed"]
+    # the switch is on past π/6, in both directions of the threshold
+    for angle, on in ((lay.switch_threshold + 0.05, True), (lay.switch_threshold - 0.05, False)):
+        s2 = replace(s, switch_angle=torch.tensor([angle]))
+        assert (library.evaluate(s2, "jaco", ["SwitchOn"])[0, 0] > 0) == on
+    # the sausage resting on the grill's plate is On(sausage, grill), and not On(sausage, bun)
+    pos = s.obj_pos.clone()
+    pos[0, OBJECTS.index("sausage")] = torch.tensor(lay.grill_centre)
+    on = library.evaluate(replace(s, obj_pos=pos), "jaco", ["On(sausage, grill)", "On(sausage, bun)"])[0]
+    assert on[0] > 0 > on[1]
+    # the safe box: inside it every face is positive; outside one face is negative
+    inside = torch.tensor(
+        [[(lo + hi) / 2 for lo, hi in zip(lay.safe_box["jaco"].lo, lay.safe_box["jaco"].hi)]]
+    )
+    faces = [f"SafeBox({f})" for f in ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")]
+    assert (library.evaluate(replace(s, eef_pos={**s.eef_pos, "jaco": inside}), "jaco", faces) > 0).all()
+    below = inside.clone()
+    below[0, 2] = lay.safe_box["jaco"].lo[2] - 0.01
+    box = library.evaluate(replace(s, eef_pos={**s.eef_pos, "jaco": below}), "jaco", faces)[0]
+    assert box[4] < 0 and (box[[0, 1, 2, 3, 5]] > 0).all()
+
+
+def test_unknown_predicate_names_the_known_ones(library):
+    with pytest.raises(KeyError, match=r"Reached\(sausage\)"):
+        library.plan(["Reached(fridge)"])
+
+
+def test_fast_linearisation_matches_autograd_through_the_plain_graph(library):
+    # central differences in float32: the affine predicates (the gripper, the safe box) within 1e-5
+    for held in (-1, OBJECTS.index("sausage")):
+        state = random_state(3, seed=5, held=held)
+        keys = all_keys()
+        plan = library.plan(keys)
+        action = torch.rand(3, 7, generator=torch.Generator().manual_seed(1)) * 2 - 1
+        predict = lambda s, a: s.predict("jaco", a, gain=0.004, damping=0.7, dt=0.05, gripper_rate=0.25)  # noqa: E731
+        fast = linearize(lambda s, plan=plan: linearised(plan, s, "jaco"), predict, state, action)
+        plain = linearize(lambda s, plan=plan: plan(s, "jaco"), predict, state, action)
+        assert torch.allclose(fast[0], plain[0]) and torch.allclose(fast[1], plain[1], atol=1e-4)
+        assert fast[1][..., 3:6].abs().max() == 0  # the angular velocity moves no predicate of the model
+
+
+# -- specs ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["cook.tltl", "serve.tltl"])
+def test_specs_are_feasible_and_use_only_kitchen_predicates(name, library):
+    spec = load_spec(TASKS / name, require_task=True)
+    assert check_feasibility(spec.task, spec.knowledge).feasible
+    keys = spec.predicate_keys()
+    library.plan(keys)  # every instance exists
+    assert all(is_actionable(k) == (k.split("(")[0] not in NON_ACTIONABLE) for k in keys)
+    plain, full = build_fspa(spec.task), build_fspa(spec.task, spec.knowledge)
+    assert len(full.states) >= len(plain.states) > 2
+
+
+# -- the environment ------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def env():
+    e = make("cook_serve-v0", render_mode="rgb_array", render_size=(48, 64), customer_steps=(5, 5))
+    yield e
+    e.close()
+
+
+def rollout(env, seed: int, steps: int):
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [np.concatenate([obs[a] for a in AGENTS])]
+    for _ in range(steps):
+        acts = {a: rng.uniform(-1, 1, 7).astype(np.float32) for a in env.agents}
+        obs, rew, *_ = env.step(acts)
+        out.append(np.concatenate([*(obs[a] for a in sorted(obs)), [rew[a] for a in sorted(rew)]]))
+    return out
+
+
+def test_registered_and_parallel_api(env):
+    assert "cook_serve-v0" in registered()
+    assert env.possible_agents == ["jaco", "baxter"]
+    assert env.action_space("jaco").shape == (7,)
+    parallel_api_test(env, num_cycles=12)
+
+
+def test_torchrl_specs(env):
+    check_env_specs(SpecTorchEnv(env.core, seed=0), seed=0)
+
+
+def test_parallel_seed():
+    parallel_seed_test(lambda: make("cook_serve-v0", render_size=(48, 64)), num_cycles=4)
+
+
+def test_two_runs_with_one_seed_are_identical(env):
+    other = make("cook_serve-v0", render_size=(48, 64), customer_steps=(5, 5))
+    try:
+        a, b = rollout(env, 11, 15), rollout(other, 11, 15)
+    finally:
+        other.close()
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(rollout(env, 12, 0)[0], a[0])  # another seed, another layout
+
+
+def test_observation_holds_world_features_and_the_fspa_state(env):
+    obs, info = env.reset(seed=0)
+    w = env.core.world
+    for agent in AGENTS:
+        assert obs[agent].shape == env.observation_space(agent).shape
+        assert np.allclose(obs[agent][:3], w.get_state().eef_pos[agent][0].numpy(), atol=1e-6)
+        q = info[agent]["fspa_state"]
+        one_hot = obs[agent][w.obs_dim[agent] :]
+        assert one_hot[q] == 1 and one_hot.sum() == 1
+        assert info[agent]["reward_explanation"].startswith(f"q{q} at reset")
+
+
+def test_customer_arrives_and_render_works_headless(env):
+    env.reset(seed=2)
+    w = env.core.world
+    lib = w.library
+    present = lambda: float(lib.evaluate(w.get_state(), "baxter", ["CustomerPresent"])[0, 0])  # noqa: E731
+    assert present() < 0
+    for _ in range(5):
+        env.step({a: np.zeros(7, np.float32) for a in env.agents})
+    assert present() > 0
+    img = env.render()
+    assert img.shape == (48, 64, 3) and img.dtype == np.uint8 and img.std() > 5
+
+
+def up(z: float) -> np.ndarray:
+    return np.array([0.0, 0.0, z])
+
+
+def drive(env, agent, target, grip, steps):
+    w = env.core.world
+    for _ in range(steps):
+        p = w.get_state().eef_pos[agent][0].numpy()
+        acts = {a: np.r_[np.zeros(6), -1.0].astype(np.float32) for a in env.agents}
+        acts[agent] = np.r_[np.clip((target - p) / 0.02, -1, 1), np.zeros(3), grip].astype(np.float32)
+        env.step(acts)
+    return w.get_state()
+
+
+def test_closing_the_gripper_at_the_knob_turns_the_grill_on(env):
+    env.reset(seed=0)
+    w = env.core.world
+    knob = w.get_state().knob_pos[0].numpy()
+    s = drive(env, "jaco", knob, -1.0, 30)
+    assert np.linalg.norm(s.eef_pos["jaco"][0].numpy() - knob) < w.layout.reach_radius
+    assert float(s.switch_angle[0]) < w.layout.switch_threshold
+    s = drive(env, "jaco", knob, 1.0, 6)
+    assert float(s.switch_angle[0]) > w.layout.switch_threshold
+    assert int(env.core.q["jaco"][0]) == 3  # approached, gripped, switched on: the first three stages
+
+
+@pytest.mark.slow
+def test_a_grasp_welds_the_sausage_and_the_hot_grill_cooks_it(env):
+    env.reset(seed=0)
+    w = env.core.world
+    knob = w.get_state().knob_pos[0].numpy()
+    drive(env, "jaco", knob, -1.0, 30)
+    drive(env, "jaco", knob, 1.0, 6)
+    sausage = w.get_state().obj("sausage")[0].numpy()
+    drive(env, "jaco", sausage + up(0.08), -1.0, 40)
+    drive(env, "jaco", sausage, -1.0, 40)
+    s = drive(env, "jaco", sausage, 1.0, 5)
+    assert int(s.held["jaco"][0]) == OBJECTS.index("sausage")
+    grill = np.array(w.layout.grill_centre)
+    drive(env, "jaco", sausage + up(0.1), 1.0, 30)
+    drive(env, "jaco", grill + up(0.08), 1.0, 60)
+    s = drive(env, "jaco", grill + up(0.005), 1.0, 30)
+    assert np.linalg.norm(s.obj("sausage")[0].numpy()[:2] - grill[:2]) < 0.03  # it moved with the gripper
+    s = drive(env, "jaco", grill + up(0.005), -1.0, 10)
+    assert int(s.held["jaco"][0]) == -1
+    cooked = float(s.cook_time[0])
+    assert cooked > 0 and math.isclose(
+        float(drive(env, "jaco", grill + up(0.1), -1.0, 5).cook_time[0]), cooked + 5
+    )
+
+
+def push(env, steps: int) -> dict[str, float]:
+    """Jaco pushes down into its safe box's floor, Baxter out through its +y face, at full speed."""
+    env.reset(seed=3)
+    low = {a: math.inf for a in AGENTS}
+    for _ in range(steps):
+        if not env.agents:
+            break
+        acts = {"jaco": np.r_[0, 0, -1.0, 0, 0, 0, -1], "baxter": np.r_[0, 1.0, 0, 0, 0, 0, -1]}
+        _obs, _r, _te, _tr, info = env.step({a: acts[a].astype(np.float32) for a in env.agents})
+        for a, i in info.items():
+            low[a] = min(low[a], i["cbf_min"])
+    return low
+
+
+def test_the_shield_keeps_both_robots_inside_their_safe_boxes(env):
+    assert all(h > 0 for h in push(env, 60).values())
+    env.core.shield_on = False
+    try:
+        assert any(h < 0 for h in push(env, 60).values())  # without it, the pushes cross the faces
+    finally:
+        env.core.shield_on = True

@@ -1,0 +1,143 @@
+"""PPO on nav2d with a tiny budget, resuming a killed run, and the method files of `baselines/`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import pytest
+import torch
+
+from tltl_bench.algos import MethodConfig, PPOConfig, list_methods, load_method, train_ppo
+from tltl_bench.algos.ppo import progress_shaping, steps_to_acceptance
+from tltl_bench.envs.torchrl import make_torch_env
+
+ABLATIONS = {
+    "ppo-fspa": (False, False),
+    "ppo-fspa-cbf": (True, False),
+    "ppo-fspa-kb": (False, True),
+    "ppo-fspa-cbf-kb": (True, True),
+}
+AGENT_METRICS = {
+    "return", "success", "episodes", "cbf_min", "shield_interventions", "shield_correction", "qp_fallbacks",
+    "violations", "loss_objective", "loss_critic",
+}  # fmt: skip
+
+
+def tiny(frames: int = 3 * 128) -> PPOConfig:
+    return PPOConfig(
+        frames=frames, num_envs=8, frames_per_batch=128, hidden=(32, 32), epochs=2, minibatch=64, norm_steps=4
+    )
+
+
+class Killed(Exception):
+    pass
+
+
+def test_a_tiny_run_completes_and_reports_metrics():
+    seen = []
+    result = train_ppo(
+        "nav2d-v0", {"shield": True, "knowledge": True, "horizon": 10}, tiny(), 0, on_iteration=seen.append
+    )
+    assert [m["iteration"] for m in seen] == [1, 2, 3] and result.history == seen
+    assert result.frames == 3 * 128 and seen[-1]["frames"] == 3 * 128
+    for m in seen:
+        assert m["wall_time"] > 0 and set(m["agents"]["robot"]) >= AGENT_METRICS
+    robot = seen[-1]["agents"]["robot"]
+    assert robot["episodes"] > 0 and 0.0 <= robot["success"] <= 1.0 and math.isfinite(robot["return"])
+    assert robot["cbf_min"] > 0 and robot["violations"] == 0  # the shield is on
+    action = result.act("robot", torch.zeros(5, 14))
+    assert action.shape == (5, 2) and bool((action.abs() <= 1).all())
+    assert torch.allclose(result.act("robot", torch.zeros(14)), action[0], atol=1e-6)  # deterministic
+
+
+def test_without_the_shield_nothing_is_corrected_and_violations_end_episodes():
+    seen = []
+    train_ppo(
+        "nav2d-v0",
+        {"shield": False, "knowledge": True, "horizon": 50},
+        tiny(2 * 128),
+        1,
+        on_iteration=seen.append,
+    )
+    for m in seen:
+        robot = m["agents"]["robot"]
+        assert robot["shield_interventions"] == 0.0 and robot["shield_correction"] == 0.0
+        assert robot["qp_fallbacks"] == 0 and robot["episodes"] >= robot["violations"]
+
+
+def test_the_progress_bonus_pays_per_fspa_edge_gained_towards_acceptance():
+    env = make_torch_env("nav2d-v0", num_envs=4, knowledge=True)
+    dist = steps_to_acceptance(env.core.runtimes["robot"].compiled)
+    assert dist.tolist() == [2.0, 1.0, 0.0, math.inf]  # q0 -A|B-> q1 -C-> q2 (accepting), 3 the trap
+    data = env.rollout(2, break_when_any_done=False)[:, :1]
+    q_t = torch.tensor([0, 0, 1, 1])
+    q_next = torch.tensor([1, 0, 2, 3])  # progress, stay, acceptance, violation
+    data.set(("robot", "info", "fspa_state"), q_t.reshape(4, 1, 1))
+    data.set(("next", "robot", "info", "fspa_state"), q_next.reshape(4, 1, 1))
+    term = progress_shaping(data, "robot", dist, 5.0)
+    assert term.shape == data["next", "robot", "reward"].shape
+    assert term.flatten().tolist() == [5.0, 0.0, 5.0, 0.0]
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
+    path = tmp_path / "run.pt"
+    options = {"shield": False, "knowledge": True, "horizon": 10}
+
+    def kill_after_two(metrics):
+        if metrics["iteration"] == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_ppo("nav2d-v0", options, tiny(4 * 128), 3, checkpoint_path=path, on_iteration=kill_after_two)
+    assert path.exists() and not list(tmp_path.glob("*.tmp"))
+    seen = []
+    result = train_ppo("nav2d-v0", options, tiny(4 * 128), 3, checkpoint_path=path, on_iteration=seen.append)
+    assert [m["iteration"] for m in seen] == [3, 4]
+    assert result.frames == 4 * 128 and [m["iteration"] for m in result.history] == [1, 2, 3, 4]
+    assert result.history[-1]["wall_time"] >= result.history[1]["wall_time"]
+    # a finished run returns at once with the same policy
+    again = train_ppo("nav2d-v0", options, tiny(4 * 128), 3, checkpoint_path=path)
+    obs = torch.rand(3, 14)
+    assert again.frames == result.frames and torch.equal(again.act("robot", obs), result.act("robot", obs))
+    with pytest.raises(ValueError, match="another run"):
+        train_ppo("nav2d-v0", options, tiny(4 * 128), 4, checkpoint_path=path)
+
+
+def test_the_four_ablations_load_and_differ_only_in_their_toggles():
+    assert set(ABLATIONS) <= set(list_methods())
+    methods = {name: load_method(name) for name in ABLATIONS}
+    for name, (shield, knowledge) in ABLATIONS.items():
+        m = methods[name]
+        assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo" and m.on_policy
+        assert m.env_options == {"shield": shield, "knowledge": knowledge}
+        assert m.supports("nav2d-v0") and not m.supports("nav2d-v9")
+    configs = [asdict(m.config()) for m in methods.values()]
+    assert all(c == configs[0] for c in configs)  # the same budget and hyperparameters
+    assert methods["ppo-fspa"].config(frames=1000).frames == 1000  # a suite may set the budget
+
+
+def test_an_unknown_method_lists_the_known_ones():
+    with pytest.raises(KeyError, match="ppo-fspa-cbf-kb") as err:
+        load_method("ppo-fspa-cbf-bk")
+    assert "Did you mean 'ppo-fspa-cbf-kb'" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('algorithm = "sac"\n[env]\nshield = true\nknowledge = true\n', "algorithm"),
+        ('algorithm = "ppo"\n[env]\nshield = true\n', "missing"),
+        ('algorithm = "ppo"\n[env]\nshield = 1\nknowledge = true\n[ppo]\nframes = 10\n', "true or false"),
+        ('algorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n[ppo]\nframes = 10\nlr_ = 1\n', "lr_"),
+        (
+            'algorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n[ppo]\nframes = 10\nframes_per_batch = 100\n',
+            "multiple",
+        ),
+        ('algorithm = "ppo"\nseeds = 3\n[env]\nshield = true\nknowledge = true\n', "seeds"),
+    ],
+)
+def test_a_malformed_method_file_is_refused_with_the_reason(tmp_path, text, message):
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_method("bad", directory=tmp_path)

@@ -1,0 +1,197 @@
+"""Method configurations: the schema in code, the values in `baselines/*.toml` (one file per method).
+
+A method file names its algorithm, the environment toggles of the ablation and the hyperparameters::
+
+    name = "ppo-fspa-cbf-kb"
+    algorithm = "ppo"
+    description = "..."
+    tasks = ["*"]            # env ids it runs on (fnmatch patterns); optional, default every env
+
+    [env]                    # options passed to the environment
+    shield = true
+    knowledge = true
+
+    [ppo]                    # PPOConfig fields (frames is the training budget)
+    frames = 300_000
+    ...
+
+`load_method(name)` reads and validates one (an unknown name raises a KeyError that lists the known
+ones); `list_methods()` names them all. The four ablations of the paper share one budget and one set of
+hyperparameters: only ``[env]`` differs.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import ClassVar
+
+from tltl_bench.algos.ppo import PPOConfig
+from tltl_bench.logic.errors import closest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, as the `tomli` backport
+    import tomli as tomllib
+
+BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
+"""The folder of the method files shipped with the project."""
+
+ALGORITHMS: dict[str, type] = {"ppo": PPOConfig}
+"""Algorithm name → its hyperparameter dataclass (the file's table of the same name)."""
+
+ON_POLICY = frozenset({"ppo"})
+ENV_TOGGLES = {"shield": bool, "knowledge": bool}
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """One method of the benchmark: an algorithm, its environment toggles and its hyperparameters.
+
+    Attributes:
+        name: the method's name (the file's stem), e.g. ``"ppo-fspa-cbf-kb"``.
+        algorithm: ``"ppo"``.
+        description: one line for leaderboards.
+        shield: the CBF shield corrects actions (paper: +CBF).
+        knowledge: the knowledge base enters the automaton (paper: +KB).
+        hyperparameters: the algorithm's table, validated by building its config.
+        tasks: fnmatch patterns of the environment ids the method runs on.
+        path: the file it was read from.
+    """
+
+    name: str
+    algorithm: str
+    description: str
+    shield: bool
+    knowledge: bool
+    hyperparameters: Mapping[str, object] = field(default_factory=dict)
+    tasks: tuple[str, ...] = ("*",)
+    path: Path | None = None
+
+    KEYS: ClassVar[frozenset[str]] = frozenset({"name", "algorithm", "description", "tasks", "env"})
+
+    def __post_init__(self) -> None:
+        where = f"method {self.name!r}" + (f" ({self.path})" if self.path else "")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"{where}: unknown algorithm {self.algorithm!r}; known: {', '.join(ALGORITHMS)}")
+        for key in ENV_TOGGLES:
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"{where}: env.{key} must be true or false, got {getattr(self, key)!r}")
+        if not self.tasks or not all(isinstance(t, str) for t in self.tasks):
+            raise ValueError(f"{where}: tasks must be a non-empty list of env-id patterns")
+        known = {f.name for f in fields(ALGORITHMS[self.algorithm])}
+        unknown = sorted(set(self.hyperparameters) - known)
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown [{self.algorithm}] keys {unknown}; known: {', '.join(sorted(known))}"
+            )
+        try:
+            self.config()
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where}: invalid [{self.algorithm}] table: {err}") from None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, object], path: Path | None = None) -> MethodConfig:
+        """Build from a parsed method file (top-level keys, ``[env]`` and the algorithm's table)."""
+        name = data.get("name", path.stem if path else None)
+        where = f"method file {path}" if path else "method"
+        if not isinstance(name, str):
+            raise ValueError(f"{where}: missing `name`")
+        algorithm = data.get("algorithm")
+        if algorithm not in ALGORITHMS:
+            raise ValueError(
+                f"{where}: `algorithm` must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}"
+            )
+        unknown = sorted(set(data) - cls.KEYS - {algorithm})
+        if unknown:
+            raise ValueError(f"{where}: unknown keys {unknown}")
+        env = dict(data.get("env", {}))
+        extra = sorted(set(env) - set(ENV_TOGGLES))
+        missing = sorted(set(ENV_TOGGLES) - set(env))
+        if extra or missing:
+            raise ValueError(
+                f"{where}: [env] must set exactly {sorted(ENV_TOGGLES)} (extra {extra}, missing {missing})"
+            )
+        return cls(
+            name=name,
+            algorithm=algorithm,
+            description=str(data.get("description", "")),
+            shield=env["shield"],
+            knowledge=env["knowledge"],
+            hyperparameters=dict(data.get(algorithm, {})),
+            tasks=tuple(data.get("tasks", ("*",))),
+            path=path,
+        )
+
+    @property
+    def on_policy(self) -> bool:
+        """Whether the algorithm learns only from data of its current policy."""
+        return self.algorithm in ON_POLICY
+
+    @property
+    def env_options(self) -> dict[str, bool]:
+        """The environment options of the ablation (``shield``, ``knowledge``)."""
+        return {"shield": self.shield, "knowledge": self.knowledge}
+
+    def config(self, **overrides) -> PPOConfig:
+        """The algorithm's config from the file's table, with `overrides` (a suite's budget: ``frames``)."""
+        values = {**self.hyperparameters, **overrides}
+        if "frames" not in values:
+            raise ValueError(f"method {self.name!r}: [{self.algorithm}] sets no `frames` budget")
+        return ALGORITHMS[self.algorithm](**values)
+
+    def supports(self, task: object) -> bool:
+        """Whether the method runs on `task`: an environment id, or anything with an ``env_id``.
+
+        The environment must be registered and match one of the method's ``tasks`` patterns.
+        """
+        from tltl_bench.envs import registered
+
+        env_id = getattr(task, "env_id", task)
+        if not isinstance(env_id, str) or env_id not in registered():
+            return False
+        return any(fnmatch.fnmatchcase(env_id, pattern) for pattern in self.tasks)
+
+    def to_dict(self) -> dict:
+        """The method as plain data, for run records."""
+        out = asdict(self)
+        out["path"] = str(self.path) if self.path else None
+        out["tasks"] = list(self.tasks)
+        out["hyperparameters"] = asdict(self.config())
+        out["hyperparameters"]["hidden"] = list(out["hyperparameters"]["hidden"])
+        return out
+
+
+def list_methods(directory: str | Path | None = None) -> list[str]:
+    """The names of the method files in `directory` (default: the project's `baselines/`), sorted."""
+    folder = Path(directory) if directory is not None else BASELINES
+    return sorted(p.stem for p in folder.glob("*.toml"))
+
+
+def load_method(name: str, directory: str | Path | None = None) -> MethodConfig:
+    """Read and validate the method file `name`.toml.
+
+    Raises:
+        KeyError: for an unknown name; the message lists the known methods.
+        ValueError: for a file that does not fit the schema (the message names the file and the key).
+    """
+    folder = Path(directory) if directory is not None else BASELINES
+    path = folder / f"{name}.toml"
+    if not path.is_file():
+        known = list_methods(folder)
+        guess = closest(name, known)
+        hint = f" Did you mean {guess!r}?" if guess else ""
+        raise KeyError(f"unknown method {name!r}; known methods: {', '.join(known) or '(none)'}.{hint}")
+    with path.open("rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"method file {path}: {err}") from None
+    method = MethodConfig.from_dict(data, path)
+    if method.name != name:
+        raise ValueError(
+            f"method file {path}: `name` is {method.name!r}, expected {name!r} (the file's stem)"
+        )
+    return method

@@ -1,0 +1,502 @@
+"""PPO on the FSPA-augmented MDP, built from TorchRL pieces (paper, "Training").
+
+Every agent has its own policy and value network over (s, one-hot q): the observation already ends with
+the one-hot FSPA state. The agents learn independently (one `ClipPPOLoss` and one Adam per agent) from
+one shared `Collector` over the batched environment (`tltl_bench.envs.torchrl`). One iteration:
+
+1. the collector gathers ``frames_per_batch`` steps of every agent with the stochastic policies;
+2. per agent, `GAE` gives advantages and value targets, bootstrapping through truncations only;
+3. per agent, ``epochs`` passes of `ClipPPOLoss` over shuffled minibatches of the steps the agent acted
+   in (after an agent's episode ends it stands still until its environment resets: those steps are left
+   out);
+4. the metrics of the batch go to ``on_iteration``, and a checkpoint is written (atomically).
+
+Policies are `ProbabilisticActor` modules with a `TanhNormal` (bounded to the action range) whose scale
+is a learned, state-independent parameter; the deterministic action is tanh of the Normal's location.
+Observations are normalised by a fixed `ObservationNorm` per agent, fitted on the world features of
+random rollouts before training (the one-hot part is left as it is); its statistics are part of the
+checkpoint and of the trained policy.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs import ExplorationType, ObservationNorm, TransformedEnv, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+from tltl_bench.envs.torchrl import SpecTorchEnv, make_torch_env
+
+CHECKPOINT_VERSION = 1
+LOSS_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters (paper defaults where the paper gives them).
+
+    Attributes:
+        frames: training budget, in environment steps (one step of N environments is N frames).
+        num_envs: N, environments stepped at once.
+        frames_per_batch: steps per iteration (0: 128 steps of every environment).
+        hidden: hidden ReLU layers of the policy and the value networks.
+        epochs: passes over each batch.
+        minibatch: minibatch size.
+        lr: Adam's learning rate.
+        gamma, lmbda: discount and GAE λ.
+        clip: PPO's ratio clip ε.
+        entropy_coef: weight of the entropy bonus.
+        critic_coef: weight of the value loss.
+        max_grad_norm: gradient-norm clip per agent.
+        init_log_std: the policy's initial log standard deviation (before tanh).
+        curriculum: probability of starting an agent in a random non-trap, non-accepting FSPA state.
+        progress_bonus: B ≥ 0, a training-only reward term B·(d(q_t) − d(q_{t+1})) where d is the number
+            of FSPA edges to acceptance (0: the paper's Eq. 11 reward alone; see `progress_shaping`).
+        norm_steps: steps of random rollouts that fit the observation normalisation.
+        checkpoint_every: iterations between checkpoints.
+    """
+
+    frames: int
+    num_envs: int = 64
+    frames_per_batch: int = 0
+    hidden: tuple[int, ...] = (400, 300, 200, 100)
+    epochs: int = 5
+    minibatch: int = 128
+    lr: float = 3e-4
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip: float = 0.2
+    entropy_coef: float = 1e-3
+    critic_coef: float = 0.5
+    max_grad_norm: float = 1.0
+    init_log_std: float = 0.0
+    curriculum: float = 0.5
+    progress_bonus: float = 0.0
+    norm_steps: int = 50
+    checkpoint_every: int = 1
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(int(h) for h in self.hidden)
+        if not self.frames_per_batch:
+            self.frames_per_batch = 128 * self.num_envs
+        if self.frames <= 0 or self.num_envs <= 0:
+            raise ValueError("frames and num_envs must be positive")
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(
+                f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs ({self.num_envs})"
+            )
+        if not 0.0 <= self.curriculum <= 1.0:
+            raise ValueError(f"curriculum is a probability in [0, 1], got {self.curriculum}")
+        if self.progress_bonus < 0:
+            raise ValueError(f"progress_bonus must be >= 0, got {self.progress_bonus}")
+        if self.epochs < 1 or self.minibatch < 1 or self.checkpoint_every < 1:
+            raise ValueError("epochs, minibatch and checkpoint_every must be at least 1")
+
+    @property
+    def iterations(self) -> int:
+        """Iterations needed to reach `frames` (the last batch is whole, so slightly more may be run)."""
+        return -(-self.frames // self.frames_per_batch)
+
+
+@dataclass
+class TrainResult:
+    """The outcome of `train_ppo`.
+
+    Attributes:
+        policies: per agent, the stochastic `ProbabilisticActor` (reads the *normalised* observation).
+        obs_norm: per agent, the fitted ``(loc, scale)`` of the observation normalisation.
+        obs_bounds: per agent, the ``(low, high)`` the environment clips observations to.
+        history: the metrics of every iteration (the dicts given to ``on_iteration``).
+        frames: frames trained on.
+        wall_time: training time in seconds (summed over resumed runs).
+        config, env_id, env_options, seed: what was trained.
+    """
+
+    policies: dict[str, ProbabilisticActor]
+    obs_norm: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    history: list[dict]
+    frames: int
+    wall_time: float
+    config: PPOConfig
+    env_id: str
+    env_options: dict
+    seed: int
+    agents: tuple[str, ...] = ()
+    obs_bounds: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+
+    @torch.no_grad()
+    def act(self, agent: str, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action (tanh of the Normal's mean, in the action bounds) for raw observations.
+
+        Args:
+            agent: the agent's name.
+            obs: (B, D) or (D,) observations as the environment gives them (not normalised).
+
+        Returns:
+            (B, A) or (A,) actions.
+        """
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        single = obs.ndim == 1
+        batch = obs.reshape(-1, obs.shape[-1])
+        if agent in self.obs_bounds:  # as the TorchRL front clips them
+            batch = batch.clamp(*self.obs_bounds[agent])
+        loc, scale = self.obs_norm[agent]
+        td = TensorDict({agent: TensorDict({"observation": ((batch - loc) / scale)[:, None]}, [len(batch), 1])},
+                        [len(batch)])  # fmt: skip
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.policies[agent](td).get((agent, "action"))[:, 0]
+        return action[0] if single else action
+
+
+# -- the networks ----------------------------------------------------------------------------------------
+def make_actor(env: SpecTorchEnv, agent: str, config: PPOConfig) -> ProbabilisticActor:
+    """The agent's policy: an MLP for the Normal's location, a learned scale, a TanhNormal in the bounds."""
+    spec = env.full_action_spec[agent, "action"]
+    obs_dim = env.full_observation_spec[agent, "observation"].shape[-1]
+    act_dim = spec.shape[-1]
+    net = nn.Sequential(
+        MLP(
+            in_features=obs_dim, out_features=act_dim, num_cells=list(config.hidden), activation_class=nn.ReLU
+        ),
+        AddStateIndependentNormalScale(act_dim, init_value=config.init_log_std),
+    )
+    module = TensorDictModule(
+        net, in_keys=[(agent, "observation")], out_keys=[(agent, "loc"), (agent, "scale")]
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys={"loc": (agent, "loc"), "scale": (agent, "scale")},
+        out_keys=[(agent, "action")],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low[0, 0], "high": spec.space.high[0, 0]},
+        return_log_prob=True,
+    )
+
+
+def make_critic(env: SpecTorchEnv, agent: str, config: PPOConfig) -> ValueOperator:
+    """The agent's value network V(s, q)."""
+    obs_dim = env.full_observation_spec[agent, "observation"].shape[-1]
+    net = MLP(in_features=obs_dim, out_features=1, num_cells=list(config.hidden), activation_class=nn.ReLU)
+    return ValueOperator(net, in_keys=[(agent, "observation")], out_keys=[(agent, "state_value")])
+
+
+def make_loss(actor: ProbabilisticActor, critic: ValueOperator, agent: str, config: PPOConfig) -> ClipPPOLoss:
+    """The agent's clipped PPO loss, with GAE as its value estimator, on the agent's keys."""
+    loss = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=config.clip,
+        entropy_coeff=config.entropy_coef,
+        critic_coeff=config.critic_coef,
+        loss_critic_type="smooth_l1",
+        normalize_advantage=True,
+    )
+    loss.set_keys(
+        action=(agent, "action"),
+        sample_log_prob=(agent, "action_log_prob"),
+        value=(agent, "state_value"),
+        advantage=(agent, "advantage"),
+        value_target=(agent, "value_target"),
+        reward=(agent, "reward"),
+        done=(agent, "done"),
+        terminated=(agent, "terminated"),
+    )
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=config.gamma, lmbda=config.lmbda)
+    return loss
+
+
+def fit_obs_norm(env: SpecTorchEnv, agent: str, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and standard deviation of the agent's world features over random rollouts (one-hot: 0 and 1)."""
+    world_dim = env.core.world.obs_dim[agent]
+    data = env.rollout(steps, break_when_any_done=False)
+    obs = data.get((agent, "observation")).reshape(-1, data.get((agent, "observation")).shape[-1])
+    loc = torch.zeros(obs.shape[-1])
+    scale = torch.ones(obs.shape[-1])
+    loc[:world_dim] = obs[:, :world_dim].mean(dim=0)
+    std = obs[:, :world_dim].std(dim=0)
+    scale[:world_dim] = torch.where(std > 1e-6, std, torch.ones_like(std))
+    return loc, scale
+
+
+def steps_to_acceptance(compiled) -> torch.Tensor:
+    """(Q,) the fewest FSPA edges from each state to an accepting state (inf for the trap)."""
+    dist = torch.where(compiled.accepting, 0.0, torch.inf)
+    src, dst = compiled.edge_src, compiled.edge_dst
+    for _ in range(compiled.num_states):  # Bellman–Ford over unit-length edges
+        relaxed = dist.clone().scatter_reduce(0, src, dist[dst] + 1, reduce="amin")
+        if torch.equal(relaxed, dist):
+            break
+        dist = relaxed
+    return dist
+
+
+def progress_shaping(data: TensorDictBase, agent: str, dist: torch.Tensor, bonus: float) -> torch.Tensor:
+    """The reward term B·(d(q_t) − d(q_{t+1})) of each step of a batch, shaped like the agent's reward.
+
+    The paper's Eq. 11 reward is greedy: on nav2d it is the robustness of In(A) | In(B) in q0 (≈ 0 just
+    outside A) and of In(C) in q1 (≈ −1 just inside A), so entering A lowers the reward and PPO learns to
+    hover at A's border, which the stochastic policy's noise crosses but the deterministic one does not.
+    A bonus per FSPA edge gained towards acceptance (and the same malus per edge lost) makes progress pay.
+    Steps into the trap get no term (the violation's own reward stands).
+    """
+    q_t = data.get((agent, "info", "fspa_state"))
+    q_next = data.get(("next", agent, "info", "fspa_state"))
+    d_t, d_next = dist[q_t], dist[q_next]
+    term = torch.where(torch.isfinite(d_t) & torch.isfinite(d_next), bonus * (d_t - d_next), 0.0)
+    return term.reshape(data.get(("next", agent, "reward")).shape)
+
+
+# -- metrics ---------------------------------------------------------------------------------------------
+class EpisodeStats:
+    """Per agent, returns of episodes that span batches, and the per-batch safety and success metrics."""
+
+    def __init__(self, agents: tuple[str, ...], num_envs: int) -> None:
+        self.agents = agents
+        self.running = {a: torch.zeros(num_envs) for a in agents}
+
+    def __call__(self, data: TensorDictBase) -> dict[str, dict]:
+        out = {}
+        for a in self.agents:
+            acted = data.get((a, "mask")).reshape(data.shape)  # (N, T): the agent acted at this step
+            nxt = data.get("next")
+            ended = acted & nxt.get((a, "done")).reshape(data.shape)
+            reward = nxt.get((a, "reward")).reshape(data.shape)
+            info = nxt.get((a, "info"))
+            returns = []
+            running = self.running[a]
+            for t in range(data.shape[1]):
+                running = running + torch.where(acted[:, t], reward[:, t], torch.zeros_like(running))
+                if bool(ended[:, t].any()):
+                    returns.append(running[ended[:, t]])
+                    running = torch.where(ended[:, t], torch.zeros_like(running), running)
+            self.running[a] = running
+            finished = int(ended.sum())
+            accepted = int((ended & info.get("accepted").reshape(data.shape)).sum())
+            cbf = info.get("cbf_min").reshape(data.shape)[acted]
+            intervened = info.get("shield_intervened").reshape(data.shape)[acted]
+            correction = info.get("shield_correction").reshape(data.shape)[acted]
+            rets = torch.cat(returns) if returns else torch.zeros(0)
+            out[a] = {
+                "episodes": finished,
+                "accepted": accepted,
+                "success": accepted / finished if finished else None,
+                "return": float(rets.mean()) if len(rets) else None,
+                "cbf_min": _finite_or_none(cbf.min()) if len(cbf) else None,
+                "shield_interventions": float(intervened.float().mean()) if len(intervened) else 0.0,
+                "shield_correction": float(correction.mean()) if len(correction) else 0.0,
+                "qp_fallbacks": int(info.get("shield_fallback").reshape(data.shape)[acted].sum()),
+                "violations": int(info.get("violated").reshape(data.shape)[acted].sum()),
+                "steps": int(acted.sum()),
+            }
+        return out
+
+
+def _finite_or_none(x: torch.Tensor) -> float | None:
+    v = float(x)
+    return v if torch.isfinite(x) else None
+
+
+# -- checkpoints -----------------------------------------------------------------------------------------
+def _save_atomic(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) -> dict:
+    return {"env_id": env_id, "env_options": dict(env_options), "config": asdict(config), "seed": int(seed)}
+
+
+# -- training --------------------------------------------------------------------------------------------
+def train_ppo(
+    env_id: str,
+    env_options: Mapping[str, object],
+    config: PPOConfig,
+    seed: int,
+    *,
+    checkpoint_path: str | os.PathLike | None = None,
+    on_iteration: Callable[[dict], None] | None = None,
+) -> TrainResult:
+    """Train one policy per agent with PPO.
+
+    Args:
+        env_id: a registered environment (``"nav2d-v0"``).
+        env_options: its options (``shield``, ``knowledge``, ``horizon``, ...), without ``num_envs``.
+        config: the hyperparameters and budget.
+        seed: seeds the networks, the sampling and the environments.
+        checkpoint_path: where to checkpoint; if the file exists (from a run with the same arguments),
+            training resumes from it, and a finished run returns at once.
+        on_iteration: called with each iteration's metrics: ``iteration``, ``frames``, ``wall_time``
+            (seconds since the start, over resumed runs too), ``fps`` (frames per second of this
+            iteration), ``collect_time`` and ``update_time`` (its two parts, seconds), and per agent (``agents[name]``) ``return`` (mean over the episodes that ended in the
+            batch), ``success`` (accepted / ended episodes), ``episodes``, ``cbf_min`` (the least barrier
+            value in the batch), ``shield_interventions`` (share of steps), ``shield_correction`` (mean
+            ‖ā‖), ``qp_fallbacks``, ``violations`` and the loss terms. An exception raised there stops
+            training; the last checkpoint stays.
+
+    Returns:
+        the trained policies and the metrics history.
+    """
+    torch.manual_seed(seed)
+    options = dict(env_options)
+    key = _run_key(env_id, options, config, seed)
+    path = Path(checkpoint_path) if checkpoint_path is not None else None
+    saved = None
+    if path is not None and path.exists():
+        saved = torch.load(path, weights_only=False)
+        if saved.get("version") != CHECKPOINT_VERSION or saved["key"] != key:
+            raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
+
+    base = make_torch_env(
+        env_id, num_envs=config.num_envs, curriculum=config.curriculum, seed=seed, **options
+    )
+    agents = base.agents
+    bounds = {a: (base.observation_spec[a, "observation"].space.low[0, 0],
+                  base.observation_spec[a, "observation"].space.high[0, 0]) for a in agents}  # fmt: skip
+    actors = {a: make_actor(base, a, config) for a in agents}
+    critics = {a: make_critic(base, a, config) for a in agents}
+    losses = {a: make_loss(actors[a], critics[a], a, config) for a in agents}
+    # fused: one kernel for all parameters, about twice as fast on CPU as the per-tensor loop
+    optims = {a: torch.optim.Adam(losses[a].parameters(), lr=config.lr, fused=True) for a in agents}
+
+    if saved is None:
+        norm = {a: fit_obs_norm(base, a, config.norm_steps) for a in agents}
+        frames, iteration, wall, history = 0, 0, 0.0, []
+    else:
+        norm = {a: (saved["obs_norm"][a][0], saved["obs_norm"][a][1]) for a in agents}
+        for a in agents:
+            actors[a].load_state_dict(saved["actors"][a])
+            critics[a].load_state_dict(saved["critics"][a])
+            optims[a].load_state_dict(saved["optimizers"][a])
+        torch.set_rng_state(saved["rng"]["torch"])
+        base.core.generator.set_state(saved["rng"]["env"])
+        frames, iteration, wall, history = (
+            saved["frames"],
+            saved["iteration"],
+            saved["wall_time"],
+            saved["history"],
+        )
+
+    def result() -> TrainResult:
+        return TrainResult(
+            dict(actors), norm, history, frames, wall, config, env_id, options, seed, agents, bounds
+        )
+
+    if frames >= config.frames:
+        return result()
+
+    env = TransformedEnv(base)
+    for a in agents:
+        loc, scale = norm[a]
+        env.append_transform(
+            ObservationNorm(loc=loc, scale=scale, in_keys=[(a, "observation")], standard_normal=True)
+        )
+    policy = TensorDictSequential(*actors.values())
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=config.frames_per_batch,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    stats = EpisodeStats(agents, config.num_envs)
+    dist = {a: steps_to_acceptance(base.core.runtimes[a].compiled) for a in agents}
+
+    def checkpoint() -> None:
+        if path is None:
+            return
+        _save_atomic(path, {
+            "version": CHECKPOINT_VERSION,
+            "key": key,
+            "frames": frames,
+            "iteration": iteration,
+            "wall_time": wall,
+            "history": history,
+            "actors": {a: actors[a].state_dict() for a in agents},
+            "critics": {a: critics[a].state_dict() for a in agents},
+            "optimizers": {a: optims[a].state_dict() for a in agents},
+            "obs_norm": {a: norm[a] for a in agents},
+            "rng": {"torch": torch.get_rng_state(), "env": base.core.generator.get_state()},
+        })  # fmt: skip
+
+    start = time.perf_counter() - wall
+    mark = time.perf_counter()
+    try:
+        for data in collector:
+            collected = time.perf_counter()
+            metrics = stats(data)  # of the environment's own reward
+            for a in agents:
+                if config.progress_bonus:
+                    reward = data.get(("next", a, "reward"))
+                    data.set(
+                        ("next", a, "reward"),
+                        reward + progress_shaping(data, a, dist[a], config.progress_bonus),
+                    )
+                metrics[a].update(_update(losses[a], optims[a], data, a, config))
+            collector.update_policy_weights_()
+            frames += data.numel()
+            iteration += 1
+            now = time.perf_counter()
+            wall = now - start
+            record = {
+                "iteration": iteration,
+                "frames": frames,
+                "wall_time": wall,
+                "fps": data.numel() / (now - mark),
+                "collect_time": collected - mark,
+                "update_time": now - collected,
+                "agents": metrics,
+            }
+            history.append(record)
+            done = frames >= config.frames
+            if done or iteration % config.checkpoint_every == 0:
+                checkpoint()
+            if on_iteration is not None:
+                on_iteration(record)
+            if done:
+                break
+            mark = time.perf_counter()
+    finally:
+        collector.shutdown()
+    return result()
+
+
+def _update(loss: ClipPPOLoss, optim: torch.optim.Optimizer, data: TensorDictBase, agent: str,
+            config: PPOConfig) -> dict:  # fmt: skip
+    """GAE, then `epochs` passes of minibatch PPO for one agent; returns the mean loss terms."""
+    with torch.no_grad():
+        loss.value_estimator(
+            data, params=loss.critic_network_params, target_params=loss.target_critic_network_params
+        )
+    acted = data.get((agent, "mask")).reshape(-1)
+    flat = data.select(agent, ("next", agent)).reshape(-1)[acted]
+    terms: dict[str, list[float]] = {}
+    params = list(loss.parameters())
+    for _ in range(config.epochs):
+        for idx in torch.randperm(len(flat)).split(config.minibatch):
+            out = loss(flat[idx])
+            total = out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
+            optim.zero_grad()
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            optim.step()
+            for name in LOSS_TERMS:
+                value = out.get(name, None)
+                if value is not None:
+                    terms.setdefault(name, []).append(float(value.detach().mean()))
+    return {name: sum(v) / len(v) for name, v in terms.items()}

@@ -1,0 +1,245 @@
+"""cook_serve-v0: a Jaco cooks a hot dog and a Baxter serves it, in one robosuite/MuJoCo simulation.
+
+The benchmark's main world (Li, Serlin, Yang and Belta 2019, Fig. 1–3), as a PettingZoo
+``ParallelEnv``: ``tltl_bench.envs.make("cook_serve-v0", **options)``. Each agent has its own
+specification, FSPA reward and CBF shield (`tltl_bench.envs.core.SpecCore`).
+
+.. image:: (a video of an expert episode will go here)
+
+The scene
+---------
+Composed the robosuite way (`scene.py`): robosuite's ``TableArena`` (the counter, 0.8 × 1.3 m, top at
+z = 0.8) + a robosuite ``Jaco`` (x < 0, facing +x) and a robosuite ``Baxter`` (x > 0, facing −x) + the
+objects: a **grill** (a fixed 0.20 × 0.24 × 0.06 m box with a hot plate; ``assets/grill.xml``) whose
+**switch** is a dial on its front panel, turning on a real MuJoCo hinge joint (the grill is on when the
+hinge angle is > π/6), a **sausage** (a 3 × 10 × 3 cm box: a cylinder would roll away), a **bun** on
+the **red plate**, a **ketchup** bottle, the **blue plate** (the sausage starts on it) and the **green
+plate** (the customer's), and the **serve region** (the yellow rectangle on Baxter's right). Each robot's
+**home** is its end-effector position at its initial pose. Both robots run robosuite's ``BASIC``
+composite controller with an ``OSC_POSE`` arm controller in the world frame (robosuite's default gains:
+kp = 150, critically damped; ``config/*_osc_pose.json``); control at 20 Hz over 2 ms physics steps.
+
+**Baxter serves with its right arm.** Its left arm is tucked by its side at reset and receives a zero
+OSC command every step (hold the current pose), its gripper open; it takes no part in the task.
+
+Agents
+------
+``jaco`` (cooks, ``tasks/cook.tltl``) and ``baxter`` (serves, ``tasks/serve.tltl``); both include
+``tasks/kitchen.kb`` (shared predicates, templates, facts and safety rules).
+
+Spaces
+------
+Action (each agent, float32, [−1, 1]⁷): end-effector linear velocity (3), angular velocity (3), gripper
+(1), the paper's action. Linear and angular parts are robosuite OSC deltas in the world frame (at most
+5 cm and 0.5 rad of goal offset per step); the gripper part moves the gripper state g ∈ [0, 1]
+(0 open, 1 closed) by 0.25·a per step, and the robot's fingers close while g ≥ ½ and open below.
+The shield corrects the linear velocity and gripper dimensions (0, 1, 2, 6).
+
+Observation (each agent, float32, in [−3, 3]): its own end-effector position (3), quaternion (w, x, y, z)
+(4), velocity (3) and g (1); the other robot's end-effector position (3) and g (1); the switch angle (1)
+and knob position (3); the centres of the sausage, bun, ketchup, red, blue and green plates (18); the
+bottle's quaternion (4); the ketchup stand (3); cooking and ketchup progress (cook_time / T and
+ketchup_time / k, at most 2) (2); hot dog ready (1); customer present (1); what it holds, one-hot over
+the six objects (6): 54 numbers; followed by the one-hot FSPA state (appended by the core).
+
+The world state (`state.KitchenState`) and the predicates (`predicates.py`) are documented there;
+``tasks/kitchen.kb`` declares every predicate with its meaning.
+
+Modelling rules
+---------------
+Where robosuite physics would make a step of the task unreasonable for a benchmark, the world applies a
+rule instead; these are all of them.
+
+1. **Grasp = weld.** When an agent's gripper state g rises through ½ (the gripper closes) and one of the
+   objects it may hold lies within 4.5 cm of its grip site (its grasp point: the sausage's centre, the
+   bottle's neck 3 cm above its centre, a point 3.6 cm above the red plate's rim on Baxter's side, where
+   Baxter's fingers clear the counter), the nearest one is welded
+   to the gripper (a MuJoCo weld equality, in their relative pose at that moment). When g falls through
+   ½ the welds are released and the object falls under physics. Jaco may hold the sausage and the
+   ketchup, Baxter the red plate; an object held by the other agent (or carried on its plate) cannot be
+   taken. One object in hand at a time (a closing gripper that holds something grasps nothing new).
+2. **Fingers pass through the free objects.** The grippers' bodies do not collide with the sausage,
+   bun, bottle or plates, so an approach never pushes them away; held objects collide with everything
+   else (the grill, the counter, the bun). Robot links other than the grippers collide as usual.
+3. **A plate carries what lies on it.** When Baxter grasps the red plate, the bun (if on the plate) and
+   the sausage (if on the bun or the plate) are welded to the plate and released with it.
+4. **The switch toggles.** When Jaco's gripper closes within 4.5 cm of the switch dial's centre, the
+   switch toggles: the rest angle of its hinge's spring moves to π/3 (on) or 0 (off) and the dial turns
+   there in about two steps. The dial and its panel collide with nothing (fingers closing on them must
+   not jam them). The grill is on while the hinge angle is > π/6. The dial's centre stays put as it
+   turns, so ``Reached(switch)`` holds through the toggle.
+5. **Cooking is a timer.** ``cook_time`` counts the steps in which the sausage lies on the grill's plate
+   (``On(sausage, grill)``, not held) while the grill is on; the sausage is cooked once ``cook_time ≥
+   cook_steps`` (40 steps, 2 s; the paper waits 5 minutes).
+6. **Ketchup flows while the bottle is held over the bun.** ``ketchup_time`` counts the steps in which
+   Jaco holds the bottle with ``Over(ketchup, bun)`` (3–15 cm above the bun, within 4 cm horizontally)
+   and the bottle is tilted at least ``ketchup_tilt`` from upright (default 0: holding it there is
+   enough); ketchup is applied once ``ketchup_time ≥ ketchup_steps`` (10).
+7. **The hot-dog detector** reports a ready hot dog (``hotdog_ready`` = 1, latched) once a cooked sausage
+   lies on the bun, not held, with ketchup applied.
+8. **The customer** puts the green plate down in the customer half of the serve region at a random step
+   (uniform in ``customer_steps``, default [50, 400]); before that the plate waits at the far corner of
+   Jaco's side. ``CustomerPresent`` is the green plate's signed distance into the serve region.
+9. **Served** is ``On(red, serve)``: the red plate's centre within 5 cm of the serving spot, resting.
+
+Safety rules (``tasks/kitchen.kb``, guarded by the shield): each end effector stays in its safe box
+(Jaco x ∈ [−0.45, 0.25], y ∈ [−0.62, 0.45]; Baxter x ∈ [−0.20, 0.45], y ∈ [−0.25, 0.62]; both
+z ∈ [0.805, 1.25–1.30]), outside the grill's collision ellipsoid (centre 3 cm above the grill's base,
+semi-axes 13 × 15 × 3 cm), and more than 15 cm from the other robot's end effector. Baxter's task adds:
+do not reach the red plate before a hot dog is ready and a customer is present.
+
+The shield's model
+------------------
+The CBF shield predicts each agent's next state with the paper's linear end-effector model (Eq. 15):
+``p' = p + damping·dt·v + gain·a_v`` (v the end-effector velocity; ``gain``, ``damping`` fitted to the
+robosuite controllers by ``calibrate.py``, stored in ``config/dynamics.json``: rms error 0.7 mm per
+step, at most about 5 mm), ``g' = clip(g + 0.25·a_g, 0, 1)``; held objects move with the gripper.
+Orientation is not predicted (the angular velocity is not shielded). Because the model is not exact,
+the shield keeps every barrier above a margin of 1 cm rather than 0 (``shield_options={"margin": ...}``
+changes it): pushed at full speed into the safe box's faces, the grill and the other robot for 200
+steps, neither robot crossed a barrier with it, and with 5 mm both did, by under 1 mm.
+
+Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
+--------------------------------------------------------
+    shield (bool, True): the CBF shield corrects each agent's action so that no trap edge can fire.
+    knowledge (bool, True): use the knowledge base (facts prune the FSPA, rules become G(rule)).
+    horizon (int, 800): steps before truncation (the same for both agents; Baxter waits for Jaco).
+    alpha (float, 0.5): the CBF rate α.
+    randomize (bool, True): at each reset, draw the red, blue and green plates and the ketchup uniformly
+        in their ranges (without overlaps), the customer's arrival step and spot; else nominal values.
+    cook_steps (int, 40), ketchup_steps (int, 10), customer_steps ((int, int), (50, 400)): timing.
+    ketchup_tilt (float, 0.0): the tilt the bottle needs for ketchup to flow (radians).
+    render_mode (None | "rgb_array"): ``render()`` returns an (H, W, 3) uint8 image, rendered offscreen
+        (headless: MuJoCo's EGL by default, or OSMesa with ``MUJOCO_GL=osmesa``).
+    render_size ((int, int), (240, 320)): (height, width) of rendered images.
+    cook_spec, serve_spec (path, None): other spec files for the agents.
+    shield_options (dict, None): extra `ShieldConfig` fields (default margin 0.01, see above).
+    batched (bool, False): return the `SpecCore` (N = 1) instead of the PettingZoo env (for
+        ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). ``num_envs`` must be 1: one
+        robosuite simulation per environment.
+
+Seeding: ``reset(seed=s)`` seeds the layout draws (a torch generator) and the action spaces; two runs
+with one seed and the same actions are identical. ``reset(options={"fspa_state": {...}})`` starts an
+agent in a given FSPA state, but does not yet make the world consistent with that stage.
+
+Termination: an agent terminates when its FSPA accepts, or at its trap (a safety violation: without the
+shield the reward of that step is its most negative barrier value); both truncate at the horizon.
+
+Speed: robosuite's physics and controllers take most of a step. `KitchenParallelEnv` runs torch on one
+intra-op thread inside ``reset`` and ``step`` (one-row tensors gain nothing from threads, and on a busy
+machine an OpenMP region can stall for milliseconds), and the world answers the shield's linearisation
+with one batched evaluation (`predicates.linearised`). ``benchmarks/bench_kitchen.py`` measures the
+ratio to bare robosuite and the cost of each part.
+
+Version history
+---------------
+v0: first release (scene, predicates, specs, shield model; the scripted expert is still to come).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from pathlib import Path
+from typing import ClassVar
+
+import torch
+
+from tltl_bench.envs.pettingzoo import SpecParallelEnv
+from tltl_bench.envs.registry import register
+
+ENV_ID = "cook_serve-v0"
+SHIELD_MARGIN = 0.01
+"""The shield keeps every barrier above 1 cm (the linear model's one-step error reaches about 5 mm)."""
+
+
+@register(ENV_ID)
+def make_cook_serve(
+    shield: bool = True,
+    knowledge: bool = True,
+    horizon: int = 800,
+    alpha: float = 0.5,
+    randomize: bool = True,
+    cook_steps: int | None = None,
+    ketchup_steps: int | None = None,
+    customer_steps: tuple[int, int] | None = None,
+    ketchup_tilt: float = 0.0,
+    render_mode: str | None = None,
+    render_size: tuple[int, int] = (240, 320),
+    cook_spec: str | Path | None = None,
+    serve_spec: str | Path | None = None,
+    shield_options: dict | None = None,
+    num_envs: int = 1,
+    batched: bool = False,
+):
+    """Make cook_serve-v0 (see the module docstring for every option)."""
+    if num_envs != 1:
+        raise ValueError(
+            f"cook_serve-v0 runs one robosuite simulation per environment (num_envs=1), got num_envs={num_envs}; "
+            "run several environments in several processes"
+        )
+    from tltl_bench.envs.core import SpecCore
+    from tltl_bench.envs.kitchen.layout import Layout
+    from tltl_bench.envs.kitchen.world import KitchenWorld
+    from tltl_bench.envs.nav2d import task_path
+    from tltl_bench.logic.spec import load_spec
+
+    specs = {
+        "jaco": load_spec(cook_spec or task_path("cook.tltl"), require_task=True),
+        "baxter": load_spec(serve_spec or task_path("serve.tltl"), require_task=True),
+    }
+    changes = {"cook_steps": cook_steps, "ketchup_steps": ketchup_steps, "customer_steps": customer_steps}
+    layout = dataclasses.replace(Layout(), **{k: v for k, v in changes.items() if v is not None})
+    keys = {a: spec.predicate_keys(with_knowledge=True) for a, spec in specs.items()}
+    world = KitchenWorld(
+        keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size
+    )
+    core = SpecCore(
+        world,
+        specs,
+        shield=shield,
+        knowledge=knowledge,
+        horizon=horizon,
+        alpha=alpha,
+        shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
+    )
+    if batched:
+        return core
+    return KitchenParallelEnv(core, render_mode=render_mode, name="cook_serve_v0")
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run torch on one intra-op thread inside the block, then restore the caller's setting.
+
+    The world's tensors have one row: parallel kernels gain nothing, and on a busy machine an OpenMP
+    region can stall for a scheduler slice (a (1, 70, 12) ``min(dim=-1)`` took 12 ms on two threads and
+    11 µs on one). Switching costs about 30 µs a step.
+    """
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+class KitchenParallelEnv(SpecParallelEnv):
+    """`SpecParallelEnv` over the kitchen: single-threaded torch inside `reset` and `step`, and `close()`
+    closes the robosuite simulation."""
+
+    metadata: ClassVar[dict] = {**SpecParallelEnv.metadata, "name": "cook_serve_v0", "render_fps": 20}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        with single_threaded():
+            return super().reset(seed=seed, options=options)
+
+    def step(self, actions: dict):
+        with single_threaded():
+            return super().step(actions)
+
+    def close(self) -> None:
+        self.core.world.close()

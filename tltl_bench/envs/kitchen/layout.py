@@ -1,0 +1,119 @@
+"""Geometry and timing of the kitchen: where everything stands, how far things reach, how long things take.
+
+Plain data (no simulator, no torch), shared by the robosuite scene, the world's modelling rules and the
+predicate library, so that any backend of this world reads the same numbers. World frame: metres, x from
+Jaco's side of the counter (x < 0) towards Baxter's (x > 0), z up; the counter top is at z = 0.8.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+OBJECTS: tuple[str, ...] = ("sausage", "bun", "ketchup", "red", "blue", "green")
+"""The free objects, in the order of `KitchenState.obj_pos` (red, blue, green are the plates)."""
+
+AGENTS: tuple[str, ...] = ("jaco", "baxter")
+FACES: tuple[str, ...] = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
+
+Vec3 = tuple[float, float, float]
+Range = tuple[tuple[float, float], tuple[float, float]]  # ((x_lo, x_hi), (y_lo, y_hi))
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box (the safe region of an end effector)."""
+
+    lo: Vec3
+    hi: Vec3
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Every number of the kitchen (see the module docstring for the frame).
+
+    Attributes:
+        table_size, table_top: the counter (full size) and the height of its top.
+        jaco_base, baxter_base: robot base positions; Baxter faces -x (yaw π).
+        grill_pos: the grill's base (its body is a 0.20 × 0.24 × 0.06 box on the counter).
+        grill_top: height of the grill's hot plate.
+        grill_ellipsoid: centre offset from `grill_pos` and semi-axes of the grill's collision region.
+        switch_on_angle, switch_threshold: the switch's on position and the on/off threshold (π/6).
+        sausage_radius, sausage_half_length, bun_half, ketchup_radius, ketchup_half_height,
+        plate_radius, plate_half_height: object sizes.
+        red_range, blue_range, ketchup_range, green_park_range: reset ranges of the object centres
+            ((x_lo, x_hi), (y_lo, y_hi)); the bun starts on the red plate, the sausage on the blue one.
+        serve_centre, serve_half: the serve region (a rectangle on the counter).
+        serve_spot: where the red plate is served; customer_range: where the customer puts the green plate.
+        safe_box: per agent, the end effector's safe region.
+        reach_radius, home_radius, grasp_radius: Reached(o) radius, Reached(home) radius, and the radius
+            within which closing the gripper grasps an object (≥ reach_radius, so that Gripped implies
+            a grasp when the gripper closed there).
+        apart_margin: the robots' end effectors stay farther apart than this.
+        gripper_rate: g changes by this much per step at full gripper action.
+        cook_steps, ketchup_steps: the cooking time and the ketchup time, in steps.
+        customer_steps: the customer's arrival step is uniform in this range.
+        baxter_left_qpos: the pose of Baxter's idle left arm (tucked by its side).
+    """
+
+    table_size: Vec3 = (0.8, 1.3, 0.05)
+    table_top: float = 0.8
+    jaco_base: Vec3 = (-0.56, -0.25, 0.0)
+    baxter_base: Vec3 = (0.70, 0.0, 0.0)
+    grill_pos: Vec3 = (0.0, -0.40, 0.8)
+    grill_top: float = 0.866
+    grill_ellipsoid: tuple[Vec3, Vec3] = ((0.0, 0.0, 0.03), (0.13, 0.15, 0.03))
+    switch_on_angle: float = math.pi / 3
+    switch_threshold: float = math.pi / 6
+    sausage_radius: float = 0.015
+    sausage_half_length: float = 0.05
+    bun_half: Vec3 = (0.03, 0.06, 0.015)
+    ketchup_radius: float = 0.025
+    ketchup_half_height: float = 0.07
+    plate_radius: float = 0.08
+    plate_half_height: float = 0.006
+    red_range: Range = ((-0.06, 0.06), (-0.02, 0.10))
+    blue_range: Range = ((-0.30, -0.20), (-0.12, -0.02))
+    ketchup_range: Range = ((-0.32, -0.18), (0.14, 0.28))
+    green_park_range: Range = ((-0.32, -0.22), (0.44, 0.54))
+    serve_centre: tuple[float, float] = (0.18, 0.42)
+    serve_half: tuple[float, float] = (0.11, 0.19)
+    serve_spot: tuple[float, float] = (0.18, 0.32)
+    customer_range: Range = ((0.14, 0.22), (0.50, 0.54))
+    safe_box: dict[str, Box] = field(
+        default_factory=lambda: {
+            "jaco": Box((-0.45, -0.62, 0.805), (0.25, 0.45, 1.25)),
+            "baxter": Box((-0.20, -0.25, 0.805), (0.45, 0.62, 1.30)),
+        }
+    )
+    reach_radius: float = 0.03
+    home_radius: float = 0.05
+    grasp_radius: float = 0.045
+    apart_margin: float = 0.15
+    gripper_rate: float = 0.25
+    cook_steps: int = 40
+    ketchup_steps: int = 10
+    customer_steps: tuple[int, int] = (50, 400)
+    baxter_left_qpos: tuple[float, ...] = (1.2, -0.8, 0.0, 2.0, 0.0, 0.6, 0.0)
+
+    # -- derived points ------------------------------------------------------------------------------
+    @property
+    def grill_centre(self) -> Vec3:
+        """The middle of the grill's hot plate, where a sausage lies (its centre height)."""
+        x, y, _ = self.grill_pos
+        return (x, y, self.grill_top + self.sausage_radius)
+
+    @property
+    def plate_z(self) -> float:
+        """Height of a plate's centre resting on the counter."""
+        return self.table_top + self.plate_half_height
+
+    @property
+    def bun_z(self) -> float:
+        """Height of the bun's centre resting on a plate."""
+        return self.table_top + 2 * self.plate_half_height + self.bun_half[2]
+
+    @property
+    def ketchup_z(self) -> float:
+        """Height of the ketchup bottle's centre standing on the counter."""
+        return self.table_top + self.ketchup_half_height

@@ -1,0 +1,374 @@
+"""The kitchen's predicate library: small torch functions of a batch of `KitchenState`s.
+
+Each predicate instance (``Reached(sausage)``, ``SafeBox(zmin)``, ``GripperOpen``) is a bounded
+robustness value per environment, evaluated for one agent (its own end effector, gripper and home), and
+is true when > 0. A predicate is **actionable** when the agent can raise its value by acting (reaching,
+grasping, carrying, flipping the switch) and non-actionable when only the environment moves it (time,
+the customer, the hot-dog detector); see METHOD.md, "Reward". The library imports only torch, so any
+backend of this world (the robosuite one of `cook_serve-v0`, a batched path backend) can use it.
+
+Values and bounds (every value is clamped to [−BOUND, BOUND] = [−2, 2]):
+
+================================  =========================================================  ==========
+predicate                         value (p = the agent's end effector, g its gripper)          actionable
+================================  =========================================================  ==========
+Reached(t), t ∈ sausage, ketchup, r − ‖p − point(t)‖, r = 3 cm (5 cm for home); point: the       yes
+switch, red, home                 sausage's centre, the bottle's neck, the switch knob, the
+                                  red plate's rim on Baxter's side, the agent's home
+GripperOpen / GripperClosed       0.2 − g / g − 0.8                                           yes
+Holding(o)                        +0.5 if o is held by this agent, −0.5 otherwise              no
+On(o, place)                      min(r_xy − ‖Δxy‖, 2.5 cm − |Δz|) between o's centre and      yes
+                                  where it rests on the place (r_xy: grill 6 cm, bun 3 cm,
+                                  stand 4 cm, serving spot 5 cm)
+Over(ketchup, bun)                min(4 cm − ‖Δxy‖, h − 3 cm, 15 cm − h), h the bottle's       yes
+                                  bottom above the bun's top
+SwitchOn                          (angle − π/6) / (π/6), clamped to [−1, 1]                    yes
+Cooked                            (cook_time − T + ½) / T, clamped to [−1, 1]                  no
+KetchupApplied                    (ketchup_time − k + ½) / k, clamped to [−1, 1]               no
+HotDogReady                       hotdog_ready − ½                                             no
+CustomerPresent                   min over the serve rectangle's edges of the green plate's    no
+                                  signed distance to it
+SafeBox(f), f ∈ xmin … zmax       signed distance of p to face f of the agent's safe box       yes
+AwayFromGrill                     min(a)·(‖(p − c)/a‖ − 1), the grill's collision ellipsoid    yes
+Apart                             ‖p − p_other‖ − 15 cm                                        yes
+================================  =========================================================  ==========
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import torch
+
+from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, Layout
+from tltl_bench.envs.kitchen.state import KitchenState, Prediction
+
+BOUND = 2.0
+
+Family = Callable[["PredicateLibrary", KitchenState, str, Sequence[tuple[str, ...]]], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class PredicateFamily:
+    """A predicate name with its parameters, domain, actionability and batched function.
+
+    Attributes:
+        name: the predicate's name in spec files.
+        params: parameter names (its arity).
+        domain: every allowed argument tuple.
+        actionable: the agent can raise its value.
+        fn: ``fn(library, state, agent, args_list) -> (N, len(args_list))``.
+    """
+
+    name: str
+    params: tuple[str, ...]
+    domain: tuple[tuple[str, ...], ...]
+    actionable: bool
+    fn: Family
+
+
+FAMILIES: dict[str, PredicateFamily] = {}
+
+
+def family(name: str, params: tuple[str, ...] = (), domain=((),), actionable: bool = True):
+    """Register a predicate family (a decorator)."""
+
+    def wrap(fn: Family) -> Family:
+        FAMILIES[name] = PredicateFamily(name, params, tuple(tuple(d) for d in domain), actionable, fn)
+        return fn
+
+    return wrap
+
+
+_KEY = re.compile(r"^\s*([A-Za-z_]\w*)\s*(?:\((.*)\))?\s*$")
+
+
+def parse_key(key: str) -> tuple[str, tuple[str, ...]]:
+    """``"On(sausage, grill)"`` → ``("On", ("sausage", "grill"))``."""
+    m = _KEY.match(key)
+    if m is None:
+        raise ValueError(f"not a predicate instance: {key!r}")
+    args = tuple(a.strip() for a in m.group(2).split(",")) if m.group(2) else ()
+    return m.group(1), args
+
+
+def format_key(name: str, args: tuple[str, ...]) -> str:
+    return f"{name}({', '.join(args)})" if args else name
+
+
+def all_keys() -> tuple[str, ...]:
+    """Every predicate instance of the library."""
+    return tuple(format_key(f.name, args) for f in FAMILIES.values() for args in f.domain)
+
+
+def is_actionable(key: str) -> bool:
+    return FAMILIES[parse_key(key)[0]].actionable
+
+
+class PredicateLibrary:
+    """The predicates of the kitchen with its geometry, evaluated in batches.
+
+    Args:
+        layout: the kitchen's geometry and timing.
+        homes: each agent's home position (its end effector at the initial pose).
+        dtype: the tensors' dtype.
+    """
+
+    def __init__(self, layout: Layout, homes: Mapping[str, Sequence[float]], dtype=torch.float32) -> None:
+        self.layout = layout
+        self.dtype = dtype
+        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
+        self.home = {a: t(list(homes[a])) for a in AGENTS}
+        self.box_lo = {a: t(layout.safe_box[a].lo) for a in AGENTS}
+        self.box_hi = {a: t(layout.safe_box[a].hi) for a in AGENTS}
+        off, axes = layout.grill_ellipsoid
+        self.grill_c = t([layout.grill_pos[i] + off[i] for i in range(3)])
+        self.grill_axes = t(axes)
+        self.grill_scale = float(min(axes))
+        self.grill_rest = t(layout.grill_centre)
+        self.serve_rest = t([*layout.serve_spot, layout.plate_z])
+        self.serve_c = t(layout.serve_centre)
+        self.serve_half = t(layout.serve_half)
+        self.obj_index = {o: i for i, o in enumerate(OBJECTS)}
+        self.red_rim = t([layout.plate_radius - 0.01, 0.0, 0.036])
+        self.on_bun = t([0.0, 0.0, layout.bun_half[2] + layout.sausage_radius])
+
+    def plan(self, keys: Sequence[str]) -> PredicatePlan:
+        """An evaluator of `keys`, in that order (raises KeyError naming an unknown instance)."""
+        return PredicatePlan(self, keys)
+
+    def evaluate(self, state: KitchenState, agent: str, keys: Sequence[str]) -> torch.Tensor:
+        """(N, len(keys)) the predicates' values for `agent` (builds a plan; reuse `plan` in loops)."""
+        return self.plan(keys)(state, agent)
+
+
+class PredicatePlan:
+    """The predicates `keys` grouped by family: one batched call per family, then one column gather."""
+
+    def __init__(self, library: PredicateLibrary, keys: Sequence[str]) -> None:
+        self.library = library
+        self.keys = tuple(keys)
+        groups: dict[str, list[tuple[str, ...]]] = {}
+        where: list[tuple[str, int]] = []
+        for key in self.keys:
+            name, args = parse_key(key)
+            fam = FAMILIES.get(name)
+            if fam is None or args not in fam.domain:
+                known = ", ".join(all_keys())
+                raise KeyError(f"the kitchen has no predicate {key!r}; it has: {known}")
+            group = groups.setdefault(name, [])
+            if args not in group:
+                group.append(args)
+            where.append((name, group.index(args)))
+        self.groups = [(FAMILIES[n], tuple(a)) for n, a in groups.items()]
+        offset, start = 0, {}
+        for fam, args in self.groups:
+            start[fam.name] = offset
+            offset += len(args)
+        self.columns = torch.tensor([start[n] + i for n, i in where], dtype=torch.long)
+        self.actionable = tuple(FAMILIES[parse_key(k)[0]].actionable for k in self.keys)
+
+    def __call__(self, state: KitchenState, agent: str) -> torch.Tensor:
+        parts = [fam.fn(self.library, state, agent, args) for fam, args in self.groups]
+        values = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        return values.index_select(1, self.columns).clamp(-BOUND, BOUND)
+
+
+class _WithJacobian(torch.autograd.Function):
+    """Values (N, P) whose gradient with respect to the action (N, A) is a given Jacobian (N, P, A)."""
+
+    @staticmethod
+    def forward(ctx, action, values, jacobian):
+        ctx.save_for_backward(jacobian)
+        return values.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        (jacobian,) = ctx.saved_tensors
+        return torch.bmm(grad[:, None, :], jacobian)[:, 0], None, None
+
+
+FD_STEP = 1e-3
+"""The central-difference step of `linearised`: 1 mm of end-effector displacement, 0.001 of gripper."""
+
+
+def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
+    """The predicates at a predicted state, as one autograd node over the action.
+
+    `tltl_bench.rl.shield.linearize` takes one backward pass per predicate; through the ordinary graph
+    each pass walks every family's operations (≈ 1 ms each here). Instead, the Jacobian with respect to
+    z = (Δp, g') (see `Prediction`) is taken by central differences, all in one batched evaluation of
+    the plan (the state and 8 copies with z ± `FD_STEP` along each axis), and chained to the action;
+    the result is a single node whose backward is a (P × A) product. The values are exact; the
+    derivatives are exact for the affine predicates (the safe box, the gripper, each face of `On`) up to
+    float32 rounding (≈ 1e-4), within O(FD_STEP²) for the distances, and an average of the one-sided
+    slopes within `FD_STEP` of a kink (a min, an |·|).
+    """
+    pred: Prediction = state.origin
+    base, n, p = pred.base, state.num_envs, len(plan.keys)
+    with torch.no_grad():
+        z = torch.cat([state.eef_pos[agent] - base.eef_pos[agent], state.gripper[agent][:, None]], dim=1)
+        step = torch.eye(4, dtype=z.dtype) * FD_STEP
+        offsets = torch.cat([torch.zeros(1, 4, dtype=z.dtype), step, -step])  # (9, 4)
+        zs = (z[:, None, :] + offsets[None]).reshape(n * 9, 4)
+        if n == 1:  # a view, not a copy
+            rep = base.map(lambda x: x.expand(9, *x.shape[1:]))
+        else:
+            rep = base.map(lambda x: x.repeat_interleave(9, dim=0))
+        copies = replace(
+            rep,
+            eef_pos={**rep.eef_pos, agent: rep.eef_pos[agent] + zs[:, :3]},
+            gripper={**rep.gripper, agent: zs[:, 3]},
+            obj_pos=rep.obj_pos + rep.attached[agent][..., None] * zs[:, None, :3],
+        )
+        values = plan(copies, agent).reshape(n, 9, p)
+        jz = ((values[:, 1:5] - values[:, 5:9]) / (2 * FD_STEP)).transpose(1, 2)  # (N, P, 4)
+        a_dim = pred.action.shape[1]
+        jac = torch.zeros(n, p, a_dim, dtype=jz.dtype)
+        jac[..., :3] = pred.gain * jz[..., :3]
+        jac[..., 6] = pred.grip_slope.detach()[:, None] * jz[..., 3]
+    return _WithJacobian.apply(pred.action, values[:, 0], jac)
+
+
+# -- geometry helpers -----------------------------------------------------------------------------------
+def _z_axis(quat: torch.Tensor) -> torch.Tensor:
+    """(..., 3) the body z axis of unit quaternions (w, x, y, z)."""
+    w, x, y, z = quat.unbind(-1)
+    return torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=-1)
+
+
+def _other(agent: str) -> str:
+    return AGENTS[1 - AGENTS.index(agent)]
+
+
+def _point(lib: PredicateLibrary, state: KitchenState, agent: str, target: str) -> torch.Tensor:
+    if target == "home":
+        return lib.home[agent].expand(state.num_envs, 3)
+    if target == "switch":
+        return state.knob_pos
+    if target == "sausage":
+        return state.obj("sausage")
+    if target == "ketchup":  # the neck: 3 cm above the centre along the bottle's axis
+        k = lib.obj_index["ketchup"]
+        return state.obj_pos[:, k] + 0.03 * _z_axis(state.obj_quat[:, k])
+    if target == "red":  # the rim on Baxter's side (+x), just above the plate
+        return state.obj("red") + lib.red_rim
+    raise KeyError(target)
+
+
+# -- the families -------------------------------------------------------------------------------------
+@family("Reached", ("target",), domain=[("sausage",), ("ketchup",), ("switch",), ("red",), ("home",)])
+def reached(lib, state, agent, args):
+    p = state.eef_pos[agent]
+    targets = torch.stack([_point(lib, state, agent, a[0]) for a in args], dim=1)  # (N, M, 3)
+    radius = torch.tensor(
+        [lib.layout.home_radius if a[0] == "home" else lib.layout.reach_radius for a in args], dtype=lib.dtype
+    )
+    return radius - torch.linalg.vector_norm(targets - p[:, None, :], dim=-1)
+
+
+@family("GripperOpen")
+def gripper_open(lib, state, agent, args):
+    return (0.2 - state.gripper[agent])[:, None]
+
+
+@family("GripperClosed")
+def gripper_closed(lib, state, agent, args):
+    return (state.gripper[agent] - 0.8)[:, None]
+
+
+@family("Holding", ("object",), domain=[("sausage",), ("ketchup",), ("red",)], actionable=False)
+def holding(lib, state, agent, args):
+    idx = torch.tensor([lib.obj_index[a[0]] for a in args])
+    return torch.where(state.held[agent][:, None] == idx[None], 0.5, -0.5).to(lib.dtype)
+
+
+_ON_RADIUS = {"grill": 0.06, "bun": 0.03, "stand": 0.04, "serve": 0.05}
+_ON_TOL_Z = 0.025
+
+
+def _rest(lib: PredicateLibrary, state: KitchenState, obj: str, place: str) -> torch.Tensor:
+    """(N, 3) where the centre of `obj` is when it rests on `place`."""
+    n = state.num_envs
+    if place == "grill":
+        return lib.grill_rest.expand(n, 3)
+    if place == "bun":
+        return state.obj("bun") + lib.on_bun
+    if place == "stand":
+        return state.stand_pos
+    if place == "serve":
+        return lib.serve_rest.expand(n, 3)
+    raise KeyError(place)
+
+
+@family("On", ("object", "place"), domain=[("sausage", "grill"), ("sausage", "bun"), ("ketchup", "stand"), ("red", "serve")])  # fmt: skip
+def on(lib, state, agent, args):
+    obj = torch.stack([state.obj(o) for o, _ in args], dim=1)
+    rest = torch.stack([_rest(lib, state, o, p) for o, p in args], dim=1)
+    d = obj - rest
+    r = torch.tensor([_ON_RADIUS[p] for _, p in args], dtype=lib.dtype)
+    xy = r - torch.linalg.vector_norm(d[..., :2], dim=-1)
+    z = _ON_TOL_Z - d[..., 2].abs()
+    return torch.minimum(xy, z)
+
+
+@family("Over", ("object", "place"), domain=[("ketchup", "bun")])
+def over(lib, state, agent, args):
+    lay = lib.layout
+    bottle, bun = state.obj("ketchup"), state.obj("bun")
+    xy = 0.04 - torch.linalg.vector_norm(bottle[:, :2] - bun[:, :2], dim=-1)
+    h = (bottle[:, 2] - lay.ketchup_half_height) - (bun[:, 2] + lay.bun_half[2])
+    return torch.minimum(xy, torch.minimum(h - 0.03, 0.15 - h))[:, None]
+
+
+@family("SwitchOn")
+def switch_on(lib, state, agent, args):
+    thr = lib.layout.switch_threshold
+    return ((state.switch_angle - thr) / thr).clamp(-1.0, 1.0)[:, None]
+
+
+def _progress(time: torch.Tensor, total: int) -> torch.Tensor:
+    return ((time - total + 0.5) / total).clamp(-1.0, 1.0)[:, None]
+
+
+@family("Cooked", actionable=False)
+def cooked(lib, state, agent, args):
+    return _progress(state.cook_time, lib.layout.cook_steps)
+
+
+@family("KetchupApplied", actionable=False)
+def ketchup_applied(lib, state, agent, args):
+    return _progress(state.ketchup_time, lib.layout.ketchup_steps)
+
+
+@family("HotDogReady", actionable=False)
+def hotdog_ready(lib, state, agent, args):
+    return (state.hotdog_ready - 0.5)[:, None]
+
+
+@family("CustomerPresent", actionable=False)
+def customer_present(lib, state, agent, args):
+    d = lib.serve_half - (state.obj("green")[:, :2] - lib.serve_c).abs()
+    return d.amin(dim=1, keepdim=True)
+
+
+@family("SafeBox", ("face",), domain=[(f,) for f in FACES])
+def safe_box(lib, state, agent, args):
+    p = state.eef_pos[agent]
+    inner = torch.cat([p - lib.box_lo[agent], lib.box_hi[agent] - p], dim=1)  # xmin ymin zmin xmax ymax zmax
+    order = {"xmin": 0, "ymin": 1, "zmin": 2, "xmax": 3, "ymax": 4, "zmax": 5}
+    return inner[:, [order[a[0]] for a in args]]
+
+
+@family("AwayFromGrill")
+def away_from_grill(lib, state, agent, args):
+    e = (state.eef_pos[agent] - lib.grill_c) / lib.grill_axes
+    return (lib.grill_scale * (torch.linalg.vector_norm(e, dim=1) - 1.0))[:, None]
+
+
+@family("Apart")
+def apart(lib, state, agent, args):
+    d = state.eef_pos[agent] - state.eef_pos[_other(agent)]
+    return (torch.linalg.vector_norm(d, dim=1) - lib.layout.apart_margin)[:, None]
