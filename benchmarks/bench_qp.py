@@ -6,21 +6,21 @@ look like a shield's: project a nominal action u onto the safe set,
 ``min ½‖x - u‖² s.t. Gx ≤ h, lb ≤ x ≤ ub``, with rows drawn so that a known point is feasible.
 
 PIQP is timed with its default settings, one ``qpsolvers.solve_qp`` call per problem, on at most
-256 problems per batch size and scaled up to the batch. The accuracy column compares the
+256 problems per batch size and scaled up to the batch. Both timings are the best of several
+runs. The accuracy column compares the
 batched solution with :func:`tltl_bench.rl.qp.solve_piqp` (PIQP with tight tolerances) on those
 problems. torch's thread count is left at its default.
 """
 
 from __future__ import annotations
 
-import statistics
 import time
 
 import numpy as np
 import qpsolvers
 import torch
 
-from tltl_bench.rl.qp import solve_batch, solve_piqp
+from tltl_bench.rl.qp import QPResult, solve_batch, solve_piqp
 
 N_VARS = 4
 N_ROWS = 6
@@ -38,8 +38,11 @@ def make_problems(rng: np.random.Generator, N: int, n: int, m: int) -> dict[str,
     return {"G": G, "h": h, "lb": lb, "ub": ub, "P_diag": np.ones((N, n)), "q": -u}
 
 
-def time_batched(t: dict[str, torch.Tensor], repeats: int) -> tuple[float, object]:
-    """Median wall time of one solve_batch call over ``repeats`` calls (after a warm-up)."""
+def time_batched(t: dict[str, torch.Tensor], repeats: int) -> tuple[float, QPResult]:
+    """Best wall time of one solve_batch call over ``repeats`` calls (after a warm-up).
+
+    The minimum, not the mean, because on a shared machine the noise only ever adds time.
+    """
     args = (t["G"], t["h"], t["lb"], t["ub"])
     kwargs = {"P_diag": t["P_diag"], "q": t["q"]}
     res = solve_batch(*args, **kwargs)
@@ -48,18 +51,26 @@ def time_batched(t: dict[str, torch.Tensor], repeats: int) -> tuple[float, objec
         start = time.perf_counter()
         res = solve_batch(*args, **kwargs)
         times.append(time.perf_counter() - start)
-    return statistics.median(times), res
+    return min(times), res
 
 
-def time_piqp(p: dict[str, np.ndarray], k: int) -> float:
-    """Mean wall time of one qpsolvers/PIQP call over the first ``k`` problems."""
+def time_piqp(p: dict[str, np.ndarray], k: int, repeats: int = 3) -> float:
+    """Wall time per problem of qpsolvers/PIQP calls in a loop over the first ``k`` problems.
+
+    Best of ``repeats`` passes, for the same reason as in `time_batched`.
+    """
     n = p["lb"].shape[1]
     P = np.eye(n)
     qpsolvers.solve_qp(P, p["q"][0], p["G"][0], p["h"][0], lb=p["lb"][0], ub=p["ub"][0], solver="piqp")
-    start = time.perf_counter()
-    for i in range(k):
-        qpsolvers.solve_qp(P, p["q"][i], p["G"][i], p["h"][i], lb=p["lb"][i], ub=p["ub"][i], solver="piqp")
-    return (time.perf_counter() - start) / k
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(k):
+            qpsolvers.solve_qp(
+                P, p["q"][i], p["G"][i], p["h"][i], lb=p["lb"][i], ub=p["ub"][i], solver="piqp"
+            )
+        best = min(best, time.perf_counter() - start)
+    return best / k
 
 
 def fmt_time(seconds: float) -> str:
@@ -99,7 +110,7 @@ def main() -> None:
         piqp_batch = t_piqp * N
         print(
             f"| {N} | {fmt_time(t_batch)} | {fmt_time(t_batch / N)} | {res.iterations} | {fmt_time(t_piqp)}"
-            f" | {fmt_time(piqp_batch)}{'' if k == N else ' (scaled)'} | {piqp_batch / t_batch:.1f}x"
+            f" | {fmt_time(piqp_batch)}{'' if k == N else ' (scaled)'} | {piqp_batch / t_batch:.2g}x"
             f" | {k} | {err:.1e} |"
         )
 

@@ -44,10 +44,10 @@ _FARKAS_TOL = 1e-8
 # Relative rounding margin of the exact (box) infeasibility certificate.
 _CERT_MARGIN = 1e-9
 
-# Ratio max(z/s) / min(P) beyond which the normal equations are factorised by QR (see `_ipm`).
+# Ratio max(z/s) / min(P) beyond which the normal equations are factorised by QR (see `_factor`).
 _QR_SWITCH = 1e8
 
-# Iterative-refinement steps per Newton solve (see `_ipm`).
+# Iterative-refinement steps of the corrector's Newton solve (see `_newton`).
 _REFINE_STEPS = 1
 
 # Sufficient decrease of the complementarity gap demanded of a step (Armijo-like), and the
@@ -665,7 +665,9 @@ def _gap_poly(
     return mu, g1, g2
 
 
-def _safeguarded_step(alpha0: torch.Tensor, mu: torch.Tensor, g1: torch.Tensor, g2: torch.Tensor) -> torch.Tensor:
+def _safeguarded_step(
+    alpha0: torch.Tensor, mu: torch.Tensor, g1: torch.Tensor, g2: torch.Tensor
+) -> torch.Tensor:
     """Longest step ``α ≤ alpha0`` along which the complementarity gap decreases enough.
 
     Plain Mehrotra can cycle on QPs: unlike in LPs, ``dsᵀdz = dxᵀ P dx ≥ 0`` along a feasible

@@ -57,7 +57,8 @@ class ShieldConfig:
             enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
             and, in floating point, reach it exactly (a robot pressed against a wall).
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
-            batched solver has a fixed per-iteration cost that only pays off for larger batches).
+            batched solver has a fixed cost of a few ms per step, about 40-80 µs per problem for piqp;
+            `make perf` measures the crossover, `benchmarks/bench_qp.py`).
     """
 
     alpha: float = 0.5
@@ -67,7 +68,7 @@ class ShieldConfig:
     clauses: str = "all"
     literals: str = "decisive"
     margin: float = 1e-3
-    piqp_below: int = 8
+    piqp_below: int = 128
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
