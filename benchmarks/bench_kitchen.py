@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from tltl_bench.envs import make  # noqa: E402
 from tltl_bench.envs.kitchen.cook_serve import single_threaded  # noqa: E402
+from tltl_bench.envs.kitchen.predicates import linearised  # noqa: E402
 from tltl_bench.rl.shield import linearize  # noqa: E402
 
 
@@ -83,12 +84,21 @@ def part_costs(env, reps: int = 200) -> dict[str, float]:
         for a in core.agents:
             core.runtimes[a].step(core.q[a], values[a], act[a])
 
-    def shield():
+    lin = {}
+
+    def linearise():
         for a in core.agents:
-            vp, jac = linearize(
+            lin[a] = linearize(
                 lambda s, a=a: world.predicates(a, s), lambda s, u, a=a: world.predict(a, s, u), state, act[a]
             )
-            core.runtimes[a].filter(core.q[a], act[a], values[a], vp, jac)
+
+    def batched_jacobian():
+        for a in core.agents:
+            linearised(world.plans[a], world.predict(a, state, act[a].clone().requires_grad_(True)), a)
+
+    def qp():
+        for a in core.agents:
+            core.runtimes[a].filter(core.q[a], act[a], values[a], *lin[a])
 
     def rules_and_state():
         world._build_state()
@@ -97,7 +107,9 @@ def part_costs(env, reps: int = 200) -> dict[str, float]:
         return {
             "predicates (s_{t+1}, both agents)": _per_call(predicates, reps),
             "FSPA reward + transition": _per_call(reward, reps),
-            "CBF shield (linearise + QP)": _per_call(shield, reps),
+            "CBF shield: linearise (Jacobian of every predicate)": _per_call(linearise, reps),
+            "  of which the world's batched Jacobian": _per_call(batched_jacobian, reps),
+            "CBF shield: QP (correct the action)": _per_call(qp, reps),
             "state read-out": _per_call(rules_and_state, reps),
         }
 

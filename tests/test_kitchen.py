@@ -168,6 +168,19 @@ def rollout(env, seed: int, steps: int):
     return out
 
 
+def test_world_linearize_matches_the_shields(env):
+    env.reset(seed=4)
+    w = env.core.world
+    state = w.get_state()
+    action = torch.rand(1, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    for agent in AGENTS:
+        values, jac = w.linearize(agent, state, action)
+        ref = linearize(
+            lambda s, a=agent: w.predicates(a, s), lambda s, u, a=agent: w.predict(a, s, u), state, action
+        )
+        assert torch.equal(values, ref[0]) and torch.allclose(jac, ref[1])
+
+
 def test_registered_and_parallel_api(env):
     assert "cook_serve-v0" in registered()
     assert env.possible_agents == ["jaco", "baxter"]

@@ -194,17 +194,15 @@ FD_STEP = 1e-3
 """The central-difference step of `linearised`: 1 mm of end-effector displacement, 0.001 of gripper."""
 
 
-def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
-    """The predicates at a predicted state, as one autograd node over the action.
+def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, P) predicate values at a predicted state and (N, P, A) their derivatives by the action.
 
-    `tltl_bench.rl.shield.linearize` takes one backward pass per predicate; through the ordinary graph
-    each pass walks every family's operations (≈ 1 ms each here). Instead, the Jacobian with respect to
-    z = (Δp, g') (see `Prediction`) is taken by central differences, all in one batched evaluation of
-    the plan (the state and 8 copies with z ± `FD_STEP` along each axis), and chained to the action;
-    the result is a single node whose backward is a (P × A) product. The values are exact; the
-    derivatives are exact for the affine predicates (the safe box, the gripper, each face of `On`) up to
-    float32 rounding (≈ 1e-4), within O(FD_STEP²) for the distances, and an average of the one-sided
-    slopes within `FD_STEP` of a kink (a min, an |·|).
+    The state must come from `KitchenState.predict` (its `origin` says how). The Jacobian with respect
+    to z = (Δp, g') (see `Prediction`) is taken by central differences, all in one batched evaluation of
+    the plan (the state and 8 copies with z ± `FD_STEP` along each axis), and chained to the action. The
+    values are exact; the derivatives are exact for the affine predicates (the safe box, the gripper,
+    each face of `On`) up to float32 rounding (≈ 1e-5), within O(FD_STEP²) for the distances, and an
+    average of the one-sided slopes within `FD_STEP` of a kink (a min, an |·|).
     """
     pred: Prediction = state.origin
     base, n, p = pred.base, state.num_envs, len(plan.keys)
@@ -229,7 +227,18 @@ def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Te
         jac = torch.zeros(n, p, a_dim, dtype=jz.dtype)
         jac[..., :3] = pred.gain * jz[..., :3]
         jac[..., 6] = pred.grip_slope.detach()[:, None] * jz[..., 3]
-    return _WithJacobian.apply(pred.action, values[:, 0], jac)
+    return values[:, 0], jac
+
+
+def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
+    """The predicates at a predicted state, as one autograd node over the action (see `jacobian`).
+
+    `tltl_bench.rl.shield.linearize` takes one backward pass per predicate; through the ordinary graph
+    each pass walks every family's operations (≈ 1 ms each here). This node's backward is a (P × A)
+    product with the Jacobian found in one batched evaluation.
+    """
+    values, jac = jacobian(plan, state, agent)
+    return _WithJacobian.apply(state.origin.action, values, jac)
 
 
 # -- geometry helpers -----------------------------------------------------------------------------------

@@ -5,6 +5,11 @@ a reasonable benchmark (grasps weld, the switch toggles, a timer cooks, ketchup 
 held over the bun, the customer arrives at a random step), and exposes the result as a `KitchenState`
 for the predicates, the shield's linear model and the observations. Every rule is documented in the
 environment's page, `tltl_bench.envs.kitchen.cook_serve`.
+
+For the shield, `predicates` recognises a state made by `predict` under an action that requires grad and
+answers with one autograd node whose Jacobian comes from a single batched evaluation
+(`predicates.linearised`); `linearize` returns the same values and Jacobian directly, for a core that
+asks the world instead of looping over predicates.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import torch
 
 from tltl_bench.envs.core import BatchedWorld
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
-from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable, linearised
+from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable, jacobian, linearised
 from tltl_bench.envs.kitchen.scene import CARRIED_BY, CONFIG, GRASPABLE, KitchenScene
 from tltl_bench.envs.kitchen.state import KitchenState
 
@@ -280,6 +285,13 @@ class KitchenWorld(BatchedWorld):
     def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:
         d = self.dynamics[agent]
         return state.predict(agent, action, d.gain, d.damping, d.dt, self.layout.gripper_rate)
+
+    def linearize(
+        self, agent: str, state: KitchenState, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """What `tltl_bench.rl.shield.linearize` computes for this world, without its per-predicate loop:
+        (N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
+        return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
 
     def observe(self, agent: str) -> torch.Tensor:
         """(1, obs_dim): own pose, velocity and gripper; the other robot's position and gripper; the
