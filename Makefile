@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # The CPU build of torch is installed first so that no dependency can pull a (multi-GB) CUDA build.
 TORCH  ?= torch==2.13.0
 
-.PHONY: venv test bench perf lint format clean
+.PHONY: venv system-deps test bench perf lint format clean
 
 venv: $(STAMP)
 
@@ -17,6 +17,20 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	$(PY) -c "import torch; print('torch', torch.__version__)"
 	touch $(STAMP)
+
+# Optional system packages: Graphviz (rendering automata) and headless OpenGL for MuJoCo (EGL, OSMesa).
+# Best effort: needs apt-get and root; without them the tests that need these skip or fall back.
+SYSTEM_PACKAGES := graphviz libegl1 libgl1-mesa-dri libgbm1 libosmesa6
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	  missing=$$(for p in $(SYSTEM_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing: $$missing"; \
+	    apt-get install -y -qq $$missing >/dev/null 2>&1 || \
+	      (apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq $$missing >/dev/null 2>&1) || \
+	      echo "could not install $$missing; the tests that need them will skip"; \
+	  fi; \
+	else echo "system-deps: no apt-get or not root; install $(SYSTEM_PACKAGES) by hand if needed"; fi
 
 test: $(STAMP)
 	$(PY) -m pytest -q

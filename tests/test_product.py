@@ -81,11 +81,16 @@ def test_waiting_state_reward_is_minus_the_effort():
     assert not bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-0.25)
 
 
-def test_non_actionable_literals_are_filtered_out_of_a_clause():
+def test_non_actionable_literals_gate_their_clause_and_are_filtered_out_of_its_min():
     fspa = build_fspa(parse("F (Go & Customer)"))
     c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Customer", "Go"))
-    info = c.reward(c.initial(1), values([-3.0, 0.7]), torch.zeros(1, 1))
-    assert float(info.reward[0]) == pytest.approx(0.7)  # Customer's −3 does not count
+    q = c.initial(2)
+    action = torch.tensor([[0.3], [0.3]])
+    # env 0: the customer is here, so the clause is open and its reward is ρ(Go), not min(ρ(Go), 2.0);
+    # env 1: no customer, the clause is closed and the agent waits: −‖a‖.
+    info = c.reward(q, values([2.0, 0.7], [-3.0, 0.7]), action)
+    assert info.reward.tolist() == pytest.approx([0.7, -0.3])
+    assert info.waiting.tolist() == [False, True]
 
 
 def test_predicate_columns_may_include_unused_ones_but_not_miss_used_ones():

@@ -85,6 +85,9 @@ class BatchedWorld:
         """(N, obs_dim) the agent's world features (the FSPA one-hot is appended by the core)."""
         raise NotImplementedError
 
+    # Optional: `linearize(agent, state, action) -> (values (N, P), jacobian (N, P, A))` at the state
+    # predicted under `action`; without it the core differentiates `predicates ∘ predict` by autograd.
+
 
 @dataclass
 class AgentStepInfo:
@@ -224,12 +227,15 @@ class SpecCore:
             act = torch.as_tensor(actions[a], dtype=torch.float32).reshape(self.num_envs, -1)
             rt = self.runtimes[a]
             if self.shield_on:
-                vals_pred, jac = linearize(
-                    lambda s, a=a: self.world.predicates(a, s),
-                    lambda s, u, a=a: self.world.predict(a, s, u),
-                    state,
-                    act,
-                )
+                if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
+                    vals_pred, jac = self.world.linearize(a, state, act)
+                else:
+                    vals_pred, jac = linearize(
+                        lambda s, a=a: self.world.predicates(a, s),
+                        lambda s, u, a=a: self.world.predict(a, s, u),
+                        state,
+                        act,
+                    )
                 res = rt.filter(self.q[a], act, self.values[a], vals_pred, jac)
                 shield_out[a] = res
                 act = res.action

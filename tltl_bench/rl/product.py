@@ -13,11 +13,14 @@ non-trap states other than q. The reward for (s_t, q_t) → s_{t+1} is
 
     r = max_i min_j ρ(s_{t+1}, ℓ_ij)     over the clauses i of D(q_t), j over the clause's ACTIONABLE literals
 
-so non-actionable literals (the environment's: a customer is present) are filtered out of each clause, and
-clauses with no actionable literal are left out. (The paper writes L(p)·ρ with L(p) = 0 for a
-non-actionable predicate; taken literally that would pin such a clause's min to 0, so we read it as
-filtering.) If no clause of D(q_t) has an actionable literal (q_t waits on the environment, or accepts),
-then r = −‖a_t‖: stay put while waiting.
+so non-actionable literals (the environment's: a customer is present) are filtered out of each clause's
+min. (The paper writes L(p)·ρ with L(p) = 0 for a non-actionable predicate; taken literally that would
+pin such a clause's min to 0, so we read it as filtering.) A clause whose non-actionable literals do not
+all hold at s_{t+1} is *closed*: the agent cannot make it fire, whatever it does, so it takes no part.
+If no clause of D(q_t) is open and has an actionable literal (q_t waits on the environment, or accepts),
+then r = −‖a_t‖: stay put while waiting. (Without the gate, Baxter waiting for "a hot dog is ready and a
+customer is present, and the plate untouched" would be paid for keeping away from the plate rather than
+for keeping still.)
 
 Every reward comes with an explanation: the edge it heads for, the clause, and the literal that decided it.
 """
@@ -51,7 +54,7 @@ class RewardInfo:
 
     Attributes:
         reward: (N,) the Eq. 11 reward.
-        waiting: (N,) bool, True where the reward was −‖a‖ (no actionable clause at q_t).
+        waiting: (N,) bool, True where the reward was −‖a‖ (no open clause with an actionable literal).
         clause: (N,) index of the deciding clause (−1 when waiting).
         literal: (N,) position of the deciding literal within that clause (−1 when waiting).
     """
@@ -138,7 +141,8 @@ class CompiledFSPA:
         self.progress_mask = at & leaves[None] & ~to_trap[None] & has_act[None]
         #: (Q, C) clauses of the guard into the trap: the ones the CBF shield keeps false.
         self.trap_mask = at & to_trap[None]
-        self.waits = ~self.progress_mask.any(dim=1)  # (Q,) states whose reward is −‖a‖
+        #: (Q,) states with no clause the agent could ever act on: their reward is always −‖a‖.
+        self.waits = ~self.progress_mask.any(dim=1)
         self.accepting = torch.zeros(self.num_states, dtype=torch.bool, device=self.device)
         self.accepting[list(fspa.accepting)] = True
         self.is_trap = torch.zeros(self.num_states, dtype=torch.bool, device=self.device)
@@ -197,17 +201,19 @@ class CompiledFSPA:
             values_next: (N, P) predicate values at s_{t+1}.
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
-        lit = self.literal_values(values_next)
-        lit = torch.where(self.lit_actionable, lit, torch.full_like(lit, torch.inf))
+        raw = self.literal_values(values_next)
+        lit = torch.where(self.lit_actionable, raw, torch.full_like(raw, torch.inf))
         clause_val, clause_lit = lit.min(dim=-1)  # (N, C)
-        mask = self.progress_mask[q]  # (N, C)
+        # A clause is open when its environment literals hold (padding and actionable slots count as held).
+        env_ok = torch.where(self.lit_actionable | (self.lit_sign == 0), torch.ones_like(raw), raw) > 0
+        mask = self.progress_mask[q] & env_ok.all(dim=-1)  # (N, C)
         masked = torch.where(mask, clause_val, torch.full_like(clause_val, -torch.inf))
         if masked.shape[1]:
             best, best_clause = masked.max(dim=1)
         else:
             best = torch.full((q.shape[0],), -torch.inf, dtype=values_next.dtype, device=values_next.device)
             best_clause = torch.zeros_like(q)
-        waiting = self.waits[q]
+        waiting = ~mask.any(dim=1)
         effort = -torch.linalg.vector_norm(action.to(values_next.dtype), dim=-1)
         reward = torch.where(waiting, effort, best)
         literal = clause_lit.gather(1, best_clause[:, None]).squeeze(1) if masked.shape[1] else best_clause
