@@ -120,6 +120,16 @@ def test_usage_errors(capsys):
     assert code == 2 and "no such spec file" in err
 
 
-def test_bench_checks_every_spec(capsys):
-    code, out, _ = run(capsys, "bench", "--tasks", str(TASKS))
-    assert code == 0 and "nav2d" in out
+def test_every_shipped_spec_checks_feasible(capsys):
+    specs = sorted(str(p) for p in TASKS.glob("*.tltl"))
+    code, out, _ = run(capsys, "check", *specs)
+    assert code == 0 and "nav2d" in out and "infeasible" not in out
+
+
+def test_unknown_suite_task_and_method_names_list_the_known_ones(capsys):
+    code, _, err = run(capsys, "run", "--suite", "quik")
+    assert code == 2 and "known suites" in err and "quick" in err
+    code, _, err = run(capsys, "run", "--method", "ppo-fsp", "--no-leaderboard")
+    assert code == 2 and "known methods" in err and "ppo-fspa" in err
+    code, _, err = run(capsys, "run", "--task", "nav3d", "--no-leaderboard")
+    assert code == 2 and "known tasks" in err and "nav2d" in err

@@ -162,14 +162,54 @@ def cmd_fspa(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    """The project's main job. For now: check every spec under tasks/ and print what it uses."""
+def cmd_check_all(args) -> int:
+    """Check every spec under a folder."""
     root = Path(args.tasks)
     files = sorted(p for p in root.glob("*") if p.suffix in (".tltl", ".kb"))
     if not files:
         raise UsageError(f"no spec files (*.tltl, *.kb) under {root}")
-    ns = argparse.Namespace(files=[str(f) for f in files])
-    return cmd_check(ns)
+    return cmd_check(argparse.Namespace(files=[str(f) for f in files]))
+
+
+def cmd_run(args) -> int:
+    """Train and evaluate tasks × methods × seeds, resumably, writing one JSON record per run."""
+    import torch
+
+    from tltl_bench.bench.runner import get_suite, run_suite
+
+    torch.set_num_threads(args.threads)
+    try:
+        suite = get_suite(args.suite)
+        run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames)
+    except KeyError as err:
+        raise UsageError(err.args[0]) from None
+    if not args.no_leaderboard:
+        return cmd_leaderboard(argparse.Namespace(runs=args.runs, out=args.out, quiet=False))
+    return 0
+
+
+def cmd_leaderboard(args) -> int:
+    """Build results/leaderboard.{md,csv} and the comparison figures from the run records."""
+    from tltl_bench.bench.leaderboard import write_leaderboard
+
+    rows = write_leaderboard(args.runs, args.out)
+    if not rows:
+        print(f"no finished runs under {args.runs}: `tltl-bench run --suite quick` makes some")
+        return 0
+    if not args.quiet:
+        print((Path(args.out) / "leaderboard.md").read_text())
+    print(f"wrote {Path(args.out) / 'leaderboard.md'}, leaderboard.csv, success.png, min_cbf.png")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    """The main job: check every spec, then run the `quick` suite end to end and print the leaderboard."""
+    status = cmd_check_all(args)
+    if status:
+        return status
+    ns = argparse.Namespace(suite=args.suite, runs=args.runs, out=args.out, task=None, method=None, seed=None,
+                            frames=None, threads=1, no_leaderboard=False)  # fmt: skip
+    return cmd_run(ns)
 
 
 def cmd_figure(args) -> int:
@@ -224,8 +264,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_figure)
 
-    p = sub.add_parser("bench", help="the main job (for now: check every spec under tasks/)")
+    p = sub.add_parser("run", help="train and evaluate a suite of tasks × methods × seeds (resumable)")
+    p.add_argument("--suite", default="quick", help="a suite in baselines/suites.toml (default: quick)")
+    p.add_argument("--task", action="append", help="only this task (repeatable)")
+    p.add_argument("--method", action="append", help="only this method (repeatable)")
+    p.add_argument("--seed", action="append", type=int, help="only this seed (repeatable)")
+    p.add_argument("--frames", type=int, help="override every method's training budget")
+    p.add_argument("--runs", default="runs", help="where records and checkpoints go (default: runs)")
+    p.add_argument("--out", default="results", help="where the leaderboard goes (default: results)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
+    p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("leaderboard", help="build leaderboard tables and figures from run records")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="results")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_leaderboard)
+
+    p = sub.add_parser(
+        "bench", help="the main job: check every spec, run the quick suite, print the leaderboard"
+    )
     p.add_argument("--tasks", default="tasks", help="folder of spec files (default: tasks)")
+    p.add_argument("--suite", default="quick")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="results")
     p.set_defaults(func=cmd_bench)
     return parser
 
