@@ -33,7 +33,7 @@ def speed(num_envs: tuple[int, ...] = (16, 64, 256), steps: int = 32) -> None:
             config = method.config(frames=2 * steps * n, num_envs=n, frames_per_batch=steps * n)
             history = []
             train_ppo(
-                "nav2d-v0", {**method.env_options, "shield": shield}, config, 0, on_iteration=history.append
+                "nav2d-v0", {**method.env_options(), "shield": shield}, config, 0, on_iteration=history.append
             )
             last = history[-1]
             frames = config.frames_per_batch
@@ -50,9 +50,9 @@ def ablations(seed: int = 0, trials: int = 30, steps: int = 400) -> None:
     for name in ABLATIONS:
         method = load_method(name)
         start = time.perf_counter()
-        result = train_ppo("nav2d-v0", method.env_options, method.config(), seed)
+        result = train_ppo("nav2d-v0", method.env_options(), method.config(), seed)
         train_s = time.perf_counter() - start
-        ev = evaluate(result.act, "nav2d-v0", method.env_options, trials=trials, steps=steps)["robot"]
+        ev = evaluate(result.act, "nav2d-v0", method.env_options(), trials=trials, steps=steps)["robot"]
         print(f"| {name} | {result.frames:,} | {train_s:.0f} | {result.frames / train_s:,.0f} | "
               f"{ev.success_rate:.0%} ({ev.successes}/{ev.trials}) | {ev.violations} | {ev.min_cbf:.3g} |", flush=True)  # fmt: skip
 

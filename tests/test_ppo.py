@@ -51,6 +51,18 @@ def test_a_tiny_run_completes_and_reports_metrics():
     assert torch.allclose(result.act("robot", torch.zeros(14)), action[0], atol=1e-6)  # deterministic
 
 
+def test_a_tiny_run_on_the_path_kitchen_trains_both_agents():
+    config = tiny(2 * 128)
+    config.progress_bonus = 5.0
+    result = train_ppo("cook_serve-v0", {"backend": "path", "horizon": 10}, config, 0)
+    assert result.agents == ("jaco", "baxter") and result.frames == 2 * 128
+    core = make_torch_env("cook_serve-v0", backend="path", num_envs=1).core
+    for agent in result.agents:
+        assert set(result.history[-1]["agents"][agent]) >= AGENT_METRICS
+        action = result.act(agent, torch.zeros(2, core.obs_dim(agent)))
+        assert action.shape == (2, core.world.action_dim[agent])
+
+
 def test_without_the_shield_nothing_is_corrected_and_violations_end_episodes():
     seen = []
     train_ppo(
@@ -100,8 +112,11 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     again = train_ppo("nav2d-v0", options, tiny(4 * 128), 3, checkpoint_path=path)
     obs = torch.rand(3, 14)
     assert again.frames == result.frames and torch.equal(again.act("robot", obs), result.act("robot", obs))
+    # a bigger budget continues the run; another seed is another run
+    more = train_ppo("nav2d-v0", options, tiny(5 * 128), 3, checkpoint_path=path)
+    assert more.frames == 5 * 128 and len(more.history) == 5
     with pytest.raises(ValueError, match="another run"):
-        train_ppo("nav2d-v0", options, tiny(4 * 128), 4, checkpoint_path=path)
+        train_ppo("nav2d-v0", options, tiny(5 * 128), 4, checkpoint_path=path)
 
 
 def test_the_four_ablations_load_and_differ_only_in_their_toggles():
@@ -110,11 +125,29 @@ def test_the_four_ablations_load_and_differ_only_in_their_toggles():
     for name, (shield, knowledge) in ABLATIONS.items():
         m = methods[name]
         assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo" and m.on_policy
-        assert m.env_options == {"shield": shield, "knowledge": knowledge}
-        assert m.supports("nav2d-v0") and not m.supports("nav2d-v9")
+        assert m.env_options() == {"shield": shield, "knowledge": knowledge}
+        assert m.supports("nav2d-v0") and m.supports("nav2d") and not m.supports("nav2d-v9")
     configs = [asdict(m.config()) for m in methods.values()]
     assert all(c == configs[0] for c in configs)  # the same budget and hyperparameters
     assert methods["ppo-fspa"].config(frames=1000).frames == 1000  # a suite may set the budget
+    trainer = methods["ppo-fspa"].trainer("nav2d", frames=2000)
+    assert trainer.config.frames == 2000 and trainer.describe()["hyperparameters"]["hidden"] == [
+        400,
+        300,
+        200,
+        100,
+    ]
+
+
+def test_other_toml_files_beside_the_methods_are_not_methods(tmp_path):
+    (tmp_path / "suites.toml").write_text('[quick]\ntasks = ["nav2d"]\n')
+    (tmp_path / "mine.toml").write_text(
+        'algorithm = "ppo"\n[env]\nshield = true\nknowledge = false\n[ppo]\nframes = 64\n'
+    )
+    assert list_methods(tmp_path) == ["mine"]
+    assert load_method("mine", tmp_path).config().frames == 64
+    with pytest.raises(KeyError, match="known methods: mine"):
+        load_method("suites", tmp_path)
 
 
 def test_an_unknown_method_lists_the_known_ones():

@@ -21,6 +21,12 @@ def test_check_env_specs(shield):
     assert ("robot", "action") in env.full_action_spec.keys(True, True)
 
 
+def test_check_env_specs_with_two_agents_on_the_path_kitchen():
+    env = make_torch_env("cook_serve-v0", backend="path", num_envs=2, curriculum=0.5, seed=0)
+    assert env.agents == ("jaco", "baxter")
+    check_env_specs(env, seed=0)
+
+
 def test_the_observation_ends_with_the_one_hot_fspa_state():
     env = make_torch_env("nav2d-v0", num_envs=4, curriculum=1.0, seed=1)
     td = env.reset()

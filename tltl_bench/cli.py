@@ -226,6 +226,32 @@ def cmd_figure(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    """Run the FSPA-derived scripted expert and print per-agent success counts."""
+    import torch
+
+    from tltl_bench.envs.kitchen.expert import run_expert
+
+    torch.set_num_threads(1)
+    if args.env != "cook_serve-v0":
+        raise UsageError(f"the scripted expert knows cook_serve-v0 only, not {args.env!r}")
+    try:
+        r = run_expert(args.env, episodes=args.episodes, backend=args.backend, seed=args.seed,
+                       noise=args.noise, video_path=args.video, horizon=args.horizon,
+                       shield=not args.no_shield, verbose=args.verbose)  # fmt: skip
+    except (KeyError, TypeError, ValueError) as err:
+        raise UsageError(str(err)) from None
+    n = r["episodes"]
+    for a, k in r["successes"].items():
+        print(f"{a}: {k}/{n} successes (trajectory robustness > 0), {r['accepted'][a]} accepted, "
+              f"{r['traps'][a]} reached a trap")  # fmt: skip
+    both = sum(all(r["robustness"][a][i] > 0 for a in r["robustness"]) for i in range(n))
+    print(f"both tasks: {both}/{n}")
+    if args.video:
+        print(f"wrote {args.video}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tltl-bench",
@@ -290,6 +316,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default="runs")
     p.add_argument("--out", default="results")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="run the scripted expert (cook_serve-v0); print success counts")
+    p.add_argument("env", metavar="ENV", help="cook_serve-v0")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--backend", default=None, help="robosuite (default) or path")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=0.0, help="std of noise on the linear velocity action")
+    p.add_argument("--horizon", type=int, default=800)
+    p.add_argument("--no-shield", action="store_true", help="turn the CBF shield off")
+    p.add_argument("--video", metavar="OUT.gif", help="write a GIF of the first episode")
+    p.add_argument("--verbose", action="store_true", help="print each episode's result")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

@@ -5,30 +5,31 @@ A method file names its algorithm, the environment toggles of the ablation and t
     name = "ppo-fspa-cbf-kb"
     algorithm = "ppo"
     description = "..."
-    tasks = ["*"]            # env ids it runs on (fnmatch patterns); optional, default every env
+    tasks = ["*"]            # tasks it runs on: env ids or benchmark task names (fnmatch patterns)
 
     [env]                    # options passed to the environment
     shield = true
     knowledge = true
 
     [ppo]                    # PPOConfig fields (frames is the training budget)
-    frames = 300_000
+    frames = 163_840
     ...
 
 `load_method(name)` reads and validates one (an unknown name raises a KeyError that lists the known
-ones); `list_methods()` names them all. The four ablations of the paper share one budget and one set of
+ones); `list_methods()` names them all; `MethodConfig.trainer()` gives what the runner trains with. The four ablations of the paper share one budget and one set of
 hyperparameters: only ``[env]`` differs.
 """
 
 from __future__ import annotations
 
 import fnmatch
+import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import ClassVar
 
-from tltl_bench.algos.ppo import PPOConfig
+from tltl_bench.algos.ppo import PPOConfig, train_ppo
 from tltl_bench.logic.errors import closest
 
 try:
@@ -43,6 +44,7 @@ ALGORITHMS: dict[str, type] = {"ppo": PPOConfig}
 """Algorithm name → its hyperparameter dataclass (the file's table of the same name)."""
 
 ON_POLICY = frozenset({"ppo"})
+_ENV_ID = re.compile(r".+-v\d+")
 ENV_TOGGLES = {"shield": bool, "knowledge": bool}
 
 
@@ -130,7 +132,6 @@ class MethodConfig:
         """Whether the algorithm learns only from data of its current policy."""
         return self.algorithm in ON_POLICY
 
-    @property
     def env_options(self) -> dict[str, bool]:
         """The environment options of the ablation (``shield``, ``knowledge``)."""
         return {"shield": self.shield, "knowledge": self.knowledge}
@@ -143,31 +144,79 @@ class MethodConfig:
         return ALGORITHMS[self.algorithm](**values)
 
     def supports(self, task: object) -> bool:
-        """Whether the method runs on `task`: an environment id, or anything with an ``env_id``.
+        """Whether the method runs on `task`: an environment id, a benchmark task's name, or a task object.
 
-        The environment must be registered and match one of the method's ``tasks`` patterns.
+        A task object's ``name`` and ``env_id`` are both tried. A name that is an environment id (``name-vN``)
+        must be registered; the method runs on it if it matches one of the method's ``tasks`` patterns.
         """
         from tltl_bench.envs import registered
 
-        env_id = getattr(task, "env_id", task)
-        if not isinstance(env_id, str) or env_id not in registered():
-            return False
-        return any(fnmatch.fnmatchcase(env_id, pattern) for pattern in self.tasks)
+        if isinstance(task, str):
+            names = [task]
+        else:
+            names = [
+                n for n in (getattr(task, "name", None), getattr(task, "env_id", None)) if isinstance(n, str)
+            ]
+        known = registered()
+        names = [n for n in names if n in known or not _ENV_ID.fullmatch(n)]
+        return any(fnmatch.fnmatchcase(n, pattern) for n in names for pattern in self.tasks)
+
+    def trainer(self, task: object = None, *, frames: int | None = None) -> Trainer:
+        """The method's trainer, with the file's budget or `frames` (a suite's override)."""
+        overrides = {} if frames is None else {"frames": int(frames)}
+        return Trainer(self.algorithm, self.config(**overrides))
 
     def to_dict(self) -> dict:
         """The method as plain data, for run records."""
         out = asdict(self)
         out["path"] = str(self.path) if self.path else None
         out["tasks"] = list(self.tasks)
-        out["hyperparameters"] = asdict(self.config())
-        out["hyperparameters"]["hidden"] = list(out["hyperparameters"]["hidden"])
+        out["hyperparameters"] = _plain(asdict(self.config()))
         return out
 
 
+@dataclass(frozen=True)
+class Trainer:
+    """An algorithm with its config: what the runner calls to train one (task, method, seed).
+
+    Attributes:
+        algorithm: ``"ppo"``.
+        config: its hyperparameters and budget.
+    """
+
+    algorithm: str
+    config: PPOConfig
+
+    def describe(self) -> dict:
+        """The algorithm and its full config, as plain data for run records."""
+        return {"algorithm": self.algorithm, "hyperparameters": _plain(asdict(self.config))}
+
+    def train(self, env_id: str, env_options: Mapping[str, object], seed: int, **kwargs):
+        """Train (`train_ppo`); keyword arguments (``checkpoint_path``, ``on_iteration``) pass through."""
+        return train_ppo(env_id, env_options, self.config, seed, **kwargs)
+
+
+def _plain(values: dict) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+
+
 def list_methods(directory: str | Path | None = None) -> list[str]:
-    """The names of the method files in `directory` (default: the project's `baselines/`), sorted."""
+    """The names of the method files in `directory` (default: the project's `baselines/`), sorted.
+
+    A method file is a ``*.toml`` with a top-level ``algorithm``; other TOML files there (the runner's
+    ``suites.toml``) are not methods.
+    """
     folder = Path(directory) if directory is not None else BASELINES
-    return sorted(p.stem for p in folder.glob("*.toml"))
+    names = []
+    for path in sorted(folder.glob("*.toml")):
+        try:
+            data = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError):
+            names.append(path.stem)  # a broken method file is still listed, and load_method says why
+            continue
+        if "algorithm" in data:
+            names.append(path.stem)
+    return names
 
 
 def load_method(name: str, directory: str | Path | None = None) -> MethodConfig:
@@ -179,8 +228,8 @@ def load_method(name: str, directory: str | Path | None = None) -> MethodConfig:
     """
     folder = Path(directory) if directory is not None else BASELINES
     path = folder / f"{name}.toml"
-    if not path.is_file():
-        known = list_methods(folder)
+    known = list_methods(folder)
+    if name not in known:
         guess = closest(name, known)
         hint = f" Did you mean {guess!r}?" if guess else ""
         raise KeyError(f"unknown method {name!r}; known methods: {', '.join(known) or '(none)'}.{hint}")

@@ -16,6 +16,10 @@ is a learned, state-independent parameter; the deterministic action is tanh of t
 Observations are normalised by a fixed `ObservationNorm` per agent, fitted on the world features of
 random rollouts before training (the one-hot part is left as it is); its statistics are part of the
 checkpoint and of the trained policy.
+
+The reward is the environment's (the paper's Eq. 11, and at an unshielded violation the most negative
+barrier value). ``progress_bonus`` > 0 adds a training-only term per FSPA edge gained towards acceptance
+(`progress_shaping` says why nav2d needs it); the metrics always report the environment's reward.
 """
 
 from __future__ import annotations
@@ -76,7 +80,7 @@ class PPOConfig:
     gamma: float = 0.99
     lmbda: float = 0.95
     clip: float = 0.2
-    entropy_coef: float = 1e-3
+    entropy_coef: float = 0.01
     critic_coef: float = 0.5
     max_grad_norm: float = 1.0
     init_log_std: float = 0.0
@@ -319,7 +323,9 @@ def _save_atomic(path: Path, state: dict) -> None:
 
 
 def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) -> dict:
-    return {"env_id": env_id, "env_options": dict(env_options), "config": asdict(config), "seed": int(seed)}
+    """What a checkpoint must match to be resumed: everything but the budget, which may be extended."""
+    hyper = {k: v for k, v in asdict(config).items() if k != "frames"}
+    return {"env_id": env_id, "env_options": dict(env_options), "config": hyper, "seed": int(seed)}
 
 
 # -- training --------------------------------------------------------------------------------------------
@@ -339,15 +345,17 @@ def train_ppo(
         env_options: its options (``shield``, ``knowledge``, ``horizon``, ...), without ``num_envs``.
         config: the hyperparameters and budget.
         seed: seeds the networks, the sampling and the environments.
-        checkpoint_path: where to checkpoint; if the file exists (from a run with the same arguments),
-            training resumes from it, and a finished run returns at once.
+        checkpoint_path: where to checkpoint; if the file exists (from a run with the same arguments,
+            the budget aside), training resumes from it until ``config.frames``; a run that has
+            reached them returns at once.
         on_iteration: called with each iteration's metrics: ``iteration``, ``frames``, ``wall_time``
-            (seconds since the start, over resumed runs too), ``fps`` (frames per second of this
-            iteration), ``collect_time`` and ``update_time`` (its two parts, seconds), and per agent (``agents[name]``) ``return`` (mean over the episodes that ended in the
-            batch), ``success`` (accepted / ended episodes), ``episodes``, ``cbf_min`` (the least barrier
-            value in the batch), ``shield_interventions`` (share of steps), ``shield_correction`` (mean
-            ‖ā‖), ``qp_fallbacks``, ``violations`` and the loss terms. An exception raised there stops
-            training; the last checkpoint stays.
+            (seconds since the start, resumed runs included), ``fps`` (frames per second of this
+            iteration), ``collect_time`` and ``update_time`` (its two parts, seconds), and per agent
+            (``agents[name]``): ``return`` (mean over the episodes that ended in the batch, of the
+            environment's reward), ``success`` (accepted / ended episodes), ``episodes``, ``cbf_min``
+            (the least barrier value in the batch), ``shield_interventions`` (share of steps),
+            ``shield_correction`` (mean ‖ā‖), ``qp_fallbacks``, ``violations`` and the mean loss terms.
+            An exception raised there stops training; the last checkpoint stays.
 
     Returns:
         the trained policies and the metrics history.

@@ -106,8 +106,13 @@ class SpecTorchEnv(EnvBase):
         for a in self.agents:
             q = self.core.runtimes[a].num_states
             w, d, k = world.obs_dim[a], self.core.obs_dim(a), world.action_dim[a]
-            low = torch.cat([torch.full((w,), float(world.obs_low[a])), torch.zeros(q)])
-            high = torch.cat([torch.full((w,), float(world.obs_high[a])), torch.ones(q)])
+            # bounds may be one number or one per feature; the one-hot part lies in [0, 1]
+            low = torch.cat(
+                [torch.as_tensor(world.obs_low[a], dtype=torch.float32).expand(w), torch.zeros(q)]
+            )
+            high = torch.cat(
+                [torch.as_tensor(world.obs_high[a], dtype=torch.float32).expand(w), torch.ones(q)]
+            )
             info = Composite(
                 {
                     "fspa_state": Categorical(n=q, shape=(n, 1), dtype=torch.int64),
@@ -148,13 +153,13 @@ class SpecTorchEnv(EnvBase):
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         mask = torch.ones(n, dtype=torch.bool) if reset is None else reset.reshape(n).to(torch.bool)
         if bool(mask.any()) or self._last_infos is None:
-            _obs, infos = self.core.reset(mask=mask, initial_states=self._curriculum_starts(mask))
+            obs, infos = self.core.reset(mask=mask, initial_states=self._curriculum_starts(mask))
             for a in self.agents:
                 for flags in (self._done, self._terminated, self._truncated):
                     flags[a] = flags[a] & ~mask
         else:  # nothing to reset: report the current state
-            infos = self._last_infos
-        return self._output(infos, rewards=None, root_done=self._root_done())
+            obs, infos = {a: self.core.observe(a) for a in self.agents}, self._last_infos
+        return self._output(obs, infos, rewards=None, root_done=self._root_done())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.core.num_envs
@@ -162,7 +167,7 @@ class SpecTorchEnv(EnvBase):
         for a in self.agents:
             act = tensordict.get((a, "action")).reshape(n, -1)
             actions[a] = torch.where(self._done[a][:, None], torch.zeros_like(act), act)
-        _obs, rew, term, trunc, infos = self.core.step(actions)
+        obs, rew, term, trunc, infos = self.core.step(actions)
         rewards = {}
         for a in self.agents:
             live = ~self._done[a]
@@ -175,7 +180,7 @@ class SpecTorchEnv(EnvBase):
             for a in self.agents:
                 self._truncated[a] = self._truncated[a] | (root_done & ~self._done[a])
                 self._done[a] = self._terminated[a] | self._truncated[a]
-        return self._output(infos, rewards=rewards, root_done=root_done)
+        return self._output(obs, infos, rewards=rewards, root_done=root_done)
 
     # -- helpers -------------------------------------------------------------------------------------
     def _root_done(self) -> torch.Tensor:
@@ -200,6 +205,7 @@ class SpecTorchEnv(EnvBase):
 
     def _output(
         self,
+        observations: dict[str, torch.Tensor],
         infos: dict[str, AgentStepInfo],
         rewards: dict[str, torch.Tensor] | None,
         root_done: torch.Tensor,
@@ -209,7 +215,7 @@ class SpecTorchEnv(EnvBase):
         out = {}
         all_terminated = torch.stack([self._terminated[a] for a in self.agents]).all(dim=0)
         for a in self.agents:
-            obs = self.core.observe(a).clamp(self._obs_low[a], self._obs_high[a])
+            obs = observations[a].clamp(self._obs_low[a], self._obs_high[a])
             info = infos[a]
             group = {
                 "observation": obs[:, None],

@@ -115,8 +115,12 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
     cook_spec, serve_spec (path, None): other spec files for the agents.
     shield_options (dict, None): extra `ShieldConfig` fields (default margin 0.01, see above).
     batched (bool, False): return the `SpecCore` (N = 1) instead of the PettingZoo env (for
-        ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). ``num_envs`` must be 1: one
-        robosuite simulation per environment.
+        ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). With the robosuite backend
+        ``num_envs`` must be 1: one robosuite simulation per environment.
+    backend ("robosuite" | "path", "robosuite"): ``"path"`` is the same world at the path level, N
+        kitchens in pure torch (`tltl_bench.envs.kitchen.path.PathKitchenWorld`: end effectors follow
+        the shield's linear model exactly, the rules above apply batched; no physics, no rendering but a
+        top-down sketch). ``num_envs`` (int, 1): N for the path backend; N > 1 returns the `SpecCore`.
 
 Seeding: ``reset(seed=s)`` seeds the layout draws (a torch generator) and the action spaces; two runs
 with one seed and the same actions are identical. ``reset(options={"fspa_state": {...}})`` starts an
@@ -171,16 +175,18 @@ def make_cook_serve(
     shield_options: dict | None = None,
     num_envs: int = 1,
     batched: bool = False,
+    backend: str = "robosuite",
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
-    if num_envs != 1:
+    if backend not in ("robosuite", "path"):
+        raise ValueError(f"cook_serve-v0 has backends 'robosuite' and 'path', got backend={backend!r}")
+    if num_envs != 1 and backend == "robosuite":
         raise ValueError(
             f"cook_serve-v0 runs one robosuite simulation per environment (num_envs=1), got num_envs={num_envs}; "
             "run several environments in several processes"
         )
     from tltl_bench.envs.core import SpecCore
     from tltl_bench.envs.kitchen.layout import Layout
-    from tltl_bench.envs.kitchen.world import KitchenWorld
     from tltl_bench.envs.nav2d import task_path
     from tltl_bench.logic.spec import load_spec
 
@@ -191,9 +197,16 @@ def make_cook_serve(
     changes = {"cook_steps": cook_steps, "ketchup_steps": ketchup_steps, "customer_steps": customer_steps}
     layout = dataclasses.replace(Layout(), **{k: v for k, v in changes.items() if v is not None})
     keys = {a: spec.predicate_keys(with_knowledge=True) for a, spec in specs.items()}
-    world = KitchenWorld(
-        keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size
-    )
+    if backend == "path":
+        from tltl_bench.envs.kitchen.path import PathKitchenWorld
+
+        world = PathKitchenWorld(keys, num_envs, layout, randomize=randomize, ketchup_tilt=ketchup_tilt)
+    else:
+        from tltl_bench.envs.kitchen.world import KitchenWorld
+
+        world = KitchenWorld(
+            keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size
+        )
     core = SpecCore(
         world,
         specs,
@@ -203,7 +216,7 @@ def make_cook_serve(
         alpha=alpha,
         shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
     )
-    if batched:
+    if batched or num_envs != 1:
         return core
     return KitchenParallelEnv(core, render_mode=render_mode, name="cook_serve_v0")
 

@@ -1,0 +1,378 @@
+"""cook_serve-v0 with ``backend="path"``: the batched torch kitchen (`tltl_bench.envs.kitchen.path`).
+
+The same world as the robosuite kitchen (spaces, reset draws, rules), N environments at once; these tests
+need no simulator (one compares the constants with `world.py`, which imports robosuite).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+from torchrl.envs import check_env_specs
+
+from tltl_bench.envs import make
+from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS
+from tltl_bench.envs.kitchen.path import PathKitchenWorld
+from tltl_bench.envs.torchrl import make_torch_env
+
+SAFE_BOX = [f"SafeBox({f})" for f in FACES]
+
+
+def path_core(num_envs: int = 1, **options):
+    return make("cook_serve-v0", backend="path", num_envs=num_envs, batched=True, **options)
+
+
+def up(z: float) -> torch.Tensor:
+    return torch.tensor([0.0, 0.0, z])
+
+
+class Driver:
+    """Drives one agent's end effector to waypoints ((N, 3) or (3,): a dead-beat law for the linear
+    model) in every environment while the other holds still; records each environment's FSPA states."""
+
+    def __init__(self, core) -> None:
+        self.core, self.world = core, core.world
+        self.grip = dict.fromkeys(AGENTS, -1.0)
+        self.visited = {a: [[] for _ in range(core.num_envs)] for a in AGENTS}
+        self.steps = 0
+
+    def state(self):
+        return self.world.get_state()
+
+    def step(self, agent: str | None = None, target: torch.Tensor | None = None) -> None:
+        st, n = self.state(), self.core.num_envs
+        acts = {}
+        for a in AGENTS:
+            d = self.world.dynamics[a]
+            carry = d.damping * d.dt * st.eef_vel[a]
+            err = (target - st.eef_pos[a]) if a == agent else torch.zeros(n, 3)
+            v = ((0.7 * err - carry) / d.gain).clamp(-1, 1)
+            acts[a] = torch.cat([v, torch.zeros(n, 3), torch.full((n, 1), self.grip[a])], dim=1)
+        _, _, _, _, info = self.core.step(acts)
+        self.steps += 1
+        for a in AGENTS:
+            for i, q in enumerate(info[a].fspa_state.tolist()):
+                if not self.visited[a][i] or self.visited[a][i][-1] != q:
+                    self.visited[a][i].append(q)
+
+    def go(self, agent: str, target, grip: float, hold: int = 0, limit: int = 80) -> None:
+        """Move to `target` with the gripper commanded to `grip` (±1); stop once there (3 mm), the
+        gripper at its end, and at least `hold` steps taken."""
+        self.grip[agent] = grip
+        target = torch.as_tensor(target, dtype=torch.float32)
+        for i in range(limit):
+            st = self.state()
+            there = bool(((st.eef_pos[agent] - target).norm(dim=-1) < 3e-3).all())
+            g = st.gripper[agent]
+            if there and bool((g == (1.0 if grip > 0 else 0.0)).all()) and i >= hold:
+                return
+            self.step(agent, target)
+
+
+def cook_and_serve(core) -> Driver:
+    """The recipe of tasks/cook.tltl by Jaco, then tasks/serve.tltl by Baxter, by waypoints."""
+    dr, w = Driver(core), core.world
+    lay = w.layout
+    jaco = lambda *args, **kw: dr.go("jaco", *args, **kw)  # noqa: E731
+    baxter = lambda *args, **kw: dr.go("baxter", *args, **kw)  # noqa: E731
+    home = torch.tensor(w.homes["jaco"], dtype=torch.float32)
+    knob = dr.state().knob_pos
+    for _ in range(2):  # the switch on, later off
+        jaco(knob + up(0.05), -1)
+        jaco(knob, -1)
+        jaco(knob, 1)
+        jaco(knob + up(0.05), -1)
+        if _ == 1:
+            break
+        sausage = dr.state().obj("sausage")  # sausage to the grill
+        jaco(sausage + up(0.08), -1)
+        jaco(sausage, -1)
+        jaco(sausage, 1)
+        grill = torch.tensor(lay.grill_centre)
+        jaco(sausage + up(0.1), 1)
+        jaco(grill + up(0.08), 1)
+        jaco(grill + up(0.005), 1)
+        jaco(grill + up(0.005), -1)
+        jaco(grill + up(0.08), -1)
+        jaco(home, -1)
+        while bool((dr.state().cook_time < lay.cook_steps).any()):  # wait at home
+            dr.step("jaco", home)
+        sausage = dr.state().obj("sausage")  # sausage to the bun
+        jaco(sausage + up(0.08), -1)
+        jaco(sausage, -1)
+        jaco(sausage, 1)
+        rest = dr.state().obj("bun") + up(lay.bun_half[2] + lay.sausage_radius)
+        jaco(sausage + up(0.08), 1)
+        jaco(rest + up(0.08), 1)
+        jaco(rest + up(0.005), 1)
+        jaco(rest + up(0.005), -1)
+        jaco(rest + up(0.08), -1)
+        neck = dr.state().obj("ketchup") + up(0.03)  # ketchup
+        jaco(neck + up(0.08), -1)
+        jaco(neck, -1)
+        jaco(neck, 1)
+        jaco(neck + up(0.15), 1)
+        jaco(rest + up(0.09 + lay.ketchup_half_height + 0.03), 1, hold=lay.ketchup_steps + 2)
+        stand = dr.state().stand_pos + up(0.03)  # the bottle back
+        jaco(stand + up(0.1), 1)
+        jaco(stand + up(0.005), 1)
+        jaco(stand + up(0.005), -1)
+        jaco(stand + up(0.1), -1)
+    jaco(home, -1)
+    bhome = torch.tensor(w.homes["baxter"], dtype=torch.float32)
+    while bool((w.library.evaluate(dr.state(), "baxter", ["CustomerPresent"]) <= 0).any()):
+        dr.step("baxter", bhome)
+    rim = dr.state().obj("red") + w.library.red_rim
+    spot = torch.tensor([*lay.serve_spot, lay.plate_z]) + w.library.red_rim
+    baxter(rim + up(0.06), -1)
+    baxter(rim, -1)
+    baxter(rim, 1)
+    baxter(rim + up(0.05), 1)
+    baxter(spot + up(0.05), 1)
+    baxter(spot + up(0.002), 1)
+    baxter(spot + up(0.002), -1)
+    baxter(spot + up(0.06), -1)
+    baxter(bhome, -1)
+    return dr
+
+
+# -- API ---------------------------------------------------------------------------------------------------
+def test_the_constants_agree_with_the_robosuite_world():
+    from tltl_bench.envs.kitchen import path, world
+
+    assert (path.ACTION_DIM, path.SHIELD_DIMS, path.OBS_BOUND) == (
+        world.ACTION_DIM,
+        world.SHIELD_DIMS,
+        world.OBS_BOUND,
+    )
+    assert path.load_dynamics() == {a: path.Dynamics(**vars(d)) for a, d in world.load_dynamics().items()}
+
+
+def test_one_seed_gives_the_robosuite_kitchens_reset():
+    robosuite = make("cook_serve-v0", batched=True)  # builds the MuJoCo scene: about 3 s
+    path = path_core(1)
+    try:
+        for seed in (0, 7):
+            obs_r, info_r = robosuite.reset(seed=seed)
+            obs_p, info_p = path.reset(seed=seed)
+            for a in AGENTS:
+                assert obs_p[a].shape == obs_r[a].shape
+                assert torch.allclose(obs_p[a], obs_r[a], atol=1e-6)  # the same layout, homes and poses
+                assert torch.equal(info_p[a].fspa_state, info_r[a].fspa_state)
+            sr, sp = robosuite.world.get_state(), path.world.get_state()
+            assert float(sr.customer_time[0]) == float(sp.customer_time[0])
+            assert torch.allclose(sr.obj_quat, sp.obj_quat) and torch.allclose(sr.stand_pos, sp.stand_pos)
+        assert np.allclose(robosuite.world.homes["jaco"], path.world.homes["jaco"], atol=1e-6)
+    finally:
+        robosuite.world.close()
+
+
+def test_make_returns_the_batched_core_and_the_parallel_env():
+    core = path_core(5)
+    assert isinstance(core.world, PathKitchenWorld) and core.num_envs == 5
+    assert core.world.obs_dim == {"jaco": 54, "baxter": 54}  # the robosuite kitchen's layout
+    obs, _ = core.reset(seed=0)
+    assert obs["jaco"].shape == (5, core.obs_dim("jaco"))
+    env = make("cook_serve-v0", backend="path")
+    assert env.possible_agents == ["jaco", "baxter"] and env.action_space("jaco").shape == (7,)
+    env = make("cook_serve-v0", backend="path", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.ndim == 3 and img.dtype == np.uint8 and img.std() > 5  # a top-down sketch
+    with pytest.raises(ValueError, match="backend"):
+        make("cook_serve-v0", backend="mujoco")
+
+
+def test_parallel_api():
+    env = make("cook_serve-v0", backend="path")
+    parallel_api_test(env, num_cycles=12)
+    parallel_seed_test(lambda: make("cook_serve-v0", backend="path"), num_cycles=4)
+
+
+def test_torchrl_specs():
+    env = make_torch_env("cook_serve-v0", num_envs=8, backend="path", seed=0)
+    assert tuple(env.batch_size) == (8,)
+    check_env_specs(env, seed=0)
+
+
+def test_one_seed_one_run_and_the_layout_is_randomised():
+    def run(seed):
+        core = path_core(4)
+        obs, _ = core.reset(seed=seed)
+        g = torch.Generator().manual_seed(seed)
+        out = [torch.cat([obs[a] for a in AGENTS], dim=1)]
+        for _ in range(15):
+            acts = {a: torch.rand(4, 7, generator=g) * 2 - 1 for a in AGENTS}
+            obs, rew, *_ = core.step(acts)
+            out.append(torch.cat([*(obs[a] for a in AGENTS), *(rew[a][:, None] for a in AGENTS)], dim=1))
+        return out
+
+    a, b = run(11), run(11)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not torch.equal(run(12)[0], a[0])
+    pos = path_core(64).world.get_state().obj_pos  # nominal until a seeded reset
+    core = path_core(64)
+    core.reset(seed=3)
+    drawn = core.world.get_state().obj_pos
+    assert not torch.equal(drawn, pos) and len({tuple(r) for r in drawn[:, 0].tolist()}) == 64
+    lay = core.world.layout
+    for k, rng in ((OBJECTS.index("red"), lay.red_range), (OBJECTS.index("ketchup"), lay.ketchup_range)):
+        for axis in (0, 1):
+            v = drawn[:, k, axis]
+            assert (v >= rng[axis][0] - 1e-6).all() and (v <= rng[axis][1] + 1e-6).all()
+    t = core.world.get_state().customer_time
+    assert (t >= lay.customer_steps[0]).all() and (t <= lay.customer_steps[1]).all()
+
+
+def test_partial_reset_touches_only_the_masked_environments():
+    core = path_core(6)
+    core.reset(seed=1)
+    before = core.world.get_state()
+    core.step({a: torch.ones(6, 7) for a in AGENTS})
+    moved = core.world.get_state()
+    mask = torch.tensor([True, False, True, False, False, False])
+    core.reset(mask=mask)
+    after = core.world.get_state()
+    assert torch.equal(after.eef_pos["jaco"][mask], before.eef_pos["jaco"][mask])
+    assert torch.equal(after.eef_pos["jaco"][~mask], moved.eef_pos["jaco"][~mask])
+    assert torch.equal(after.t[~mask], moved.t[~mask]) and (after.t[mask] == 0).all()
+
+
+# -- dynamics and rules ------------------------------------------------------------------------------------
+def test_end_effectors_follow_the_shields_model_exactly():
+    core = path_core(16)
+    core.reset(seed=0)
+    w = core.world
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        acts = {a: torch.rand(16, 7, generator=g) * 2 - 1 for a in AGENTS}
+        s = w.get_state()
+        pred = {a: w.predict(a, s, acts[a]) for a in AGENTS}
+        w.step(acts)
+        for a in AGENTS:
+            assert torch.equal(w.get_state().eef_pos[a], pred[a].eef_pos[a])
+            assert torch.equal(w.get_state().gripper[a], pred[a].gripper[a])
+    q = w.get_state().eef_quat["jaco"]
+    assert torch.allclose(q.norm(dim=1), torch.ones(16))
+    assert not torch.allclose(q, w._home_quat["jaco"].expand(16, 4))  # ω integrates
+
+
+def test_a_grasp_attaches_and_the_object_follows_then_rests_on_the_grill():
+    core = path_core(1, randomize=False)
+    core.reset(seed=0)
+    dr, lay = Driver(core), core.world.layout
+    sausage = dr.state().obj("sausage")
+    dr.go("jaco", sausage + up(0.06), -1)
+    dr.go("jaco", sausage + up(0.06), 1)  # closing 6 cm away grasps nothing
+    assert int(dr.state().held["jaco"][0]) == -1
+    dr.go("jaco", sausage + up(0.06), -1)
+    dr.go("jaco", sausage + up(0.01), -1)
+    dr.go("jaco", sausage + up(0.01), 1)
+    s = dr.state()
+    k = OBJECTS.index("sausage")
+    assert int(s.held["jaco"][0]) == k and s.attached["jaco"][0, k] == 1
+    grill = torch.tensor(lay.grill_centre)
+    dr.go("jaco", grill + up(0.06), 1)
+    s = dr.state()
+    assert torch.allclose(s.obj("sausage")[0] - s.eef_pos["jaco"][0], -up(0.01), atol=2e-3)
+    dr.go("jaco", grill + up(0.04), -1)  # released 3 cm above the plate: it comes to rest on it
+    s = dr.state()
+    assert int(s.held["jaco"][0]) == -1 and s.attached["jaco"].sum() == 0
+    assert (
+        torch.allclose(s.obj("sausage")[0][2], grill[2])
+        and float((s.obj("sausage")[0] - grill)[:2].norm()) < 0.01
+    )
+
+
+def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_grill():
+    core = path_core(1, randomize=False)
+    core.reset(seed=0)
+    w, dr = core.world, Driver(core)
+    lay = w.layout
+    # the sausage on the cold grill does not cook
+    grill = torch.tensor(lay.grill_centre)
+    s = w.get_state()
+    pos = s.obj_pos.clone()
+    pos[0, OBJECTS.index("sausage")] = grill
+    w._state = replace(s, obj_pos=pos)
+    knob = s.knob_pos[0]
+    dr.go("jaco", knob, -1)
+    assert float(w.get_state().cook_time[0]) == 0
+    angles = []
+    dr.grip["jaco"] = 1.0
+    for _ in range(4):
+        dr.step("jaco", knob)
+        angles.append(float(w.get_state().switch_angle[0]))
+    # g: 0.25, 0.5 (closes: toggles), then the dial turns π/6 a step to π/3
+    assert angles[0] == 0 and angles[1] == pytest.approx(lay.switch_on_angle / 2)
+    assert angles[2] == pytest.approx(lay.switch_on_angle) and angles[3] == angles[2]
+    assert torch.equal(w.get_state().knob_pos[0], knob)  # the knob stays put
+    cooked = float(w.get_state().cook_time[0])
+    assert cooked == 2  # counted from the step the angle passed π/6
+    dr.step("jaco", knob)
+    assert float(w.get_state().cook_time[0]) == cooked + 1
+    # taken off the grill, the timer stops
+    s = w.get_state()
+    pos = s.obj_pos.clone()
+    pos[0, OBJECTS.index("sausage")] = grill + up(0.2)
+    w._state = replace(s, obj_pos=pos)
+    dr.step("jaco", knob)
+    assert float(w.get_state().cook_time[0]) == cooked + 1
+    # closing again at the dial turns it off
+    dr.go("jaco", knob, -1)
+    dr.go("jaco", knob, 1, hold=3)
+    assert float(w.get_state().switch_angle[0]) == 0
+
+
+def test_the_customer_arrives_at_the_drawn_step():
+    core = path_core(3, customer_steps=(5, 9))
+    core.reset(seed=0)
+    w = core.world
+    arrival = w.get_state().customer_time.clone()
+    present = lambda: w.library.evaluate(w.get_state(), "baxter", ["CustomerPresent"])[:, 0] > 0  # noqa: E731
+    zero = {a: torch.zeros(3, 7) for a in AGENTS}
+    for t in range(1, 11):
+        assert torch.equal(present(), arrival < t)
+        core.step(zero)
+    assert present().all()
+
+
+def test_scripted_waypoints_reach_acceptance_for_both_agents():
+    n = 2  # two random layouts at once, shield on
+    core = path_core(n, customer_steps=(60, 120), horizon=2000)
+    core.reset(seed=0)
+    dr = cook_and_serve(core)
+    for a in AGENTS:
+        compiled = core.runtimes[a].compiled
+        for visited in dr.visited[a]:
+            assert bool(compiled.accepting[visited[-1]]), (a, visited)
+            assert not any(bool(compiled.is_trap[q]) for q in visited)
+            assert visited == sorted(visited)  # stage after stage
+    s = dr.state()
+    assert (s.hotdog_ready == 1).all() and (s.switch_angle == 0).all()
+    lib = core.world.library
+    assert lib.evaluate(s, "baxter", ["On(red, serve)", "On(sausage, bun)"]).gt(0).all()  # served with it
+
+
+def test_the_shield_keeps_both_robots_in_their_safe_boxes_under_a_random_policy():
+    def run(shield: bool) -> dict[str, float]:
+        n = 24
+        core = path_core(n, shield=shield)
+        core.reset(seed=0)
+        g = torch.Generator().manual_seed(0)
+        bias = {a: torch.rand(n, 7, generator=g) * 2 - 1 for a in AGENTS}  # a random drift per env
+        low = dict.fromkeys(AGENTS, np.inf)
+        for _ in range(60):
+            acts = {a: (bias[a] + torch.rand(n, 7, generator=g) - 0.5).clamp(-1, 1) for a in AGENTS}
+            core.step(acts)
+            s = core.world.get_state()
+            for a in AGENTS:
+                low[a] = min(low[a], float(core.world.library.evaluate(s, a, SAFE_BOX).min()))
+        return low
+
+    assert all(v > 0 for v in run(True).values())
+    assert all(v < 0 for v in run(False).values())

@@ -1,0 +1,567 @@
+"""The kitchen at the path level: N kitchens at once in pure torch (``make("cook_serve-v0", backend="path")``).
+
+The paper learns at the path level: it "abstract[s] away the dynamics of the robot and use[s] a simple
+linear dynamics to control the motion of the robot's end-effector frame" (Eq. 15), and executes on the
+real robots. `PathKitchenWorld` is that level of the same world as `world.KitchenWorld` (the robosuite
+kitchen): the same `KitchenState`, the same predicate library and actionability, the same observation
+(identical layout and ``obs_dim``) and action spaces and meaning, the same reset randomisation (ranges,
+rejection rule and, at N = 1, the same draws from the same seed) and the same modelling rules of
+``cook_serve.py`` (rules 1, 3–9; rule 2, fingers passing through the free objects, holds trivially).
+
+**Why pure torch rather than MuJoCo.** At the path level nothing needs physics: end effectors follow a
+linear model, grasped objects follow the gripper, released objects come to rest on the surface below
+them, and the switch, timers, detector and customer are rules. Every one of these is a handful of
+elementwise tensor operations, so all N environments advance in one pass with no Python loop over
+environments (only over the two agents), the state is already the `KitchenState` the predicates and
+the shield read (no copies out of a simulator), and the cost per environment falls as N grows. N MuJoCo
+models would still step one by one and simulate contacts that this level abstracts away.
+
+Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
+
+* **Position** follows exactly the model of `KitchenState.predict`:
+  ``Δp = damping·dt·v + gain·a[:3]``, ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is exact here.
+  Actions are clamped to [−1, 1] (the same bounds).
+* **Orientation integrates the angular-velocity action** with the same structure,
+  ``Δθ = damping·dt·ω + ROT_SCALE·gain·a[3:6]``, ``ω' = Δθ / dt`` (world frame, q' = exp(Δθ) ⊗ q),
+  ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits (0.5 rad / 5 cm per step). Not
+  calibrated against robosuite (orientation is in no predicate except the bottle's neck and tilt).
+* **Gripper**: ``g' = clip(g + 0.25·a[6], 0, 1)``.
+
+Rules, as in ``cook_serve.py``: a grasp attaches the nearest graspable object within 4.5 cm of the grip
+site when g rises through ½ (Jaco: sausage, bottle neck; Baxter: the red plate's rim point), unless it
+is held by the other agent; one object in hand; a grasped red plate carries the bun and the sausage lying
+on it. Attached objects translate with the grip site (the model's rule) and turn with the gripper's
+rotation increments (about their own centres, not about the grip site). When g falls through ½ the
+held object (with what its plate carries) is released and comes to rest at once on the highest surface
+below it (the grill's plate, the bun, a plate, the counter) at the resting heights the predicates expect
+(`Layout`): the robosuite objects fall there over a few steps instead. Closing at the switch dial
+toggles the switch; the angle moves towards π/3 (on) or 0 (off) by π/6 per step (two steps), and the dial
+centre (the knob) stays put. Cooking and ketchup timers, the hot-dog detector (latched) and the customer
+(the green plate appears at the spot drawn at reset on the drawn step) follow rules 5–8, evaluated on the
+state after the move as in `KitchenWorld.step`.
+
+What the path level leaves out (by design): contacts. End effectors and held objects pass through the
+counter, the grill and each other (the shield's safe box, grill ellipsoid and ``Apart`` barriers are what
+keeps a policy out of those; without the shield nothing stops it), released objects do not tip, roll or
+bounce, and Baxter's idle left arm is not modelled. At reset one seed gives the same layout, homes,
+poses, customer and observations as the robosuite kitchen (to float32 rounding; see
+``tests/test_kitchen_path.py``); from there the end effectors follow the fitted model exactly rather
+than robosuite's OSC (0.7 mm rms, ≤ 5.5 mm one-step error, ``config/dynamics.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tltl_bench.envs.core import BatchedWorld
+from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
+from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable, jacobian, linearised
+from tltl_bench.envs.kitchen.state import KitchenState
+
+# The constants of `world.py`, repeated so that the path backend imports neither robosuite nor MuJoCo
+# (tests/test_kitchen_path.py checks that they agree).
+ACTION_DIM = 7
+SHIELD_DIMS = (0, 1, 2, 6)
+OBS_BOUND = 3.0
+DYNAMICS = Path(__file__).resolve().parent / "config" / "dynamics.json"
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """One agent's linear end-effector model (`world.Dynamics`; fitted by `calibrate.py`)."""
+
+    gain: float
+    damping: float
+    dt: float
+
+
+def load_dynamics(path: Path = DYNAMICS) -> dict[str, Dynamics]:
+    data = json.loads(path.read_text())
+    return {a: Dynamics(v["gain"], v["damping"], data["dt"]) for a, v in data["agents"].items()}
+
+
+ROT_SCALE = 10.0
+"""Orientation increment per unit of the position gain (rad/m): robosuite's OSC allows 0.5 rad / 5 cm."""
+
+SWITCH_RATE = math.pi / 6
+"""The dial turns at most this much per step towards its target (π/3 in two steps)."""
+
+HOMES = {"jaco": (-0.16266, -0.268393, 1.007346), "baxter": (0.010387, 0.203726, 0.984809)}
+"""Each end effector at its initial pose, as measured in the robosuite kitchen (`KitchenScene.home`)."""
+
+HOME_QUATS = {
+    "jaco": (0.014853, 0.710346, 0.703669, -0.006061),
+    "baxter": (0.344023, 0.778242, 0.484378, -0.203386),
+}
+"""The grip sites' orientations (w, x, y, z) at the initial pose, measured in the robosuite kitchen."""
+
+KNOB_OFFSET = (-0.17, 0.07, 0.03)
+"""The switch knob relative to the grill's base (``assets/grill.xml``: the dial at (−0.16, 0.07, 0.03),
+the knob site 1 cm along the hinge axis, so it stays put as the dial turns)."""
+
+GRASP = {"jaco": ("sausage", "ketchup", "switch"), "baxter": ("red",)}
+"""What closing each gripper can act on, in the order of its reach plan (`KitchenWorld._reach`)."""
+
+_SAUSAGE, _BUN, _KETCHUP, _RED, _BLUE, _GREEN = range(len(OBJECTS))
+_PLATES = (_RED, _BLUE, _GREEN)
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
+
+
+def _rotation_quat(theta: torch.Tensor) -> torch.Tensor:
+    """(..., 4) the unit quaternion of rotation vectors (..., 3)."""
+    angle = torch.linalg.vector_norm(theta, dim=-1, keepdim=True)
+    half = 0.5 * angle
+    scale = torch.where(angle > 1e-9, torch.sin(half) / angle.clamp(min=1e-9), torch.full_like(angle, 0.5))
+    return torch.cat([torch.cos(half), theta * scale], dim=-1)
+
+
+class PathKitchenWorld(BatchedWorld):
+    """N kitchens at the path level (see the module docstring); the same world as `KitchenWorld`.
+
+    Args:
+        predicate_keys: per agent, the predicate instances it needs (its spec's), in column order.
+        num_envs: N.
+        layout: geometry and timing (default `Layout()`).
+        randomize: randomise the plates, the ketchup and the customer at each reset (else nominal).
+        ketchup_tilt: the bottle must be tilted at least this much (radians) for ketchup to flow.
+    """
+
+    def __init__(
+        self,
+        predicate_keys: Mapping[str, Sequence[str]],
+        num_envs: int = 1,
+        layout: Layout | None = None,
+        *,
+        randomize: bool = True,
+        ketchup_tilt: float = 0.0,
+    ) -> None:
+        self.layout = lay = layout or Layout()
+        self.randomize = bool(randomize)
+        self.ketchup_tilt = float(ketchup_tilt)
+        self.agents = AGENTS
+        self.num_envs = n = int(num_envs)
+        if n < 1:
+            raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
+        self.homes = {a: np.array(HOMES[a]) for a in AGENTS}
+        self.library = PredicateLibrary(lay, self.homes)
+        self.dynamics = load_dynamics()
+        self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
+        self.plans = {a: self.library.plan(self.predicate_keys[a]) for a in AGENTS}
+        self.actionable = {a: {k: is_actionable(k) for k in self.predicate_keys[a]} for a in AGENTS}
+        self._rules = self.library.plan(["On(sausage, grill)", "On(sausage, bun)", "Over(ketchup, bun)"])
+        self._reach = {a: self.library.plan([f"Reached({t})" for t in GRASP[a]]) for a in AGENTS}
+        self._reach_obj = {
+            a: torch.tensor([OBJECTS.index(t) if t != "switch" else -1 for t in GRASP[a]]) for a in AGENTS
+        }
+        self.action_dim = dict.fromkeys(AGENTS, ACTION_DIM)
+        self.action_low = dict.fromkeys(AGENTS, -1.0)
+        self.action_high = dict.fromkeys(AGENTS, 1.0)
+        self.shield_dims = dict.fromkeys(AGENTS, SHIELD_DIMS)
+        self.obs_low = dict.fromkeys(AGENTS, -OBS_BOUND)
+        self.obs_high = dict.fromkeys(AGENTS, OBS_BOUND)
+        f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        self._home = {a: f32(HOMES[a]) for a in AGENTS}
+        self._home_quat = {a: f32(HOME_QUATS[a]) for a in AGENTS}
+        self._knob = f32([lay.grill_pos[i] + KNOB_OFFSET[i] for i in range(3)])
+        self._half_z = f32(
+            [
+                lay.sausage_radius,
+                lay.bun_half[2],
+                lay.ketchup_half_height,
+                lay.plate_half_height,
+                lay.plate_half_height,
+                lay.plate_half_height,
+            ]
+        )
+        self._grill_xy = f32(lay.grill_pos[:2])
+        self._grill_half = f32([0.095, 0.115])  # the hot plate (assets/grill.xml)
+        self._customer_spot = torch.zeros(n, 2, dtype=torch.float32)
+        self._switch_target = torch.zeros(n)
+        self._ang_vel = {a: torch.zeros(n, 3) for a in AGENTS}
+        self._state = self._initial(n)
+        self.reset(torch.ones(n, dtype=torch.bool), None)
+        self.obs_dim = {a: int(self.observe(a).shape[1]) for a in AGENTS}
+
+    # -- reset ---------------------------------------------------------------------------------------
+    def _initial(self, n: int) -> KitchenState:
+        k = len(OBJECTS)
+        z = lambda *shape: torch.zeros(*shape, dtype=torch.float32)  # noqa: E731
+        quat = torch.zeros(n, k, 4)
+        quat[..., 0] = 1.0
+        return KitchenState(
+            eef_pos={a: self._home[a].expand(n, 3).clone() for a in AGENTS},
+            eef_quat={a: self._home_quat[a].expand(n, 4).clone() for a in AGENTS},
+            eef_vel={a: z(n, 3) for a in AGENTS},
+            gripper={a: z(n) for a in AGENTS},
+            attached={a: z(n, k) for a in AGENTS},
+            held={a: torch.full((n,), -1, dtype=torch.long) for a in AGENTS},
+            obj_pos=z(n, k, 3),
+            obj_quat=quat,
+            switch_angle=z(n),
+            knob_pos=self._knob.expand(n, 3).clone(),
+            stand_pos=z(n, 3),
+            cook_time=z(n),
+            ketchup_time=z(n),
+            hotdog_ready=z(n),
+            customer_time=z(n),
+            t=z(n),
+        )
+
+    def _draw(
+        self, n: int, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(n, 4, 2) plate and bottle centres (red, blue, ketchup, green), (n,) arrival steps, (n, 2) spots.
+
+        The draws of `KitchenWorld._poses` and `reset`, batched: each attempt draws 8 uniforms per
+        environment still rejected (float64, in that order), so at N = 1 one seed gives the robosuite
+        kitchen's layout.
+        """
+        lay = self.layout
+        ranges = torch.tensor(
+            [lay.red_range, lay.blue_range, lay.ketchup_range, lay.green_park_range], dtype=torch.float64
+        )  # (4, 2 axes, 2 ends)
+        lo, span = ranges[..., 0], ranges[..., 1] - ranges[..., 0]
+        radius = torch.tensor(
+            [lay.plate_radius, lay.plate_radius, lay.ketchup_radius, lay.plate_radius], dtype=torch.float64
+        )
+        clear = radius[:, None] + radius[None, :] + 0.02
+        pairs = torch.triu(torch.ones(4, 4, dtype=torch.bool), diagonal=1)
+        lo_c, hi_c = lay.customer_steps
+        if generator is None:
+            xy = (lo + span / 2).expand(n, 4, 2).clone()
+            return (
+                xy,
+                torch.full((n,), float((lo_c + hi_c) // 2)),
+                torch.tensor([sum(r) / 2 for r in lay.customer_range], dtype=torch.float64).expand(n, 2),
+            )
+        xy = torch.empty(n, 4, 2, dtype=torch.float64)
+        todo = torch.arange(n)
+        for _ in range(100):  # rejection sampling: the discs keep 2 cm apart (as the robosuite world)
+            cand = lo + span * torch.rand(len(todo), 8, generator=generator, dtype=torch.float64).view(
+                -1, 4, 2
+            )
+            xy[todo] = cand
+            d = torch.linalg.vector_norm(cand[:, :, None] - cand[:, None, :], dim=-1)
+            bad = ((d <= clear) & pairs).flatten(1).any(dim=1)
+            todo = todo[bad]
+            if len(todo) == 0:
+                break
+        arrival = torch.randint(lo_c, hi_c + 1, (n,), generator=generator).to(torch.float32)
+        (x0, x1), (y0, y1) = lay.customer_range
+        u = torch.rand(n, 2, generator=generator, dtype=torch.float64)
+        spot = torch.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], dim=1)
+        return xy, arrival, spot
+
+    def reset(self, mask: torch.Tensor, generator: torch.Generator | None) -> None:
+        mask = torch.as_tensor(mask, dtype=torch.bool).reshape(-1)
+        idx = torch.nonzero(mask).flatten()
+        m = len(idx)
+        if m == 0:
+            return
+        lay = self.layout
+        xy, arrival, spot = self._draw(m, generator if self.randomize else None)
+        xy = xy.to(torch.float32)
+        col = lambda v: torch.full((m, 1), float(v))  # noqa: E731
+        top = lay.table_top + 2 * lay.plate_half_height
+        pos = torch.stack(
+            [
+                torch.cat([xy[:, 1], col(top + lay.sausage_radius)], dim=1),  # sausage on the blue plate
+                torch.cat([xy[:, 0], col(lay.bun_z)], dim=1),  # bun on the red plate
+                torch.cat([xy[:, 2], col(lay.ketchup_z)], dim=1),
+                torch.cat([xy[:, 0], col(lay.plate_z)], dim=1),
+                torch.cat([xy[:, 1], col(lay.plate_z)], dim=1),
+                torch.cat([xy[:, 3], col(lay.plate_z)], dim=1),
+            ],
+            dim=1,
+        )
+        fresh = self._initial(m)
+        fresh = KitchenState(
+            **{
+                **{f: getattr(fresh, f) for f in fresh.__dataclass_fields__ if f != "origin"},
+                "obj_pos": pos,
+                "stand_pos": pos[:, _KETCHUP].clone(),
+                "customer_time": arrival,
+            }
+        )
+        old = self._state
+
+        def put(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            a = a.clone()
+            a[idx] = b.to(a.dtype)
+            return a
+
+        values = {}
+        for name in old.__dataclass_fields__:
+            if name == "origin":
+                continue
+            v, w = getattr(old, name), getattr(fresh, name)
+            values[name] = {a: put(v[a], w[a]) for a in v} if isinstance(v, Mapping) else put(v, w)
+        self._state = KitchenState(**values)
+        self._customer_spot = put(self._customer_spot, spot.to(torch.float32))
+        self._switch_target = put(self._switch_target, torch.zeros(m))
+        self._ang_vel = {a: put(self._ang_vel[a], torch.zeros(m, 3)) for a in AGENTS}
+
+    # -- step ----------------------------------------------------------------------------------------
+    def step(self, actions: Mapping[str, torch.Tensor]) -> None:
+        lay, s, n = self.layout, self._state, self.num_envs
+        act = {
+            a: torch.as_tensor(actions[a], dtype=torch.float32)
+            .reshape(n, -1)[:, :ACTION_DIM]
+            .clamp(-1.0, 1.0)
+            for a in AGENTS
+        }
+        grip, held, attached = dict(s.gripper), dict(s.held), dict(s.attached)
+        obj_pos, obj_quat = s.obj_pos, s.obj_quat
+        target = self._switch_target
+        for a in AGENTS:  # the gripper, then rule 1: grasps, the switch and releases act before the move
+            g0 = grip[a]
+            g1 = torch.clamp(g0 + lay.gripper_rate * act[a][:, 6], 0.0, 1.0)
+            grip[a] = g1
+            closing = (g0 < 0.5) & (g1 >= 0.5)
+            opening = (g1 < 0.5) & (g0 >= 0.5)
+            if bool(closing.any()):
+                held[a], attached[a], target = self._close(a, s, closing, held, attached, target)
+            if bool(opening.any()):  # the held object (and what its plate carries) comes to rest
+                obj_pos = self._settle(obj_pos, attached, a, opening)
+                keep = ~opening
+                held[a] = torch.where(keep, held[a], torch.full_like(held[a], -1))
+                attached[a] = attached[a] * keep[:, None]
+        # the linear end-effector model (exactly `KitchenState.predict`); attached objects follow
+        eef_pos, eef_vel, eef_quat = dict(s.eef_pos), dict(s.eef_vel), dict(s.eef_quat)
+        for a in AGENTS:
+            d = self.dynamics[a]
+            delta = d.damping * d.dt * s.eef_vel[a] + d.gain * act[a][:, :3]
+            eef_pos[a] = s.eef_pos[a] + delta
+            eef_vel[a] = delta / d.dt
+            obj_pos = obj_pos + attached[a][..., None] * delta[:, None, :]
+            dtheta = d.damping * d.dt * self._ang_vel[a] + ROT_SCALE * d.gain * act[a][:, 3:6]
+            self._ang_vel[a] = dtheta / d.dt
+            rot = _rotation_quat(dtheta)
+            eef_quat[a] = torch.nn.functional.normalize(_quat_mul(rot, s.eef_quat[a]), dim=-1)
+            turned = torch.nn.functional.normalize(_quat_mul(rot[:, None, :], obj_quat), dim=-1)
+            obj_quat = torch.where(attached[a][..., None] > 0, turned, obj_quat)
+        # the switch: the dial turns towards its target, π/6 per step
+        angle = s.switch_angle + (target - s.switch_angle).clamp(-SWITCH_RATE, SWITCH_RATE)
+        t = s.t + 1
+        arrived = t == s.customer_time  # rule 8: the customer puts the green plate down
+        green = torch.cat([self._customer_spot, torch.full((n, 1), lay.plate_z)], dim=1)
+        obj_pos = obj_pos.clone()
+        obj_pos[:, _GREEN] = torch.where(arrived[:, None], green, obj_pos[:, _GREEN])
+        new = KitchenState(
+            eef_pos=eef_pos,
+            eef_quat=eef_quat,
+            eef_vel=eef_vel,
+            gripper=grip,
+            attached=attached,
+            held=held,
+            obj_pos=obj_pos,
+            obj_quat=obj_quat,
+            switch_angle=angle,
+            knob_pos=s.knob_pos,
+            stand_pos=s.stand_pos,
+            cook_time=s.cook_time,
+            ketchup_time=s.ketchup_time,
+            hotdog_ready=s.hotdog_ready,
+            customer_time=s.customer_time,
+            t=t,
+        )
+        rules = self._rules(new, "jaco")
+        on_grill, on_bun, over = rules[:, 0] > 0, rules[:, 1] > 0, rules[:, 2] > 0
+        free_sausage = (attached["jaco"][:, _SAUSAGE] == 0) & (attached["baxter"][:, _SAUSAGE] == 0)
+        cook = s.cook_time + (free_sausage & on_grill & (angle > lay.switch_threshold)).float()
+        ketchup_held = held["jaco"] == _KETCHUP
+        squeeze = ketchup_held & over & (self._tilt(obj_quat) >= self.ketchup_tilt)
+        ketchup = s.ketchup_time + squeeze.float()
+        done = (cook >= lay.cook_steps) & (ketchup >= lay.ketchup_steps) & on_bun & (held["jaco"] != _SAUSAGE)
+        ready = torch.maximum(s.hotdog_ready, done.float())
+        self._switch_target = target
+        self._state = KitchenState(
+            **{
+                **{f: getattr(new, f) for f in new.__dataclass_fields__ if f != "origin"},
+                "cook_time": cook,
+                "ketchup_time": ketchup,
+                "hotdog_ready": ready,
+            }
+        )
+
+    @staticmethod
+    def _tilt(obj_quat: torch.Tensor) -> torch.Tensor:
+        q = obj_quat[:, _KETCHUP]
+        cos = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+        return torch.acos(cos.clamp(-1.0, 1.0))
+
+    def _close(self, agent, s, closing, held, attached, target):
+        """Rule 1, 3 and 4: the gripper closed; grasp the nearest available object within reach, or toggle
+        the switch. Returns the agent's new held index, attached mask and the switch target."""
+        lay = self.layout
+        n = self.num_envs
+        other = AGENTS[1 - AGENTS.index(agent)]
+        dist = lay.reach_radius - self._reach[agent](s, agent)  # (N, M) distances to the grasp points
+        objs = self._reach_obj[agent]  # (M,) object index, −1 for the switch
+        taken = attached[other][:, objs.clamp(min=0)] > 0  # held by the other agent (or on its plate)
+        taken = taken & (objs >= 0)[None]
+        ok = (dist <= lay.grasp_radius) & ~taken
+        best = torch.where(ok, dist, torch.full_like(dist, math.inf)).argmin(dim=1)
+        act = closing & (held[agent] < 0) & ok.gather(1, best[:, None])[:, 0]
+        choice = objs[best]  # (N,)
+        toggle = act & (choice < 0)
+        on = lay.switch_on_angle
+        target = torch.where(toggle, torch.where(target > 0, 0.0, on), target)
+        grasp = act & (choice >= 0)
+        k = choice.clamp(min=0)
+        new_held = torch.where(grasp, k, held[agent])
+        new_att = attached[agent].clone()
+        new_att[torch.arange(n), k] = torch.where(grasp, 1.0, new_att[torch.arange(n), k])
+        # rule 3: a grasped red plate carries the bun (if on it) and the sausage (if on the bun or plate)
+        plate = s.obj_pos[:, _RED]
+        for obj in (_BUN, _SAUSAGE):
+            q = s.obj_pos[:, obj]
+            on_plate = (torch.linalg.vector_norm(q[:, :2] - plate[:, :2], dim=1) < lay.plate_radius) & (
+                (q[:, 2] - plate[:, 2] > 0.0) & (q[:, 2] - plate[:, 2] < 0.08)
+            )
+            free = (attached[other][:, obj] == 0) & (attached[agent][:, obj] == 0)
+            carry = grasp & (k == _RED) & on_plate & free
+            new_att[:, obj] = torch.where(carry, 1.0, new_att[:, obj])
+        return new_held, new_att, target
+
+    def _settle(self, obj_pos, attached, agent, opening):
+        """The object `agent` releases, and what moves with it, comes to rest on the surface below it."""
+        lay = self.layout
+        att = attached[agent]
+        # the held object: the red plate if attached (it carries the others), else the one attached
+        held = att.argmax(dim=1)
+        held = torch.where(att[:, _RED] > 0, torch.full_like(held, _RED), held)
+        n = obj_pos.shape[0]
+        rows = torch.arange(n)
+        p = obj_pos[rows, held]  # (N, 3)
+        bottom = p[:, 2] - self._half_z[held]
+        other = AGENTS[1 - AGENTS.index(agent)]
+        busy = (att + attached[other]) > 0  # moving objects support nothing
+        support = torch.full((n,), lay.table_top)
+        # the grill's hot plate
+        in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
+        support = torch.where(in_grill, torch.maximum(support, torch.tensor(lay.grill_top)), support)
+        # the plates, and the bun (for the sausage only)
+        tol = 0.02
+        for k in (*_PLATES, _BUN):
+            q = obj_pos[:, k]
+            top = q[:, 2] + self._half_z[k]
+            if k == _BUN:
+                inside = ((p[:, :2] - q[:, :2]).abs() <= torch.tensor(lay.bun_half[:2])).all(dim=1)
+                inside = inside & (held == _SAUSAGE)
+            else:
+                inside = torch.linalg.vector_norm(p[:, :2] - q[:, :2], dim=1) <= lay.plate_radius
+            usable = inside & ~busy[:, k] & (held != k) & (top <= bottom + tol)
+            support = torch.where(usable, torch.maximum(support, top), support)
+        dz = support + self._half_z[held] - p[:, 2]
+        dz = torch.where(opening, dz, torch.zeros_like(dz))
+        out = obj_pos.clone()
+        out[..., 2] = out[..., 2] + att * dz[:, None]
+        return out
+
+    # -- the world's interface -----------------------------------------------------------------------
+    def get_state(self) -> KitchenState:
+        return self._state
+
+    def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
+        pred = state.origin
+        if pred is not None and pred.agent == agent and pred.action.requires_grad and torch.is_grad_enabled():
+            return linearised(self.plans[agent], state, agent)
+        return self.plans[agent](state, agent)
+
+    def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:
+        d = self.dynamics[agent]
+        return state.predict(agent, action, d.gain, d.damping, d.dt, self.layout.gripper_rate)
+
+    def linearize(
+        self, agent: str, state: KitchenState, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
+        return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
+
+    def observe(self, agent: str) -> torch.Tensor:
+        """(N, obs_dim): the layout of `KitchenWorld.observe` (see ``cook_serve.py``, "Spaces")."""
+        s = self._state
+        n = s.num_envs
+        other = AGENTS[1 - AGENTS.index(agent)]
+        lay = self.layout
+        green = s.obj("green")[:, :2] - self.library.serve_c
+        present = ((self.library.serve_half - green.abs()).amin(dim=1, keepdim=True) > 0).float()
+        parts = [
+            s.eef_pos[agent],
+            s.eef_quat[agent],
+            s.eef_vel[agent],
+            s.gripper[agent][:, None],
+            s.eef_pos[other],
+            s.gripper[other][:, None],
+            s.switch_angle[:, None],
+            s.knob_pos,
+            s.obj_pos.reshape(n, -1),
+            s.obj_quat[:, _KETCHUP],
+            s.stand_pos,
+            (s.cook_time / lay.cook_steps).clamp(max=2.0)[:, None],
+            (s.ketchup_time / lay.ketchup_steps).clamp(max=2.0)[:, None],
+            s.hotdog_ready[:, None],
+            present,
+            s.attached[agent],
+        ]
+        return torch.cat(parts, dim=1)
+
+    def render(self, i: int = 0, size: int = 256) -> np.ndarray:
+        """A top-down RGB image of environment i (counter, grill, serve region, objects, end effectors)."""
+        lay = self.layout
+        (tx, ty, _) = lay.table_size
+        scale = size / max(tx, ty)
+        h, w = int(ty * scale), int(tx * scale)
+        ys, xs = np.mgrid[0:h, 0:w]
+        px = (xs + 0.5) / scale - tx / 2
+        py = ty / 2 - (ys + 0.5) / scale
+        img = np.full((h, w, 3), 200, dtype=np.uint8)
+        (cx, cy), (hx, hy) = lay.serve_centre, lay.serve_half
+        img[(abs(px - cx) < hx) & (abs(py - cy) < hy)] = (240, 220, 90)
+        gx, gy, _ = lay.grill_pos
+        img[(abs(px - gx) < 0.10) & (abs(py - gy) < 0.12)] = (60, 60, 65)
+        s = self._state
+        colours = {
+            "red": (220, 60, 60),
+            "blue": (70, 110, 230),
+            "green": (70, 190, 90),
+            "bun": (230, 180, 110),
+            "sausage": (150, 60, 40),
+            "ketchup": (200, 20, 20),
+        }
+        size_of = {"red": 0.08, "blue": 0.08, "green": 0.08, "bun": 0.035, "sausage": 0.02, "ketchup": 0.025}
+        for name in ("red", "blue", "green", "bun", "ketchup", "sausage"):
+            x, y, _ = s.obj(name)[i].tolist()
+            img[(px - x) ** 2 + (py - y) ** 2 < size_of[name] ** 2] = colours[name]
+        for a, col in zip(AGENTS, ((30, 30, 30), (250, 250, 250))):
+            x, y, _ = s.eef_pos[a][i].tolist()
+            img[(px - x) ** 2 + (py - y) ** 2 < 0.015**2] = col
+        return img
+
+    def close(self) -> None:
+        """Nothing to release (no simulator)."""
+
+
+__all__ = ["HOMES", "HOME_QUATS", "PathKitchenWorld"]
