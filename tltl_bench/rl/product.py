@@ -55,7 +55,7 @@ class RewardInfo:
     Attributes:
         reward: (N,) the Eq. 11 reward.
         waiting: (N,) bool, True where the reward was −‖a‖ (no open clause with an actionable literal).
-        clause: (N,) index of the deciding clause (−1 when waiting).
+        clause: (N,) index of the deciding clause in `CompiledFSPA.clauses` (−1 when waiting).
         literal: (N,) position of the deciding literal within that clause (−1 when waiting).
     """
 
@@ -148,16 +148,40 @@ class CompiledFSPA:
         self.is_trap = torch.zeros(self.num_states, dtype=torch.bool, device=self.device)
         if self.trap:
             self.is_trap[self.trap] = True
+        # Per state, the clauses of its outgoing edges, padded: a step reads only these, (N, K, L) values
+        # instead of (N, C, L) for the whole automaton (C is in the hundreds for the cooking task).
+        rows = [torch.nonzero(at[q]).flatten() for q in range(self.num_states)] if C else []
+        width = max((len(r) for r in rows), default=0) or 1
+        self.out_clause = torch.zeros(self.num_states, width, dtype=torch.long, device=self.device)
+        self.out_valid = torch.zeros(self.num_states, width, dtype=torch.bool, device=self.device)
+        for q, r in enumerate(rows):
+            self.out_clause[q, : len(r)] = r
+            self.out_valid[q, : len(r)] = True
         # An edge whose clauses are all pruned cannot fire; `_edge_has_clause` keeps it out of argmax.
         self._edge_has_clause = torch.zeros(self.num_edges, dtype=torch.bool, device=self.device)
         if C:
             self._edge_has_clause[self.clause_edge] = True
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
-    def literal_values(self, values: torch.Tensor) -> torch.Tensor:
-        """(N, C, L) robustness of every literal of every clause (padding: +RHO_MAX)."""
-        lit = values[:, self.lit_index] * self.lit_sign
-        return torch.where(self.lit_sign != 0, lit, torch.full_like(lit, RHO_MAX))
+    def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
+        """Robustness of the literals of clauses (padding: +RHO_MAX).
+
+        Args:
+            values: (N, P) predicate values.
+            clauses: (N, K) clause indices per environment, or None for every clause.
+
+        Returns:
+            (N, C, L) for every clause, or (N, K, L) for the given ones.
+        """
+        if clauses is None:
+            lit = values[:, self.lit_index] * self.lit_sign
+            sign = self.lit_sign
+        else:
+            n = clauses.shape[0]
+            idx = self.lit_index[clauses]  # (N, K, L)
+            sign = self.lit_sign[clauses]
+            lit = values.gather(1, idx.reshape(n, -1)).reshape(idx.shape) * sign
+        return torch.where(sign != 0, lit, torch.full_like(lit, RHO_MAX))
 
     def clause_robustness(self, values: torch.Tensor) -> torch.Tensor:
         """(N, C): min over each clause's literals (an empty clause, `true`, is +RHO_MAX)."""
@@ -187,10 +211,11 @@ class CompiledFSPA:
         Returns:
             (N,) next states and (N,) the index of the edge taken.
         """
-        er = self.edge_robustness(values)
-        allowed = (self.edge_src[None, :] == q[:, None]) & self._edge_has_clause[None]
-        er = torch.where(allowed, er, torch.full_like(er, -torch.inf))
-        edge = er.argmax(dim=1)
+        clauses = self.out_clause[q]  # (N, K)
+        cr = self.literal_values(values, clauses).amin(dim=-1)
+        cr = torch.where(self.out_valid[q], cr, torch.full_like(cr, -torch.inf))
+        # The clause of largest robustness belongs to the edge of largest guard robustness (max of maxes).
+        edge = self.clause_edge[clauses.gather(1, cr.argmax(dim=1, keepdim=True)).squeeze(1)]
         return self.edge_dst[edge], edge
 
     def reward(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> RewardInfo:
@@ -201,12 +226,14 @@ class CompiledFSPA:
             values_next: (N, P) predicate values at s_{t+1}.
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
-        raw = self.literal_values(values_next)
-        lit = torch.where(self.lit_actionable, raw, torch.full_like(raw, torch.inf))
-        clause_val, clause_lit = lit.min(dim=-1)  # (N, C)
+        clauses = self.out_clause[q]  # (N, K): only the clauses out of q_t can be in D(q_t)
+        raw = self.literal_values(values_next, clauses)
+        act = self.lit_actionable[clauses]
+        lit = torch.where(act, raw, torch.full_like(raw, torch.inf))
+        clause_val, clause_lit = lit.min(dim=-1)  # (N, K)
         # A clause is open when its environment literals hold (padding and actionable slots count as held).
-        env_ok = torch.where(self.lit_actionable | (self.lit_sign == 0), torch.ones_like(raw), raw) > 0
-        mask = self.progress_mask[q] & env_ok.all(dim=-1)  # (N, C)
+        env_ok = torch.where(act | (self.lit_sign[clauses] == 0), torch.ones_like(raw), raw) > 0
+        mask = self.progress_mask[q].gather(1, clauses) & self.out_valid[q] & env_ok.all(dim=-1)
         masked = torch.where(mask, clause_val, torch.full_like(clause_val, -torch.inf))
         if masked.shape[1]:
             best, best_clause = masked.max(dim=1)
@@ -217,6 +244,7 @@ class CompiledFSPA:
         effort = -torch.linalg.vector_norm(action.to(values_next.dtype), dim=-1)
         reward = torch.where(waiting, effort, best)
         literal = clause_lit.gather(1, best_clause[:, None]).squeeze(1) if masked.shape[1] else best_clause
+        best_clause = clauses.gather(1, best_clause[:, None]).squeeze(1)  # back to a global clause index
         minus = torch.full_like(best_clause, -1)
         return RewardInfo(
             reward=reward,

@@ -131,8 +131,7 @@ class CBFShield:
         cfg = self.config
         clause = self.trap_clause[q]  # (N, T)
         valid = self.trap_valid[q]  # (N, T)
-        lit = f.literal_values(values_t)  # (N, C, L): ρ(ℓ)
-        lit = lit.gather(1, clause[..., None].expand(-1, -1, lit.shape[-1]))  # (N, T, L)
+        lit = f.literal_values(values_t, clause)  # (N, T, L): ρ(ℓ) of q_t's trap clauses only
         act = f.lit_actionable[clause]  # (N, T, L)
         h_lit = torch.where(act, -lit, torch.full_like(lit, -torch.inf))  # ρ(¬ℓ) for actionable literals
         if cfg.clauses == "argmax":
