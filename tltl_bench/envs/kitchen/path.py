@@ -62,7 +62,13 @@ import torch
 
 from tltl_bench.envs.core import BatchedWorld
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
-from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable, jacobian, linearised
+from tltl_bench.envs.kitchen.predicates import (
+    PredicateLibrary,
+    is_actionable,
+    jacobian,
+    linearised,
+    observation,
+)
 from tltl_bench.envs.kitchen.state import KitchenState
 
 # The constants of `world.py`, repeated so that the path backend imports neither robosuite nor MuJoCo
@@ -501,32 +507,8 @@ class PathKitchenWorld(BatchedWorld):
         return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
 
     def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim): the layout of `KitchenWorld.observe` (see ``cook_serve.py``, "Spaces")."""
-        s = self._state
-        n = s.num_envs
-        other = AGENTS[1 - AGENTS.index(agent)]
-        lay = self.layout
-        green = s.obj("green")[:, :2] - self.library.serve_c
-        present = ((self.library.serve_half - green.abs()).amin(dim=1, keepdim=True) > 0).float()
-        parts = [
-            s.eef_pos[agent],
-            s.eef_quat[agent],
-            s.eef_vel[agent],
-            s.gripper[agent][:, None],
-            s.eef_pos[other],
-            s.gripper[other][:, None],
-            s.switch_angle[:, None],
-            s.knob_pos,
-            s.obj_pos.reshape(n, -1),
-            s.obj_quat[:, _KETCHUP],
-            s.stand_pos,
-            (s.cook_time / lay.cook_steps).clamp(max=2.0)[:, None],
-            (s.ketchup_time / lay.ketchup_steps).clamp(max=2.0)[:, None],
-            s.hotdog_ready[:, None],
-            present,
-            s.attached[agent],
-        ]
-        return torch.cat(parts, dim=1)
+        """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
+        return observation(self.library, self._state, agent)
 
     def render(self, i: int = 0, size: int = 256) -> np.ndarray:
         """A top-down RGB image of environment i (counter, grill, serve region, objects, end effectors)."""

@@ -381,3 +381,34 @@ def away_from_grill(lib, state, agent, args):
 def apart(lib, state, agent, args):
     d = state.eef_pos[agent] - state.eef_pos[_other(agent)]
     return (torch.linalg.vector_norm(d, dim=1) - lib.layout.apart_margin)[:, None]
+
+
+def observation(library: PredicateLibrary, state: KitchenState, agent: str) -> torch.Tensor:
+    """(N, 54) an agent's world features, the same for every backend (see ``cook_serve.py``, "Spaces"):
+    own pose, velocity and gripper; the other robot's position and gripper; the switch; the objects; the
+    ketchup stand; the timers and flags; what this agent holds (one-hot)."""
+    s = state
+    n = s.num_envs
+    other = AGENTS[1 - AGENTS.index(agent)]
+    lay = library.layout
+    green = s.obj("green")[:, :2] - library.serve_c
+    present = ((library.serve_half - green.abs()).amin(dim=1, keepdim=True) > 0).float()
+    parts = [
+        s.eef_pos[agent],
+        s.eef_quat[agent],
+        s.eef_vel[agent],
+        s.gripper[agent][:, None],
+        s.eef_pos[other],
+        s.gripper[other][:, None],
+        s.switch_angle[:, None],
+        s.knob_pos,
+        s.obj_pos.reshape(n, -1),
+        s.obj_quat[:, OBJECTS.index("ketchup")],
+        s.stand_pos,
+        (s.cook_time / lay.cook_steps).clamp(max=2.0)[:, None],
+        (s.ketchup_time / lay.ketchup_steps).clamp(max=2.0)[:, None],
+        s.hotdog_ready[:, None],
+        present,
+        s.attached[agent],
+    ]
+    return torch.cat(parts, dim=1)

@@ -24,7 +24,13 @@ import torch
 
 from tltl_bench.envs.core import BatchedWorld
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
-from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable, jacobian, linearised
+from tltl_bench.envs.kitchen.predicates import (
+    PredicateLibrary,
+    is_actionable,
+    jacobian,
+    linearised,
+    observation,
+)
 from tltl_bench.envs.kitchen.scene import CARRIED_BY, CONFIG, GRASPABLE, KitchenScene
 from tltl_bench.envs.kitchen.state import KitchenState
 
@@ -294,32 +300,8 @@ class KitchenWorld(BatchedWorld):
         return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
 
     def observe(self, agent: str) -> torch.Tensor:
-        """(1, obs_dim): own pose, velocity and gripper; the other robot's position and gripper; the
-        switch; the objects; the ketchup stand; the timers and flags; what this agent holds (one-hot)."""
-        s = self._state
-        other = AGENTS[1 - AGENTS.index(agent)]
-        lay = self.layout
-        green = s.obj("green")[:, :2] - self.library.serve_c
-        present = ((self.library.serve_half - green.abs()).amin(dim=1, keepdim=True) > 0).float()
-        parts = [
-            s.eef_pos[agent],
-            s.eef_quat[agent],
-            s.eef_vel[agent],
-            s.gripper[agent][:, None],
-            s.eef_pos[other],
-            s.gripper[other][:, None],
-            s.switch_angle[:, None],
-            s.knob_pos,
-            s.obj_pos.reshape(1, -1),
-            s.obj_quat[:, OBJECTS.index("ketchup")],
-            s.stand_pos,
-            (s.cook_time / lay.cook_steps).clamp(max=2.0)[:, None],
-            (s.ketchup_time / lay.ketchup_steps).clamp(max=2.0)[:, None],
-            s.hotdog_ready[:, None],
-            present,
-            s.attached[agent],
-        ]
-        return torch.cat(parts, dim=1)
+        """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
+        return observation(self.library, self._state, agent)
 
     def render(self, i: int = 0) -> np.ndarray:
         """An RGB image of the kitchen (MuJoCo offscreen rendering)."""
