@@ -4,7 +4,9 @@ The benchmark's main world (Li, Serlin, Yang and Belta 2019, Fig. 1–3), as a P
 ``ParallelEnv``: ``tltl_bench.envs.make("cook_serve-v0", **options)``. Each agent has its own
 specification, FSPA reward and CBF shield (`tltl_bench.envs.core.SpecCore`).
 
-.. image:: (a video of an expert episode will go here)
+.. image:: ../../../results/cook_serve_expert.gif
+
+(one episode of the FSPA-derived expert, `tltl_bench.envs.kitchen.expert`; ``tltl-bench demo cook_serve-v0``)
 
 The scene
 ---------
@@ -137,7 +139,7 @@ ratio to bare robosuite and the cost of each part.
 
 Version history
 ---------------
-v0: first release (scene, predicates, specs, shield model; the scripted expert is still to come).
+v0: first release (scene, predicates, specs, shield model, a robosuite and a path backend, the expert).
 """
 
 from __future__ import annotations
