@@ -14,8 +14,8 @@ def record(method: str, seed: int, successes: int, trials: int = 30, min_cbf: fl
     rec = new_record("nav2d", method, seed, {"frames": 1000}, "tltl-bench run --suite test")
     rec["status"] = "done"
     rec["train_seconds"] = 60.0
-    rec["curves"] = [{"frames": 500, "wall_time": 30.0, "agents": {"robot": {"min_cbf": min_cbf}}},
-                     {"frames": 1000, "wall_time": 60.0, "agents": {"robot": {"min_cbf": min_cbf}}}]  # fmt: skip
+    rec["curves"] = [{"frames": 500, "wall_time": 30.0, "agents": {"robot": {"cbf_min": min_cbf}}},
+                     {"frames": 1000, "wall_time": 60.0, "agents": {"robot": {"cbf_min": min_cbf}}}]  # fmt: skip
     rec["evaluation"] = [{"label": "default", "env": "nav2d-v0", "agents": {"robot": {
         "trials": trials, "successes": successes, "success_rate": successes / trials, "min_cbf": min_cbf,
         "violations": 0, "shield_interventions": 3}}}]  # fmt: skip

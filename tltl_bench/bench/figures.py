@@ -140,6 +140,13 @@ def _plt():
     return plt
 
 
+def _first(d: dict, *keys):
+    for k in keys:
+        if d.get(k) is not None:
+            return d[k]
+    return None
+
+
 def success_bars(rows: list[dict], out: str | Path) -> None:
     """Success rate per method, one panel per (task, evaluation, agent) (paper Fig. 4C/D)."""
     plt = _plt()
@@ -175,7 +182,7 @@ def cbf_over_training(records: list[dict], out: str | Path) -> None:
     for ax, (task, agent) in zip(axes[0], panels):
         for rec in (r for r in records if r["task"] == task):
             t = [c["wall_time"] / 60 for c in rec["curves"]]
-            v = [c["agents"].get(agent, {}).get("min_cbf") for c in rec["curves"]]
+            v = [_first(c["agents"].get(agent, {}), "cbf_min", "min_cbf") for c in rec["curves"]]
             v = [np.nan if x is None else x for x in v]
             ax.plot(t, v, color=colours[rec["method"]], alpha=0.8, lw=1.2,
                     label=rec["method"] if rec["seed"] == min(r["seed"] for r in records if r["method"] == rec["method"]) else None)  # fmt: skip

@@ -79,7 +79,7 @@ def rows_from_records(records: list[dict]) -> list[dict]:
             "interval": interval,
             "eval": label,
             "trials": sum(res["trials"] for _, res in items),
-            "frames": int(np.mean([r["config"].get("frames", 0) for r in recs])),
+            "frames": int(np.mean([r["curves"][-1]["frames"] if r.get("curves") else 0 for r in recs])),
             "train_minutes": round(float(np.mean([r.get("train_seconds", 0.0) for r in recs])) / 60, 2),
             "min_cbf": round(min(mins), 5) if mins else "",
             "violations": sum(res.get("violations", 0) for _, res in items),

@@ -35,8 +35,13 @@ class Suite:
 def load_suites(path: str | Path | None = None) -> dict[str, Suite]:
     data = tomllib.loads(Path(path or BASELINES / "suites.toml").read_text())
     return {
-        name: Suite(name, body.get("description", ""), tuple(body["tasks"]), tuple(body["methods"]),
-                    tuple(int(s) for s in body["seeds"]))  # fmt: skip
+        name: Suite(
+            name,
+            body.get("description", ""),
+            tuple(body["tasks"]),
+            tuple(body["methods"]),
+            tuple(int(s) for s in body["seeds"]),
+        )
         for name, body in data.items()
     }
 
@@ -102,7 +107,9 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     record["evaluation"] = []
     for ev in task.evals:
         options = {**ev.options, **method.env_options()}
-        results = evaluate(result.act, ev.env_id, options, trials=task.trials, steps=task.steps, seed=10_000 + seed)
+        results = evaluate(
+            result.act, ev.env_id, options, trials=task.trials, steps=task.steps, seed=10_000 + seed
+        )
         record["evaluation"].append({"label": ev.label, "env": ev.env_id, "options": options,
                                      "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
     record["status"] = "done"
@@ -139,7 +146,9 @@ def run_suite(
     bar = tqdm(jobs, desc=f"suite {suite.name}", unit="run", disable=not show_progress, dynamic_ncols=True)
     for task_name, method_name, seed in bar:
         bar.set_postfix_str(f"{task_name} {method_name} seed {seed}")
-        inner = tqdm(desc="  frames", unit="frame", leave=False, disable=not show_progress, dynamic_ncols=True)
+        inner = tqdm(
+            desc="  frames", unit="frame", leave=False, disable=not show_progress, dynamic_ncols=True
+        )
 
         def progress(point, inner=inner):
             inner.n = point["frames"]
@@ -148,6 +157,8 @@ def run_suite(
         rec = run_one(task_name, method_name, seed, runs, frames=frames, command=command, progress=progress)
         inner.close()
         records.append(rec)
-        summary = ", ".join(f"{a} {r['success_rate']:.0%}" for ev in rec["evaluation"] for a, r in ev["agents"].items())
+        summary = ", ".join(
+            f"{a} {r['success_rate']:.0%}" for ev in rec["evaluation"] for a, r in ev["agents"].items()
+        )
         bar.write(f"{task_name} / {method_name} / seed {seed}: success {summary}")
     return records
