@@ -313,8 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tasks", default="tasks", help="folder of spec files (default: tasks)")
     p.add_argument("--suite", default="quick")
-    p.add_argument("--runs", default="runs")
-    p.add_argument("--out", default="results")
+    p.add_argument("--runs", default="runs", help="records and checkpoints (default: runs)")
+    p.add_argument(
+        "--out", default="runs", help="leaderboard (default: runs; results/ holds the committed one)"
+    )
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="run the scripted expert (cook_serve-v0); print success counts")
