@@ -169,10 +169,20 @@ class MethodConfig:
     def to_dict(self) -> dict:
         """The method as plain data, for run records."""
         out = asdict(self)
-        out["path"] = str(self.path) if self.path else None
+        out["path"] = _portable(self.path) if self.path else None
         out["tasks"] = list(self.tasks)
         out["hyperparameters"] = _plain(asdict(self.config()))
         return out
+
+
+def _portable(path: Path) -> str:
+    """A method file's path as a record keeps it: relative to the project when inside it (a record is
+    read on other machines), else just the file name."""
+    root = Path(__file__).resolve().parent.parent.parent
+    try:
+        return str(Path(path).resolve().relative_to(root))
+    except ValueError:
+        return Path(path).name
 
 
 @dataclass(frozen=True)
