@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import fnmatch
 import re
+import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -31,11 +32,6 @@ from typing import ClassVar
 
 from tltl_bench.algos.ppo import PPOConfig, train_ppo
 from tltl_bench.logic.errors import closest
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the same parser, as the `tomli` backport
-    import tomli as tomllib
 
 BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 """The folder of the method files shipped with the project."""
