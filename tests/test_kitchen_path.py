@@ -141,17 +141,6 @@ def cook_and_serve(core) -> Driver:
 
 
 # -- API ---------------------------------------------------------------------------------------------------
-def test_the_constants_agree_with_the_robosuite_world():
-    from tltl_bench.envs.kitchen import path, world
-
-    assert (path.ACTION_DIM, path.SHIELD_DIMS, path.OBS_BOUND) == (
-        world.ACTION_DIM,
-        world.SHIELD_DIMS,
-        world.OBS_BOUND,
-    )
-    assert path.load_dynamics() == {a: path.Dynamics(**vars(d)) for a, d in world.load_dynamics().items()}
-
-
 def test_one_seed_gives_the_robosuite_kitchens_reset():
     robosuite = make("cook_serve-v0", batched=True)  # builds the MuJoCo scene: about 3 s
     path = path_core(1)

@@ -7,8 +7,10 @@ Jaco's side of the counter (x < 0) towards Baxter's (x > 0), z up; the counter t
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 OBJECTS: tuple[str, ...] = ("sausage", "bun", "ketchup", "red", "blue", "green")
 """The free objects, in the order of `KitchenState.obj_pos` (red, blue, green are the plates)."""
@@ -117,3 +119,25 @@ class Layout:
     def ketchup_z(self) -> float:
         """Height of the ketchup bottle's centre standing on the counter."""
         return self.table_top + self.ketchup_half_height
+
+
+# -- what both backends of the world share (no simulator needed) ------------------------------------------
+CONFIG = Path(__file__).resolve().parent / "config"
+ACTION_DIM = 7
+SHIELD_DIMS = (0, 1, 2, 6)  # the end-effector linear velocity and the gripper; angular velocity is free
+OBS_BOUND = 3.0
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """The shield's linear end-effector model of one agent (fitted by `calibrate.py`)."""
+
+    gain: float
+    damping: float
+    dt: float
+
+
+def load_dynamics(path: Path = CONFIG / "dynamics.json") -> dict[str, Dynamics]:
+    """Each agent's fitted model, from ``config/dynamics.json``."""
+    data = json.loads(path.read_text())
+    return {a: Dynamics(v["gain"], v["damping"], data["dt"]) for a, v in data["agents"].items()}

@@ -51,17 +51,22 @@ than robosuite's OSC (0.7 mm rms, ≤ 5.5 mm one-step error, ``config/dynamics.j
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from tltl_bench.envs.core import BatchedWorld
-from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
+from tltl_bench.envs.kitchen.layout import (
+    ACTION_DIM,
+    AGENTS,
+    OBJECTS,
+    OBS_BOUND,
+    SHIELD_DIMS,
+    Layout,
+    load_dynamics,
+)
 from tltl_bench.envs.kitchen.predicates import (
     PredicateLibrary,
     is_actionable,
@@ -70,28 +75,6 @@ from tltl_bench.envs.kitchen.predicates import (
     observation,
 )
 from tltl_bench.envs.kitchen.state import KitchenState
-
-# The constants of `world.py`, repeated so that the path backend imports neither robosuite nor MuJoCo
-# (tests/test_kitchen_path.py checks that they agree).
-ACTION_DIM = 7
-SHIELD_DIMS = (0, 1, 2, 6)
-OBS_BOUND = 3.0
-DYNAMICS = Path(__file__).resolve().parent / "config" / "dynamics.json"
-
-
-@dataclass(frozen=True)
-class Dynamics:
-    """One agent's linear end-effector model (`world.Dynamics`; fitted by `calibrate.py`)."""
-
-    gain: float
-    damping: float
-    dt: float
-
-
-def load_dynamics(path: Path = DYNAMICS) -> dict[str, Dynamics]:
-    data = json.loads(path.read_text())
-    return {a: Dynamics(v["gain"], v["damping"], data["dt"]) for a, v in data["agents"].items()}
-
 
 ROT_SCALE = 10.0
 """Orientation increment per unit of the position gain (rad/m): robosuite's OSC allows 0.5 rad / 5 cm."""

@@ -48,10 +48,9 @@ from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject 
 from robosuite.models.tasks import ManipulationTask  # noqa: E402
 from robosuite.utils.mjcf_utils import array_to_string, new_element  # noqa: E402
 
-from tltl_bench.envs.kitchen.layout import OBJECTS, Layout  # noqa: E402
+from tltl_bench.envs.kitchen.layout import CONFIG, OBJECTS, Layout  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-CONFIG = HERE / "config"
 ASSETS = HERE / "assets"
 
 # Which gripper may hold which object (a weld each), and which objects a held plate carries.

@@ -14,16 +14,23 @@ asks the world instead of looping over predicates.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from tltl_bench.envs.core import BatchedWorld
-from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
+from tltl_bench.envs.kitchen.layout import (
+    ACTION_DIM,
+    AGENTS,
+    OBJECTS,
+    OBS_BOUND,
+    SHIELD_DIMS,
+    Layout,
+    load_dynamics,
+)
 from tltl_bench.envs.kitchen.predicates import (
     PredicateLibrary,
     is_actionable,
@@ -31,27 +38,10 @@ from tltl_bench.envs.kitchen.predicates import (
     linearised,
     observation,
 )
-from tltl_bench.envs.kitchen.scene import CARRIED_BY, CONFIG, GRASPABLE, KitchenScene
+from tltl_bench.envs.kitchen.scene import CARRIED_BY, GRASPABLE, KitchenScene
 from tltl_bench.envs.kitchen.state import KitchenState
 
-ACTION_DIM = 7
-SHIELD_DIMS = (0, 1, 2, 6)  # the end-effector linear velocity and the gripper; angular velocity is free
-OBS_BOUND = 3.0
 _SAUSAGE_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # lying along y
-
-
-@dataclass(frozen=True)
-class Dynamics:
-    """The shield's linear end-effector model of one agent (fitted by `calibrate.py`)."""
-
-    gain: float
-    damping: float
-    dt: float
-
-
-def load_dynamics(path=CONFIG / "dynamics.json") -> dict[str, Dynamics]:
-    data = json.loads(path.read_text())
-    return {a: Dynamics(v["gain"], v["damping"], data["dt"]) for a, v in data["agents"].items()}
 
 
 def _uniform(generator: torch.Generator, rng: tuple[tuple[float, float], tuple[float, float]]) -> np.ndarray:
