@@ -4,9 +4,11 @@ An FSPA is compiled once into tensors (one row per DNF clause of every edge), so
 environments is a handful of tensor operations whatever the automaton's size:
 
 - clause robustness: min over the clause's literals of ±f(s) (a negated literal has robustness −f(s));
-- edge (guard) robustness: max over the edge's clauses;
-- transition: among the current state's outgoing edges, the one with the largest guard robustness (for a
-  deterministic FSPA exactly one guard is satisfied; the max also settles values that sit exactly on 0).
+  a guard's robustness is the max over its clauses;
+- transition: among the current state's outgoing edges, the one with the largest guard robustness, found
+  as the edge of the most robust clause out of the state (for a deterministic FSPA exactly one guard is
+  satisfied; the max also settles values that sit exactly on 0). Only the clauses out of each
+  environment's current state are read.
 
 **Reward** (paper Eq. 9–11). At state q let D(q) be the disjunction of the guards of the edges from q to
 non-trap states other than q. The reward for (s_t, q_t) → s_{t+1} is
@@ -157,10 +159,6 @@ class CompiledFSPA:
         for q, r in enumerate(rows):
             self.out_clause[q, : len(r)] = r
             self.out_valid[q, : len(r)] = True
-        # An edge whose clauses are all pruned cannot fire; `_edge_has_clause` keeps it out of argmax.
-        self._edge_has_clause = torch.zeros(self.num_edges, dtype=torch.bool, device=self.device)
-        if C:
-            self._edge_has_clause[self.clause_edge] = True
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
     def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
@@ -182,19 +180,6 @@ class CompiledFSPA:
             sign = self.lit_sign[clauses]
             lit = values.gather(1, idx.reshape(n, -1)).reshape(idx.shape) * sign
         return torch.where(sign != 0, lit, torch.full_like(lit, RHO_MAX))
-
-    def clause_robustness(self, values: torch.Tensor) -> torch.Tensor:
-        """(N, C): min over each clause's literals (an empty clause, `true`, is +RHO_MAX)."""
-        return self.literal_values(values).amin(dim=-1)
-
-    def edge_robustness(self, values: torch.Tensor) -> torch.Tensor:
-        """(N, E): max over each edge's clauses (an edge with no clause, `false`, is −RHO_MAX)."""
-        n = values.shape[0]
-        out = torch.full((n, self.num_edges), -RHO_MAX, dtype=values.dtype, device=values.device)
-        if self.clauses:
-            cr = self.clause_robustness(values)
-            out = out.scatter_reduce(1, self.clause_edge.expand(n, -1), cr, reduce="amax", include_self=True)
-        return out
 
     # -- the product MDP ---------------------------------------------------------------------------------
     def initial(self, n: int) -> torch.Tensor:
