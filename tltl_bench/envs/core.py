@@ -87,6 +87,10 @@ class BatchedWorld:
 
     # Optional: `linearize(agent, state, action) -> (values (N, P), jacobian (N, P, A))` at the state
     # predicted under `action`; without it the core differentiates `predicates ∘ predict` by autograd.
+    #
+    # Optional, for starts in the middle of a task from a `tltl_bench.envs.stages.StageBank`:
+    # `snapshot() -> dict[str, Tensor]` (the whole state, leading dimension N) and
+    # `restore(mask, rows)` (set the environments in `mask`, in order, to those rows).
 
 
 @dataclass
@@ -123,6 +127,9 @@ class SpecCore:
         horizon: steps before truncation.
         alpha: the CBF rate α.
         shield_options: extra `ShieldConfig` fields (``clauses``, ``literals``).
+        stages: a `StageBank` of world snapshots (or a function of the core that returns one, called
+            when first needed) from which `reset` starts agents in a requested FSPA state with the
+            world consistent with it; without one, `BatchedWorld.consistent_reset` is used.
     """
 
     def __init__(
@@ -135,8 +142,10 @@ class SpecCore:
         horizon: int = 200,
         alpha: float = 0.5,
         shield_options: Mapping[str, object] | None = None,
+        stages=None,
     ) -> None:
         self.world = world
+        self._stages = stages
         self.agents = tuple(world.agents)
         self.num_envs = world.num_envs
         self.horizon = int(horizon)
@@ -178,8 +187,15 @@ class SpecCore:
             self.generator.manual_seed(int(seed))
 
     def reset(self, seed: int | None = None, mask: torch.Tensor | None = None,
-              initial_states: Mapping[str, torch.Tensor] | None = None):  # fmt: skip
-        """Reset the environments in `mask` (default all); returns observations and info."""
+              initial_states: Mapping[str, torch.Tensor] | None = None, strict: bool = False):  # fmt: skip
+        """Reset the environments in `mask` (default all); returns observations and info.
+
+        `initial_states` maps agents to the FSPA states (scalar or (N,); −1: the state read from s_0)
+        their episodes start in. With a stage bank the world is restored to a snapshot where those
+        states hold (every agent then starts in the snapshot's state); an environment the bank has no
+        snapshot for starts from a plain reset in the state it reads from s_0, or raises ValueError
+        when `strict`.
+        """
         self.seed(seed)
         n = self.num_envs
         mask = torch.ones(n, dtype=torch.bool) if mask is None else mask
@@ -187,7 +203,10 @@ class SpecCore:
             initial_states = {
                 a: torch.as_tensor(q, dtype=torch.long).expand(n) for a, q in initial_states.items()
             }
-            self.world.consistent_reset(mask, self.generator, initial_states)
+            if self._stages is not None:
+                initial_states = self._reset_from_bank(mask, initial_states, strict)
+            else:
+                self.world.consistent_reset(mask, self.generator, initial_states)
         else:
             self.world.reset(mask, self.generator)
         state = self.world.get_state()
@@ -198,7 +217,8 @@ class SpecCore:
             # The automaton reads s_0 first: the state after reset has already taken its edge on s_0.
             q0, _ = rt.compiled.step(rt.compiled.initial(n), self.values[a])
             if initial_states and a in initial_states:
-                q0 = initial_states[a].to(torch.long).expand(n)
+                start = initial_states[a].to(torch.long).expand(n)
+                q0 = torch.where(start >= 0, start, q0)
             self.q[a] = torch.where(mask, q0, self.q[a])
             self.done[a] = torch.where(mask, torch.zeros_like(self.done[a]), self.done[a])
             h, sel = rt.shield.barrier_values(self.q[a], self.values[a])
@@ -217,6 +237,53 @@ class SpecCore:
             )
         self.t = torch.where(mask, torch.zeros_like(self.t), self.t)
         return {a: self.observe(a) for a in self.agents}, infos
+
+    @property
+    def stage_bank(self):
+        """The `StageBank` of mid-task starts (built on first use), or None."""
+        if callable(self._stages) and not hasattr(self._stages, "draw"):
+            self._stages = self._stages(self)
+        return self._stages
+
+    def start_states(self, agent: str) -> list[int]:
+        """The FSPA states `agent` can start an episode in: those of the stage bank, else every non-trap,
+        non-accepting state."""
+        if self._stages is not None:
+            return self.stage_bank.states(agent)
+        c = self.runtimes[agent].compiled
+        return torch.nonzero(~c.is_trap & ~c.accepting).flatten().tolist()
+
+    def _reset_from_bank(
+        self, mask: torch.Tensor, want: Mapping[str, torch.Tensor], strict: bool
+    ) -> dict[str, torch.Tensor]:
+        """Plain reset, then restore a bank snapshot wherever a requested state differs from the one the
+        automaton reads from s_0; returns every agent's start state."""
+        n = self.num_envs
+        bank = self.stage_bank  # first: building it may run episodes in this world
+        self.world.reset(mask, self.generator)
+        state = self.world.get_state()
+        natural = {}
+        for a in self.agents:
+            rt = self.runtimes[a]
+            natural[a], _ = rt.compiled.step(rt.compiled.initial(n), self.world.predicates(a, state).detach())
+        need = {a: mask & (q >= 0) & (q != natural[a]) for a, q in want.items()}
+        if not any(bool(v.any()) for v in need.values()):
+            return natural
+        idx = bank.draw(want, need, self.generator)
+        hit = idx >= 0
+        if strict:
+            for a, q in want.items():
+                bad = need[a] & (~hit | (bank.q[idx.clamp(min=0), bank.agents.index(a)] != q))
+                if bool(bad.any()):
+                    i = int(torch.nonzero(bad)[0])
+                    raise ValueError(
+                        f"no world state recorded for agent {a!r} in FSPA state {int(q[i])}; "
+                        f"it can start in {bank.states(a)}"
+                    )
+        if bool(hit.any()):
+            self.world.restore(hit, bank.take(idx[hit]))
+        k = idx.clamp(min=0)
+        return {a: torch.where(hit, bank.q[k, bank.agents.index(a)], natural[a]) for a in self.agents}
 
     def step(self, actions: Mapping[str, torch.Tensor]):
         """Step every environment; returns obs, rewards, terminated, truncated, info (dicts by agent)."""

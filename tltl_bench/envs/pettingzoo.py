@@ -87,8 +87,17 @@ class SpecParallelEnv(ParallelEnv):
                 self._act_spaces[a].seed(seed + i)
         initial = None
         if options and "fspa_state" in options:
-            initial = {a: torch.as_tensor(int(q)) for a, q in options["fspa_state"].items()}
-        obs, infos = self.core.reset(seed=seed, initial_states=initial)
+            initial = {}
+            for a, q in options["fspa_state"].items():
+                if a not in self.possible_agents:
+                    raise ValueError(f"fspa_state: unknown agent {a!r}; agents: {self.possible_agents}")
+                if q == "random":
+                    self.core.seed(seed)
+                    choices = self.core.start_states(a)
+                    q = choices[int(torch.randint(len(choices), (1,), generator=self.core.generator))]
+                    seed = None  # seeded above; the draw of q is part of the seeded reset
+                initial[a] = torch.as_tensor(int(q))
+        obs, infos = self.core.reset(seed=seed, initial_states=initial, strict=True)
         self.agents = list(self.possible_agents)
         return self._obs(obs), {a: info_dict(self.core, a, infos[a]) for a in self.agents}
 

@@ -31,9 +31,11 @@ done environments. **Seeding**: `set_seed` seeds the core's generator, which dri
 the curriculum, so two environments with one seed produce the same episodes under the same actions.
 
 **Curriculum** (paper, "Training": the FSPA state is randomised at reset): with probability
-``curriculum`` each agent of each reset environment starts in an FSPA state drawn uniformly from its
-non-trap, non-accepting states (otherwise in the state read from s_0); the world is then reset through
-`BatchedWorld.consistent_reset`, which a world whose start states depend on the task stage overrides.
+``curriculum`` each agent of each reset environment starts in an FSPA state drawn uniformly from those
+it can start in (`SpecCore.start_states`: its non-trap, non-accepting states, or those of the core's
+stage bank), otherwise in the state read from s_0. With a stage bank (the kitchen) the world is restored
+to a snapshot consistent with the drawn state (`tltl_bench.envs.stages`); without one it is reset
+through `BatchedWorld.consistent_reset`.
 """
 
 from __future__ import annotations
@@ -79,10 +81,7 @@ class SpecTorchEnv(EnvBase):
         self.curriculum = float(curriculum)
         self.done_mode = done_mode
         n = core.num_envs
-        self._starts = {}
-        for a in self.agents:
-            c = core.runtimes[a].compiled
-            self._starts[a] = torch.nonzero(~c.is_trap & ~c.accepting).flatten()
+        self._starts: dict[str, torch.Tensor] | None = None  # filled on first use (a stage bank may be built)
         self._last_infos: dict[str, AgentStepInfo] | None = None
         self._done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
         self._terminated = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
@@ -191,10 +190,12 @@ class SpecTorchEnv(EnvBase):
         if self.curriculum <= 0.0:
             return None
         n, gen = self.core.num_envs, self.core.generator
+        if self._starts is None:
+            self._starts = {a: torch.tensor(self.core.start_states(a), dtype=torch.long) for a in self.agents}
         starts = {}
         for a in self.agents:
             choices = self._starts[a]
-            q_reset = self.core.runtimes[a].compiled.initial(n)
+            q_reset = torch.full((n,), -1, dtype=torch.long)  # −1: the state read from s_0
             if len(choices) == 0:
                 starts[a] = q_reset
                 continue

@@ -124,9 +124,19 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         the shield's linear model exactly, the rules above apply batched; no physics, no rendering but a
         top-down sketch). ``num_envs`` (int, 1): N for the path backend; N > 1 returns the `SpecCore`.
 
+    stages ("expert" | None, "expert"): where mid-task starts come from. ``"expert"``: a bank of world
+        snapshots recorded by the expert stage by stage (`tltl_bench.envs.kitchen.bank`: recorded on
+        first use, a few seconds on the path backend and about a minute on robosuite, then cached on
+        disk); None: a requested FSPA state only sets the automaton.
+
 Seeding: ``reset(seed=s)`` seeds the layout draws (a torch generator) and the action spaces; two runs
-with one seed and the same actions are identical. ``reset(options={"fspa_state": {...}})`` starts an
-agent in a given FSPA state, but does not yet make the world consistent with that stage.
+with one seed and the same actions are identical.
+
+Mid-task starts: ``reset(options={"fspa_state": {"jaco": q}})`` starts Jaco in FSPA state q (``"random"``:
+one drawn from those the bank has) with the world consistent with that stage: the world is restored to
+a snapshot the expert passed through in q (the grill on and the sausage cooking in a waiting stage), and
+the other agent starts in its state at that moment. A state the expert never visits is an error that
+lists the ones it can start in. The PPO curriculum and the probing of policies use the same starts.
 
 Termination: an agent terminates when its FSPA accepts, or at its trap (a safety violation: without the
 shield the reward of that step is its most negative barrier value); both truncate at the horizon.
@@ -178,8 +188,11 @@ def make_cook_serve(
     num_envs: int = 1,
     batched: bool = False,
     backend: str = "robosuite",
+    stages: str | None = "expert",
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
+    if stages not in ("expert", None):
+        raise ValueError(f"cook_serve-v0: stages is 'expert' or None, got {stages!r}")
     if backend not in ("robosuite", "path"):
         raise ValueError(f"cook_serve-v0 has backends 'robosuite' and 'path', got backend={backend!r}")
     if num_envs != 1 and backend == "robosuite":
@@ -209,6 +222,15 @@ def make_cook_serve(
         world = KitchenWorld(
             keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size
         )
+    bank = None
+    if stages == "expert":
+        from tltl_bench.envs.kitchen.bank import expert_bank
+
+        same = {"shield": shield, "knowledge": knowledge, "horizon": horizon, "alpha": alpha,
+                "randomize": randomize, "cook_steps": cook_steps, "ketchup_steps": ketchup_steps,
+                "customer_steps": customer_steps, "ketchup_tilt": ketchup_tilt, "cook_spec": cook_spec,
+                "serve_spec": serve_spec, "shield_options": shield_options}  # fmt: skip
+        bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None})
     core = SpecCore(
         world,
         specs,
@@ -217,6 +239,7 @@ def make_cook_serve(
         horizon=horizon,
         alpha=alpha,
         shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
+        stages=bank,
     )
     if batched or num_envs != 1:
         return core

@@ -469,6 +469,47 @@ class PathKitchenWorld(BatchedWorld):
         out[..., 2] = out[..., 2] + att * dz[:, None]
         return out
 
+    # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
+    def snapshot(self) -> dict[str, torch.Tensor]:
+        """The whole state of every environment: `KitchenState` fields (``field`` or ``field/agent``)
+        and the switch target, customer spot and angular velocities; each entry (N, ...)."""
+        s, out = self._state, {}
+        for name in s.__dataclass_fields__:
+            if name == "origin":
+                continue
+            v = getattr(s, name)
+            if isinstance(v, Mapping):
+                out.update({f"{name}/{a}": v[a].clone() for a in AGENTS})
+            else:
+                out[name] = v.clone()
+        out["switch_target"] = self._switch_target.clone()
+        out["customer_spot"] = self._customer_spot.clone()
+        out.update({f"ang_vel/{a}": self._ang_vel[a].clone() for a in AGENTS})
+        return out
+
+    def restore(self, mask: torch.Tensor, rows: Mapping[str, torch.Tensor]) -> None:
+        """Set the environments in `mask` (in order) to snapshot `rows` (each (mask.sum(), ...))."""
+        idx = torch.nonzero(torch.as_tensor(mask, dtype=torch.bool).reshape(-1)).flatten()
+
+        def put(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            a = a.clone()
+            a[idx] = b.to(a.dtype)
+            return a
+
+        s, values = self._state, {}
+        for name in s.__dataclass_fields__:
+            if name == "origin":
+                continue
+            v = getattr(s, name)
+            if isinstance(v, Mapping):
+                values[name] = {a: put(v[a], rows[f"{name}/{a}"]) for a in AGENTS}
+            else:
+                values[name] = put(v, rows[name])
+        self._state = KitchenState(**values)
+        self._switch_target = put(self._switch_target, rows["switch_target"])
+        self._customer_spot = put(self._customer_spot, rows["customer_spot"])
+        self._ang_vel = {a: put(self._ang_vel[a], rows[f"ang_vel/{a}"]) for a in AGENTS}
+
     # -- the world's interface -----------------------------------------------------------------------
     def get_state(self) -> KitchenState:
         return self._state

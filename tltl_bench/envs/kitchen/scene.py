@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -286,6 +287,48 @@ class KitchenScene(ManipulationEnv):
             for carried in CARRIED_BY.get(obj, ()):
                 raw_d.eq_active[self.weld_id[(obj, carried)]] = 0
 
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """The simulator's full state: MuJoCo's physics state (qpos, qvel, act, warm start, time), the
+        welds (active flags and relative poses), the switch spring's rest angle and the grippers'
+        command smoothing (robosuite's ``current_action``); float64 arrays."""
+        raw_m, raw_d = self.sim.model._model, self.sim.data._data
+        welds = np.array(list(self.weld_id.values()))
+        grippers = []  # per gripper: [length, value, ...] padded to _GRIP_SLOT (its shape changes in use)
+        for r in self.robots:
+            for arm in r.arms:
+                v = np.atleast_1d(np.asarray(getattr(r.gripper[arm], "current_action", np.zeros(0)), float))
+                grippers.append(np.r_[len(v), v, np.zeros(_GRIP_SLOT - 1 - len(v))])
+        return {
+            "qpos": raw_d.qpos.copy(),
+            "qvel": raw_d.qvel.copy(),
+            "act": raw_d.act.copy(),
+            "qacc_warmstart": raw_d.qacc_warmstart.copy(),
+            "time": np.array([raw_d.time]),
+            "weld_active": raw_d.eq_active[welds].astype(float),
+            "weld_data": raw_m.eq_data[welds].copy(),
+            "switch_spring": np.array([raw_m.qpos_spring[self.switch_qpos]]),
+            "gripper_action": np.concatenate(grippers),
+        }
+
+    def restore(self, snap: Mapping[str, np.ndarray]) -> None:
+        """Set the simulator to a `snapshot` (of this scene) and recompute its derived quantities."""
+        raw_m, raw_d = self.sim.model._model, self.sim.data._data
+        raw_d.qpos[:] = snap["qpos"]
+        raw_d.qvel[:] = snap["qvel"]
+        raw_d.act[:] = snap["act"]
+        raw_d.qacc_warmstart[:] = snap["qacc_warmstart"]
+        raw_d.time = float(snap["time"][0])
+        welds = np.array(list(self.weld_id.values()))
+        raw_d.eq_active[welds] = np.asarray(snap["weld_active"]).astype(raw_d.eq_active.dtype)
+        raw_m.eq_data[welds] = snap["weld_data"]
+        raw_m.qpos_spring[self.switch_qpos] = float(snap["switch_spring"][0])
+        slots = np.asarray(snap["gripper_action"]).reshape(-1, _GRIP_SLOT)
+        grippers = [r.gripper[arm] for r in self.robots for arm in r.arms]
+        for g, slot in zip(grippers, slots):
+            if hasattr(g, "current_action"):
+                g.current_action = np.array(slot[1 : 1 + int(slot[0])])
+        mujoco.mj_forward(raw_m, raw_d)
+
     def set_switch_target(self, angle: float) -> None:
         """The rest angle of the switch's joint spring (the lever swings there under the spring)."""
         self.sim.model._model.qpos_spring[self.switch_qpos] = float(angle)
@@ -338,6 +381,10 @@ class KitchenScene(ManipulationEnv):
             ctx.vopt.geomgroup[1] = 1
         img = self.sim.render(camera_name=camera, width=w, height=h)
         return np.ascontiguousarray(img[::-1])
+
+
+_GRIP_SLOT = 8
+"""Numbers kept per gripper in a snapshot: the length of its command state, then the state, padded."""
 
 
 def body_z(body) -> float:

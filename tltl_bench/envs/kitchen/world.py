@@ -246,6 +246,43 @@ class KitchenWorld(BatchedWorld):
         self.held[agent] = -1
         self.attached[agent][:] = 0.0
 
+    # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
+    _RULE_FIELDS = ("cook_time", "ketchup_time", "ready", "switch_on_target", "t", "customer_time")
+
+    def snapshot(self) -> dict[str, torch.Tensor]:
+        """The simulator's state (`KitchenScene.snapshot`) and the rules' (grippers, grasps, timers,
+        switch, customer), each entry (1, ...) float64."""
+        out = {f"sim/{k}": v for k, v in self.scene.snapshot().items()}
+        for a in AGENTS:
+            out[f"grip/{a}"] = np.array([self.grip[a]])
+            out[f"held/{a}"] = np.array([self.held[a]], float)
+            out[f"attached/{a}"] = self.attached[a].copy()
+        for k in self._RULE_FIELDS:
+            out[k] = np.array([float(getattr(self, k))])
+        out["customer_spot"] = np.asarray(self.customer_spot, float).copy()
+        out["stand"] = np.asarray(self.stand, float).copy()
+        return {k: torch.as_tensor(np.asarray(v, dtype=np.float64))[None] for k, v in out.items()}
+
+    def restore(self, mask: torch.Tensor, rows: Mapping[str, torch.Tensor]) -> None:
+        """Set the environment to snapshot `rows` (each (1, ...)) if `mask` selects it."""
+        if not bool(torch.as_tensor(mask).reshape(-1)[0]):
+            return
+        row = {k: v[0].numpy() for k, v in rows.items()}
+        self.scene.restore({k[4:]: v for k, v in row.items() if k.startswith("sim/")})
+        for a in AGENTS:
+            self.grip[a] = float(row[f"grip/{a}"][0])
+            self.held[a] = int(row[f"held/{a}"][0])
+            self.attached[a] = row[f"attached/{a}"].copy()
+        self.cook_time = float(row["cook_time"][0])
+        self.ketchup_time = float(row["ketchup_time"][0])
+        self.ready = float(row["ready"][0])
+        self.switch_on_target = bool(row["switch_on_target"][0])
+        self.t = int(row["t"][0])
+        self.customer_time = int(row["customer_time"][0])
+        self.customer_spot = row["customer_spot"].copy()
+        self.stand = row["stand"].copy()
+        self._state = self._build_state()
+
     # -- state ---------------------------------------------------------------------------------------
     def _build_state(self) -> KitchenState:
         raw = self.scene.read()

@@ -1,0 +1,141 @@
+"""Mid-task starts: stage banks recorded by the expert, snapshots, restores and the curriculum."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tltl_bench.envs import make
+from tltl_bench.envs.kitchen.expert import KitchenExpert
+from tltl_bench.envs.stages import StageBank
+
+
+@pytest.fixture(scope="module")
+def path_core(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TLTL_BENCH_CACHE", str(tmp_path_factory.mktemp("cache")))
+    core = make("cook_serve-v0", backend="path", num_envs=8)
+    assert len(core.stage_bank) > 0  # records the bank into the temporary cache
+    yield core
+    mp.undo()
+
+
+def _mid_states(core, agent):
+    c = core.runtimes[agent].compiled
+    return torch.nonzero(~c.is_trap & ~c.accepting).flatten().tolist()
+
+
+def test_the_bank_covers_every_stage_the_expert_passes(path_core):
+    bank = path_core.stage_bank
+    for agent in path_core.agents:
+        assert bank.states(agent) == _mid_states(path_core, agent)
+    assert len(bank) > 100
+
+
+def test_every_start_agrees_with_the_world(path_core):
+    core = path_core
+    c = core.runtimes["jaco"].compiled
+    for q in core.stage_bank.states("jaco"):
+        _obs, info = core.reset(seed=1, initial_states={"jaco": torch.tensor(q)}, strict=True)
+        assert info["jaco"].fspa_state.tolist() == [q] * core.num_envs
+        # the automaton, stepped on the restored world, stays in q or moves on: it never falls to its trap
+        q1, _ = c.step(core.q["jaco"], core.values["jaco"])
+        assert not bool(c.is_trap[q1].any())
+
+
+def test_a_start_in_the_cooking_wait_has_the_sausage_on_a_hot_grill(path_core):
+    core = path_core
+    c = core.runtimes["jaco"].compiled
+    keys = list(c.predicates)
+    cooked = [
+        i
+        for i, clause in enumerate(c.clauses)
+        if any(lit.predicate == "Cooked" and lit.positive for lit in clause)
+    ]
+    waiting = [q for q in core.stage_bank.states("jaco") if bool(c.progress_mask[q, cooked].any())]
+    assert waiting  # the stage that waits for the sausage to cook
+    for q in waiting:
+        core.reset(seed=4, initial_states={"jaco": torch.tensor(q)}, strict=True)
+        v = core.values["jaco"]
+        assert bool((v[:, keys.index("SwitchOn")] > 0).all())
+        assert bool((v[:, keys.index("On(sausage, grill)")] > 0).all())
+        assert bool((core.world.get_state().cook_time > 0).all())
+
+
+def test_the_expert_finishes_the_task_from_any_stage(path_core):
+    core = path_core
+    for q in (3, 9, 15, 20):
+        core.reset(seed=2, initial_states={"jaco": torch.tensor(q)}, strict=True)
+        expert = KitchenExpert(core)
+        for _ in range(600):
+            core.step(expert.actions())
+            if bool(core.done["jaco"].all()):
+                break
+        c = core.runtimes["jaco"].compiled
+        assert bool(c.accepting[core.q["jaco"]].all()), (q, core.q["jaco"])
+
+
+def test_snapshot_and_restore_round_trip(path_core):
+    core = path_core
+    core.reset(seed=3)
+    snap = core.world.snapshot()
+    before = {a: core.world.predicates(a, core.world.get_state()).clone() for a in core.agents}
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        core.step({a: torch.rand(core.num_envs, 7, generator=g) * 2 - 1 for a in core.agents})
+    core.world.restore(torch.ones(core.num_envs, dtype=torch.bool), snap)
+    for a in core.agents:
+        torch.testing.assert_close(core.world.predicates(a, core.world.get_state()), before[a])
+
+
+def test_an_unrecorded_state_is_a_clear_error(path_core):
+    with pytest.raises(ValueError, match="it can start in"):
+        path_core.reset(seed=0, initial_states={"jaco": torch.tensor(22)}, strict=True)
+
+
+def test_the_bank_is_cached_and_loads(path_core, tmp_path):
+    path = tmp_path / "bank.pt"
+    bank = path_core.stage_bank
+    bank.save(path)
+    again = StageBank.load(path)
+    assert again.agents == bank.agents and torch.equal(again.q, bank.q)
+    assert all(torch.equal(again.rows[k], bank.rows[k]) for k in bank.rows)
+    twin = make("cook_serve-v0", backend="path", num_envs=2)
+    assert len(twin.stage_bank) == len(bank)  # read from the cache, not recorded again
+
+
+def test_random_start_state_through_pettingzoo(path_core):
+    env = make("cook_serve-v0", backend="path")
+    seen = set()
+    for seed in range(6):
+        _obs, info = env.reset(seed=seed, options={"fspa_state": {"jaco": "random"}})
+        seen.add(info["jaco"]["fspa_state"])
+    _obs, again = env.reset(seed=5, options={"fspa_state": {"jaco": "random"}})
+    assert again["jaco"]["fspa_state"] == info["jaco"]["fspa_state"]  # seeded
+    assert len(seen) > 1
+
+
+def test_the_curriculum_starts_from_the_bank(path_core):
+    from tltl_bench.envs.torchrl import SpecTorchEnv
+
+    env = SpecTorchEnv(path_core, curriculum=1.0, seed=0)
+    td = env.reset()
+    q = td["jaco", "info", "fspa_state"].flatten()
+    assert len(set(q.tolist())) > 1
+    assert set(q.tolist()) <= set(path_core.stage_bank.states("jaco"))
+
+
+def test_robosuite_mid_task_start_is_consistent():
+    env = make("cook_serve-v0")
+    try:
+        _obs, info = env.reset(seed=3, options={"fspa_state": {"jaco": 12}})
+        assert info["jaco"]["fspa_state"] == 12
+        core = env.core
+        expert = KitchenExpert(core)
+        for _ in range(500):
+            core.step(expert.actions())
+            if bool(core.done["jaco"].all()):
+                break
+        assert bool(core.runtimes["jaco"].compiled.accepting[core.q["jaco"]].all())
+    finally:
+        env.close()

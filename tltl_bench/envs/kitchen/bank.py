@@ -1,0 +1,103 @@
+"""Mid-task starts in the kitchen: a stage bank recorded with the FSPA-derived expert, cached on disk.
+
+``make("cook_serve-v0", stages="expert")`` (the default) gives the core a `StageBank` factory: the first
+reset that asks for an FSPA state (``reset(options={"fspa_state": {"jaco": 7}})``, the PPO curriculum,
+probing) records the bank by running `KitchenExpert` in a separate kitchen of the same backend and
+options (path: 64 randomised kitchens at once, a few seconds; robosuite: 3 episodes one after another,
+about a minute), snapshotting the world at every entry into a new joint FSPA state and every 20 steps
+within one. Restoring a snapshot restores everything the world is made of (robosuite: MuJoCo's physics
+state, the welds of held objects, the switch spring, the grippers' command smoothing, and the rules'
+timers and flags; path: the whole batched state), so a start in "sausage on the grill, wait" has the
+grill on, the sausage on it and its cooking timer running, and the other robot where it was.
+
+Banks are cached in ``$TLTL_BENCH_CACHE/stages`` (default ``~/.cache/tltl-bench/stages``) under a key
+that hashes everything they depend on: the backend, both agents' compiled automata (so the specs and the
+knowledge toggle), the layout and options, and the source of the world, the expert and the predicates.
+A change to any of them records a new bank.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+from tltl_bench.envs.stages import StageBank
+
+HERE = Path(__file__).resolve().parent
+SOURCES = (
+    "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "scene.py", "state.py", "world.py",
+    "cook_serve.py", "config/dynamics.json",
+)  # fmt: skip
+"""Files whose content enters the cache key (relative to this package)."""
+
+RECORDING = {"path": {"num_envs": 64, "rounds": 1}, "robosuite": {"num_envs": 1, "rounds": 3}}
+"""How many kitchens and resets each backend records the bank over."""
+
+SEED = 9_000
+"""The layouts the bank is recorded on (seeds SEED, SEED + 1, ...); evaluation uses 10,000 and up."""
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("TLTL_BENCH_CACHE") or Path.home() / ".cache" / "tltl-bench"
+    return Path(root) / "stages"
+
+
+def cache_key(core, backend: str, options: dict) -> str:
+    """A hash of everything a bank recorded for `core` depends on."""
+    h = hashlib.sha256()
+    h.update(backend.encode())
+    h.update(json.dumps(options, sort_keys=True, default=repr).encode())
+    h.update(repr(core.world.layout).encode())
+    for a in core.agents:
+        h.update(json.dumps(core.runtimes[a].fspa.to_dict(), sort_keys=True, default=repr).encode())
+    for name in SOURCES:
+        h.update((HERE / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def expert_bank(backend: str, options: dict):
+    """A factory for `SpecCore(stages=...)`: loads or records the bank for the core it is given.
+
+    Args:
+        backend: the kitchen's backend.
+        options: the `make` options of the kitchen (shield, knowledge, layout timing, specs, ...),
+            without ``num_envs``/``batched``/``stages``/``render_*``.
+    """
+
+    def build(core) -> StageBank:
+        key = cache_key(core, backend, options)
+        path = cache_dir() / f"cook_serve-{backend}-{key}.pt"
+        if path.exists():
+            try:
+                return StageBank.load(path)
+            except Exception:  # a truncated or foreign file: record again
+                pass
+        from tltl_bench.envs import make
+        from tltl_bench.envs.kitchen.expert import KitchenExpert
+
+        rec = RECORDING[backend]
+        print(
+            f"cook_serve-v0: recording the stage bank ({backend}, {rec['rounds']} × {rec['num_envs']} "
+            f"expert episodes) into {path}",
+            file=sys.stderr,
+            flush=True,
+        )
+        extra = {"backend": backend, "num_envs": rec["num_envs"]} if backend == "path" else {}
+        twin = make("cook_serve-v0", **options, **extra, batched=True, stages=None)
+        try:
+            expert = KitchenExpert(twin)
+            bank = StageBank.record(
+                twin, expert.actions, rounds=rec["rounds"], seed=SEED, meta={"key": key, "backend": backend}
+            )
+        finally:
+            twin.world.close()
+        bank.save(path)
+        return bank
+
+    return build
+
+
+__all__ = ["cache_dir", "cache_key", "expert_bank"]
