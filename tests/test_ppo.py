@@ -127,8 +127,11 @@ def test_the_four_ablations_load_and_differ_only_in_their_toggles():
         assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo" and m.on_policy
         assert m.env_options() == {"shield": shield, "knowledge": knowledge}
         assert m.supports("nav2d-v0") and m.supports("nav2d") and not m.supports("nav2d-v9")
-    configs = [asdict(m.config()) for m in methods.values()]
-    assert all(c == configs[0] for c in configs)  # the same budget and hyperparameters
+    for task in (None, "nav2d", "cook_serve"):
+        configs = [asdict(m.config(task)) for m in methods.values()]
+        assert all(c == configs[0] for c in configs)  # the same budget and hyperparameters, per task
+    kitchen = methods["ppo-fspa"].trainer("cook_serve").config
+    assert kitchen.num_envs == 256 and kitchen.frames > methods["ppo-fspa"].config().frames
     assert methods["ppo-fspa"].config(frames=1000).frames == 1000  # a suite may set the budget
     trainer = methods["ppo-fspa"].trainer("nav2d", frames=2000)
     assert trainer.config.frames == 2000 and trainer.describe()["hyperparameters"]["hidden"] == [
@@ -168,6 +171,16 @@ def test_an_unknown_method_lists_the_known_ones():
             "multiple",
         ),
         ('algorithm = "ppo"\nseeds = 3\n[env]\nshield = true\nknowledge = true\n', "seeds"),
+        (
+            'algorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n[ppo]\nframes = 10\n'
+            "[ppo.per_task.nav2d]\nlrr = 1\n",
+            r"per_task.nav2d\] keys \['lrr'\]",
+        ),
+        (
+            'algorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n[ppo]\nframes = 10\n'
+            "[ppo.per_task.nav2d]\nframes_per_batch = 100\n",
+            r"per_task.nav2d\] table",
+        ),
     ],
 )
 def test_a_malformed_method_file_is_refused_with_the_reason(tmp_path, text, message):

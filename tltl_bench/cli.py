@@ -252,6 +252,60 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_demos(args) -> int:
+    """Record successful scripted-expert demonstrations and save them as a dataset."""
+    import shlex
+
+    import torch
+
+    from tltl_bench.bench.demos import EXPERTS, record_demos
+
+    torch.set_num_threads(1)
+    if args.env not in EXPERTS:
+        from tltl_bench.logic.errors import closest
+
+        guess = closest(args.env, list(EXPERTS))
+        hint = f" Did you mean {guess!r}?" if guess else ""
+        raise UsageError(
+            f"no scripted expert for {args.env!r}; environments with one: {', '.join(EXPERTS)}.{hint}"
+        )
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    out = args.out or f"demos/{args.env}"
+    options = {}
+    if args.horizon is not None:
+        options["horizon"] = args.horizon
+    if args.no_kb:
+        options["knowledge"] = False
+    command = "tltl-bench " + " ".join(shlex.quote(a) for a in (args.argv or []))
+    try:
+        demos = record_demos(args.env, args.episodes, backend=args.backend, noise=args.noise, seed=args.seed,
+                             path=out, max_tries=args.max_tries, command=command, **options)  # fmt: skip
+    except (KeyError, TypeError, ValueError) as err:
+        raise UsageError(str(err.args[0] if isinstance(err, KeyError) else err)) from None
+    meta = demos.meta
+    for a, m in meta["agents"].items():
+        print(f"{a}: kept {m['kept']}/{m['tried']} episodes (trajectory robustness > 0), "
+              f"{m['transitions']} transitions")  # fmt: skip
+    if not meta["complete"]:
+        print(f"warning: stopped after {meta['max_tries']} episodes (--max-tries) before every agent had "
+              f"{args.episodes}", file=sys.stderr)  # fmt: skip
+    print(f"wrote {out} ({meta['seconds']:.1f} s)")
+    return 0 if meta["complete"] else 3
+
+
+def cmd_transfer(args) -> int:
+    """The scripted expert in both kitchen backends from matched initial conditions."""
+    from tltl_bench.bench.transfer import main as transfer_main
+
+    if args.env != "cook_serve-v0":
+        raise UsageError(f"the transfer check runs on cook_serve-v0 (two backends), got {args.env!r}")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    argv = ["--episodes", str(args.episodes), "--seed", str(args.seed), "--steps", str(args.steps)]
+    return transfer_main(argv + (["--out", args.out] if args.out else []))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tltl-bench",
@@ -330,12 +384,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", metavar="OUT.gif", help="write a GIF of the first episode")
     p.add_argument("--verbose", action="store_true", help="print each episode's result")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("demos", help="record successful scripted-expert demonstrations as a dataset")
+    p.add_argument("env", metavar="ENV_ID", help="nav2d-v0 or cook_serve-v0")
+    p.add_argument("--episodes", type=int, default=200, help="successful episodes per agent (default 200)")
+    p.add_argument("--backend", default=None, help="cook_serve-v0: path (default) or robosuite")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the expert's actions")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=None, help="episode length (default: the expert's)")
+    p.add_argument("--no-kb", action="store_true", help="leave the knowledge base out of the automaton")
+    p.add_argument(
+        "--max-tries", type=int, default=None, help="most episodes to run (default 10 x --episodes)"
+    )
+    p.add_argument("--out", default=None, metavar="DIR", help="dataset directory (default demos/ENV_ID)")
+    p.set_defaults(func=cmd_demos)
+
+    p = sub.add_parser("transfer", help="the expert in the robosuite and the path kitchen, matched episodes")
+    p.add_argument("env", metavar="ENV", help="cook_serve-v0")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=20_000, help="first episode's seed (then +1, +2, ...)")
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--out", metavar="FILE.json", help="write the full report (every FSPA-state sequence)")
+    p.set_defaults(func=cmd_transfer)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

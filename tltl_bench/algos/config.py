@@ -15,9 +15,13 @@ A method file names its algorithm, the environment toggles of the ablation and t
     frames = 163_840
     ...
 
+    [ppo.per_task.cook_serve]  # values for one benchmark task, over those above
+    frames = 262_144
+
 `load_method(name)` reads and validates one (an unknown name raises a KeyError that lists the known
-ones); `list_methods()` names them all; `MethodConfig.trainer()` gives what the runner trains with. The four ablations of the paper share one budget and one set of
-hyperparameters: only ``[env]`` differs.
+ones); `list_methods()` names them all; `MethodConfig.trainer(task)` gives what the runner trains with.
+The four ablations of the paper share one budget and one set of hyperparameters for every task: only
+``[env]`` differs.
 """
 
 from __future__ import annotations
@@ -30,18 +34,26 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import ClassVar
 
+from tltl_bench.algos.bc import BCConfig, train_bc
+from tltl_bench.algos.gail import GAILConfig, train_gail
 from tltl_bench.algos.ppo import PPOConfig, train_ppo
 from tltl_bench.logic.errors import closest
 
 BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 """The folder of the method files shipped with the project."""
 
-ALGORITHMS: dict[str, type] = {"ppo": PPOConfig}
+ALGORITHMS: dict[str, type] = {"ppo": PPOConfig, "bc": BCConfig, "gail": GAILConfig}
 """Algorithm name → its hyperparameter dataclass (the file's table of the same name)."""
+TRAINERS = {"ppo": train_ppo, "bc": train_bc, "gail": train_gail}
+"""Algorithm name → its training function, ``f(env_id, env_options, config, seed, *, checkpoint_path,
+on_iteration)`` returning a result with ``act(agent, obs)``."""
 
+# GAIL's policy learner (PPO) is on-policy, but it also learns from the expert's data; BC is offline.
 ON_POLICY = frozenset({"ppo"})
 _ENV_ID = re.compile(r".+-v\d+")
 ENV_TOGGLES = {"shield": bool, "knowledge": bool}
+PER_TASK = "per_task"
+"""The sub-table of an algorithm's table with per-task values (``[ppo.per_task.cook_serve]``)."""
 
 
 @dataclass(frozen=True)
@@ -50,13 +62,16 @@ class MethodConfig:
 
     Attributes:
         name: the method's name (the file's stem), e.g. ``"ppo-fspa-cbf-kb"``.
-        algorithm: ``"ppo"``.
+        algorithm: ``"ppo"``, ``"bc"`` or ``"gail"`` (`ALGORITHMS`).
         description: one line for leaderboards.
         shield: the CBF shield corrects actions (paper: +CBF).
         knowledge: the knowledge base enters the automaton (paper: +KB).
         hyperparameters: the algorithm's table, validated by building its config.
         tasks: fnmatch patterns of the environment ids the method runs on.
         path: the file it was read from.
+        probe: ``[probe]``: probe the policy FSPA state by FSPA state every ``every`` training
+            iterations and at the end, with ``trials`` trials per state (`tltl_bench.bench.probe`;
+            PPO only; a measurement, not a hyperparameter).
     """
 
     name: str
@@ -68,7 +83,10 @@ class MethodConfig:
     tasks: tuple[str, ...] = ("*",)
     path: Path | None = None
 
-    KEYS: ClassVar[frozenset[str]] = frozenset({"name", "algorithm", "description", "tasks", "env"})
+    probe: Mapping[str, int] = field(default_factory=dict)
+
+    KEYS: ClassVar[frozenset[str]] = frozenset({"name", "algorithm", "description", "tasks", "env", "probe"})
+    PROBE_KEYS: ClassVar[dict[str, int]] = {"every": 0, "trials": 30}
 
     def __post_init__(self) -> None:
         where = f"method {self.name!r}" + (f" ({self.path})" if self.path else "")
@@ -77,18 +95,36 @@ class MethodConfig:
         for key in ENV_TOGGLES:
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"{where}: env.{key} must be true or false, got {getattr(self, key)!r}")
+        bad = sorted(set(self.probe) - set(self.PROBE_KEYS))
+        if bad or not all(isinstance(v, int) and v >= 0 for v in self.probe.values()):
+            raise ValueError(
+                f"{where}: [probe] takes non-negative integers {sorted(self.PROBE_KEYS)}, got {dict(self.probe)}"
+            )
+        if self.probe and self.algorithm != "ppo":
+            raise ValueError(f"{where}: [probe] works with algorithm 'ppo' only")
         if not self.tasks or not all(isinstance(t, str) for t in self.tasks):
             raise ValueError(f"{where}: tasks must be a non-empty list of env-id patterns")
         known = {f.name for f in fields(ALGORITHMS[self.algorithm])}
-        unknown = sorted(set(self.hyperparameters) - known)
+        unknown = sorted(set(self.hyperparameters) - known - {PER_TASK})
         if unknown:
             raise ValueError(
                 f"{where}: unknown [{self.algorithm}] keys {unknown}; known: {', '.join(sorted(known))}"
             )
-        try:
-            self.config()
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"{where}: invalid [{self.algorithm}] table: {err}") from None
+        per_task = self.hyperparameters.get(PER_TASK, {})
+        if not isinstance(per_task, Mapping):
+            raise ValueError(
+                f"{where}: [{self.algorithm}.{PER_TASK}] must be a table of tables, one per task"
+            )
+        for task, table in per_task.items():
+            bad = sorted(set(table) - known) if isinstance(table, Mapping) else ["(not a table)"]
+            if bad:
+                raise ValueError(f"{where}: unknown [{self.algorithm}.{PER_TASK}.{task}] keys {bad}")
+        for task in (None, *per_task):
+            try:
+                self.config(task=task)
+            except (TypeError, ValueError) as err:
+                table = self.algorithm if task is None else f"{self.algorithm}.{PER_TASK}.{task}"
+                raise ValueError(f"{where}: invalid [{table}] table: {err}") from None
 
     @classmethod
     def from_dict(cls, data: Mapping[str, object], path: Path | None = None) -> MethodConfig:
@@ -121,6 +157,7 @@ class MethodConfig:
             hyperparameters=dict(data.get(algorithm, {})),
             tasks=tuple(data.get("tasks", ("*",))),
             path=path,
+            probe={**cls.PROBE_KEYS, **dict(data["probe"])} if "probe" in data else {},
         )
 
     @property
@@ -132,9 +169,12 @@ class MethodConfig:
         """The environment options of the ablation (``shield``, ``knowledge``)."""
         return {"shield": self.shield, "knowledge": self.knowledge}
 
-    def config(self, **overrides) -> PPOConfig:
-        """The algorithm's config from the file's table, with `overrides` (a suite's budget: ``frames``)."""
-        values = {**self.hyperparameters, **overrides}
+    def config(self, task: str | None = None, **overrides) -> PPOConfig | BCConfig | GAILConfig:
+        """The algorithm's config from the file's table, then the task's ``[<algorithm>.per_task.<task>]``
+        table (where the file has one), then `overrides` (a suite's budget: ``frames``)."""
+        base = {k: v for k, v in self.hyperparameters.items() if k != PER_TASK}
+        task_table = self.hyperparameters.get(PER_TASK, {}).get(task, {}) if task else {}
+        values = {**base, **task_table, **overrides}
         if "frames" not in values:
             raise ValueError(f"method {self.name!r}: [{self.algorithm}] sets no `frames` budget")
         return ALGORITHMS[self.algorithm](**values)
@@ -160,7 +200,8 @@ class MethodConfig:
     def trainer(self, task: object = None, *, frames: int | None = None) -> Trainer:
         """The method's trainer, with the file's budget or `frames` (a suite's override)."""
         overrides = {} if frames is None else {"frames": int(frames)}
-        return Trainer(self.algorithm, self.config(**overrides))
+        name = task if isinstance(task, str) or task is None else getattr(task, "name", None)
+        return Trainer(self.algorithm, self.config(name, **overrides))
 
     def to_dict(self) -> dict:
         """The method as plain data, for run records."""
@@ -186,20 +227,21 @@ class Trainer:
     """An algorithm with its config: what the runner calls to train one (task, method, seed).
 
     Attributes:
-        algorithm: ``"ppo"``.
+        algorithm: ``"ppo"``, ``"bc"`` or ``"gail"``.
         config: its hyperparameters and budget.
     """
 
     algorithm: str
-    config: PPOConfig
+    config: PPOConfig | BCConfig | GAILConfig
 
     def describe(self) -> dict:
         """The algorithm and its full config, as plain data for run records."""
         return {"algorithm": self.algorithm, "hyperparameters": _plain(asdict(self.config))}
 
     def train(self, env_id: str, env_options: Mapping[str, object], seed: int, **kwargs):
-        """Train (`train_ppo`); keyword arguments (``checkpoint_path``, ``on_iteration``) pass through."""
-        return train_ppo(env_id, env_options, self.config, seed, **kwargs)
+        """Train (`train_ppo`, `train_bc`, `train_gail`); keyword arguments (``checkpoint_path``,
+        ``on_iteration``) pass through."""
+        return TRAINERS[self.algorithm](env_id, env_options, self.config, seed, **kwargs)
 
 
 def _plain(values: dict) -> dict:

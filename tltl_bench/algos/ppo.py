@@ -337,6 +337,7 @@ def train_ppo(
     *,
     checkpoint_path: str | os.PathLike | None = None,
     on_iteration: Callable[[dict], None] | None = None,
+    on_policy: Callable[[dict, Callable], None] | None = None,
 ) -> TrainResult:
     """Train one policy per agent with PPO.
 
@@ -356,6 +357,8 @@ def train_ppo(
             (the least barrier value in the batch), ``shield_interventions`` (share of steps),
             ``shield_correction`` (mean ‖ā‖), ``qp_fallbacks``, ``violations`` and the mean loss terms.
             An exception raised there stops training; the last checkpoint stays.
+        on_policy: called after ``on_iteration`` with the same metrics and the current deterministic
+            policy (`TrainResult.act`), for measurements of the policy during training (probing).
 
     Returns:
         the trained policies and the metrics history.
@@ -476,6 +479,8 @@ def train_ppo(
                 checkpoint()
             if on_iteration is not None:
                 on_iteration(record)
+            if on_policy is not None:
+                on_policy(record, result().act)
             if done:
                 break
             mark = time.perf_counter()

@@ -60,24 +60,67 @@ def evaluate(
     trials: int = 30,
     steps: int = 400,
     seed: int = 10_000,
+    batch: int | None = None,
 ) -> dict[str, AgentEvaluation]:
-    """Run `trials` episodes of at most `steps` steps in parallel and score every agent.
+    """Run `trials` episodes of at most `steps` steps and score every agent.
 
     Args:
         policy: maps (agent, observations) to actions, batched over the trials.
         env_id: a registered environment.
         env_options: its options (shield, knowledge, backend, ...); `horizon` is set to `steps`.
         trials, steps, seed: the protocol (seeded, so every method meets the same initial conditions).
+        batch: environments run at once (default: all trials in one batched environment, reset with
+            `seed`). ``batch=1`` runs the trials one after another in one environment reset with seeds
+            ``seed, seed + 1, …`` (an environment that simulates one world at a time: the robosuite
+            kitchen), with a progress bar on a terminal.
     """
     from tltl_bench.envs import make
 
-    options = {**dict(env_options or {}), "num_envs": trials, "batched": True, "horizon": steps}
+    batch = trials if batch is None else max(1, min(int(batch), trials))
+    options = {**dict(env_options or {}), "num_envs": batch, "batched": True, "horizon": steps}
     core = make(env_id, **options)
+    runs = []
+    try:
+        if batch == trials:
+            runs.append(_episodes(core, policy, steps, seed))
+        else:
+            from tqdm import tqdm
+
+            starts = range(0, trials, batch)
+            for k in tqdm(starts, desc=f"  evaluate {env_id}", unit="trial", leave=False, disable=None):
+                runs.append(_episodes(core, policy, steps, seed + k, limit=min(batch, trials - k)))
+    finally:
+        close = getattr(core.world, "close", None)
+        if close is not None:
+            close()
+    results = {}
+    for a in core.agents:
+        stats = [r[a] for r in runs]
+        results[a] = AgentEvaluation(
+            trials=trials,
+            successes=sum(sum(r > 0 for r in x["rhos"]) for x in stats),
+            robustness=[r for x in stats for r in x["rhos"]],
+            accepted=sum(x["accepted"] for x in stats),
+            violations=sum(x["violations"] for x in stats),
+            min_cbf=min(x["min_cbf"] for x in stats),
+            shield_interventions=sum(x["interventions"] for x in stats),
+            shield_fallbacks=sum(x["fallbacks"] for x in stats),
+            steps=[n for x in stats for n in x["steps"]],
+        )
+    return results
+
+
+def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = None) -> dict[str, dict]:
+    """One batch of episodes from ``core.reset(seed)``; per agent the robustness of each of the first
+    `limit` trajectories and the counters of `AgentEvaluation`."""
+    n = core.num_envs
+    limit = n if limit is None else limit
     obs, _ = core.reset(seed=seed)
     agents = core.agents
     traces = {a: [core.values[a].clone()] for a in agents}
-    done = {a: torch.zeros(trials, dtype=torch.bool) for a in agents}
-    length = {a: torch.full((trials,), steps, dtype=torch.long) for a in agents}
+    done = {a: torch.zeros(n, dtype=torch.bool) for a in agents}
+    length = {a: torch.full((n,), steps, dtype=torch.long) for a in agents}
+    live_rows = torch.arange(n) < limit
     stats = {a: {"accepted": 0, "violations": 0, "min_cbf": np.inf, "interventions": 0, "fallbacks": 0}
              for a in agents}  # fmt: skip
     for t in range(steps):
@@ -88,7 +131,7 @@ def evaluate(
                 actions[a] = torch.where(done[a][:, None], torch.zeros_like(act), act)
         obs, _rew, term, trunc, info = core.step(actions)
         for a in agents:
-            live = ~done[a]
+            live = ~done[a] & live_rows
             i = info[a]
             traces[a].append(core.values[a].clone())
             s = stats[a]
@@ -102,29 +145,18 @@ def evaluate(
             ended = live & (term[a] | trunc[a])
             length[a] = torch.where(ended, torch.full_like(length[a], t + 1), length[a])
             done[a] = done[a] | term[a] | trunc[a]
-        if all(bool(d.all()) for d in done.values()):
+        if all(bool(d[live_rows].all()) for d in done.values()):
             break
-    results = {}
     for a in agents:
         rt = core.runtimes[a]
         keys = rt.compiled.predicates
-        values = torch.stack(traces[a], dim=1).numpy()  # (trials, T + 1, P)
-        task = rt.spec.task
+        values = torch.stack(traces[a], dim=1).numpy()  # (n, T + 1, P)
         rhos = []
-        for k in range(trials):
-            n = int(length[a][k]) + 1  # states s_0 .. s_len
-            trace = {key: values[k, :n, j] for j, key in enumerate(keys)}
-            rhos.append(float(robustness(task, trace)))
-        s = stats[a]
-        results[a] = AgentEvaluation(
-            trials=trials,
-            successes=sum(r > 0 for r in rhos),
-            robustness=rhos,
-            accepted=s["accepted"],
-            violations=s["violations"],
-            min_cbf=s["min_cbf"],
-            shield_interventions=s["interventions"],
-            shield_fallbacks=s["fallbacks"],
-            steps=[int(x) for x in length[a]],
-        )
-    return results
+        for k in range(limit):
+            m = int(length[a][k]) + 1  # states s_0 .. s_len
+            rhos.append(
+                float(robustness(rt.spec.task, {key: values[k, :m, j] for j, key in enumerate(keys)}))
+            )
+        stats[a]["rhos"] = rhos
+        stats[a]["steps"] = [int(x) for x in length[a][:limit]]
+    return stats

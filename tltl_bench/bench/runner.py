@@ -101,14 +101,41 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         if progress:
             progress(point)
 
+    hooks = {}
+    if method.probe.get("every"):
+        from tltl_bench.bench.probe import probe
+
+        every, trials = method.probe["every"], method.probe["trials"]
+        options = {**task.options, **method.env_options()}
+
+        def on_policy(metrics: dict, act) -> None:
+            done = metrics["frames"] >= trainer.config.frames
+            if metrics["iteration"] % every and not done:
+                return
+            rows = probe(act, task.env_id, options, trials=trials, seed=30_000 + seed)
+            point = {"iteration": metrics["iteration"], "frames": metrics["frames"],
+                     "wall_time": metrics["wall_time"], "agents": rows}  # fmt: skip
+            record["probes"] = [p for p in record.get("probes", []) if p["frames"] < point["frames"]] + [
+                point
+            ]
+            write_json_atomic(rec_path, record)
+
+        hooks["on_policy"] = on_policy
     result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
-                           checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration)  # fmt: skip
+                           checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration,
+                           **hooks)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
     record["evaluation"] = []
     for ev in task.evals:
         options = {**ev.options, **method.env_options()}
         results = evaluate(
-            result.act, ev.env_id, options, trials=task.trials, steps=task.steps, seed=10_000 + seed
+            result.act,
+            ev.env_id,
+            options,
+            trials=ev.trials or task.trials,
+            steps=task.steps,
+            seed=10_000 + seed,
+            batch=ev.batch,
         )
         record["evaluation"].append({"label": ev.label, "env": ev.env_id, "options": options,
                                      "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip

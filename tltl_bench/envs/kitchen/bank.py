@@ -36,6 +36,10 @@ SOURCES = (
 RECORDING = {"path": {"num_envs": 64, "rounds": 1}, "robosuite": {"num_envs": 1, "rounds": 3}}
 """How many kitchens and resets each backend records the bank over."""
 
+STEPS = 1_000
+"""Steps of each recorded episode, whatever the horizon of the kitchen that asks (the expert needs
+about 440-520 steps for both tasks)."""
+
 SEED = 9_000
 """The layouts the bank is recorded on (seeds SEED, SEED + 1, ...); evaluation uses 10,000 and up."""
 
@@ -64,8 +68,11 @@ def expert_bank(backend: str, options: dict):
     Args:
         backend: the kitchen's backend.
         options: the `make` options of the kitchen (shield, knowledge, layout timing, specs, ...),
-            without ``num_envs``/``batched``/``stages``/``render_*``.
+            without ``num_envs``/``batched``/``stages``/``render_*`` (``horizon`` is ignored: the bank
+            is recorded over `STEPS` steps and serves kitchens of any horizon).
     """
+
+    options = {k: v for k, v in options.items() if k != "horizon"}  # recorded over STEPS, any horizon
 
     def build(core) -> StageBank:
         key = cache_key(core, backend, options)
@@ -86,7 +93,7 @@ def expert_bank(backend: str, options: dict):
             flush=True,
         )
         extra = {"backend": backend, "num_envs": rec["num_envs"]} if backend == "path" else {}
-        twin = make("cook_serve-v0", **options, **extra, batched=True, stages=None)
+        twin = make("cook_serve-v0", **options, **extra, horizon=STEPS, batched=True, stages=None)
         try:
             expert = KitchenExpert(twin)
             bank = StageBank.record(

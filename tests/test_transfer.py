@@ -1,0 +1,31 @@
+"""The transfer check (one controller in both kitchen backends) and sequential evaluation."""
+
+from __future__ import annotations
+
+import torch
+
+from tltl_bench.bench.evaluate import evaluate
+from tltl_bench.bench.transfer import format_report, transfer_check
+from tltl_bench.cli import main
+
+
+def test_the_expert_visits_the_same_fspa_states_in_both_backends():
+    report = transfer_check(episodes=1, seed=20_000, steps=800)
+    row = report["episodes"][0]
+    for agent in ("jaco", "baxter"):
+        assert row["robosuite"][agent]["success"] and row["path"][agent]["success"]
+        assert row["same"][agent]
+        assert len(row["path"][agent]["states"]) > 3
+    assert "| jaco | 1/1 | 1/1 |" in format_report(report)
+
+
+def test_a_robosuite_evaluation_runs_its_trials_one_by_one():
+    zero = lambda agent, obs: torch.zeros(obs.shape[0], 7)  # noqa: E731
+    res = evaluate(zero, "cook_serve-v0", {"backend": "robosuite"}, trials=2, steps=3, batch=1)
+    for r in res.values():
+        assert r.trials == 2 and len(r.robustness) == 2 and r.successes == 0 and r.steps == [3, 3]
+
+
+def test_the_transfer_command_refuses_other_environments(capsys):
+    assert main(["transfer", "nav2d-v0"]) == 2
+    assert "cook_serve-v0" in capsys.readouterr().err
