@@ -19,6 +19,7 @@ it saves to one ``.pt`` file and draws batched.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,7 +91,7 @@ class StageBank:
         """Write the bank to `path` atomically (a torch ``.pt`` file)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # two processes may record the same bank
         torch.save({"agents": list(self.agents), "q": self.q, "rows": self.rows, "meta": self.meta}, tmp)
         tmp.replace(path)
 
