@@ -294,6 +294,27 @@ def cmd_demos(args) -> int:
     return 0 if meta["complete"] else 3
 
 
+def cmd_plot(args) -> int:
+    """Draw a figure from a run record: ``probe`` (the FSPA-state probing heat map, paper Fig. 5)."""
+
+    from tltl_bench.bench.figures import probe_heatmap
+
+    path = Path(args.record)
+    if path.is_dir():
+        path = path / "record.json"
+    if not path.is_file():
+        raise UsageError(f"no run record at {args.record} (give a record.json or its run folder)")
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{path} is not a JSON run record: {err}") from None
+    out = args.out or f"probe_{record.get('task')}_{record.get('method')}_seed{record.get('seed')}.png"
+    if not probe_heatmap(record, out):
+        raise UsageError(f"{path} has no probes (a method with a [probe] table records them)")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_transfer(args) -> int:
     """The scripted expert in both kitchen backends from matched initial conditions."""
     from tltl_bench.bench.transfer import main as transfer_main
@@ -398,6 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, metavar="DIR", help="dataset directory (default demos/ENV_ID)")
     p.set_defaults(func=cmd_demos)
+
+    p = sub.add_parser("plot", help="draw a figure from a run record (probe: the FSPA-state heat map)")
+    p.add_argument("kind", choices=["probe"])
+    p.add_argument("record", metavar="RECORD", help="a run's record.json or its folder")
+    p.add_argument("--out", metavar="OUT.png")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("transfer", help="the expert in the robosuite and the path kitchen, matched episodes")
     p.add_argument("env", metavar="ENV", help="cook_serve-v0")

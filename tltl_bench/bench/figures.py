@@ -195,3 +195,54 @@ def cbf_over_training(records: list[dict], out: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def probe_heatmap(record: dict, out: str | Path) -> bool:
+    """The probing heat map of one run (paper Fig. 5): per agent, x training time, y FSPA state with its
+    guard in words, colour the mean steps to leave the state, label the success rate of leaving it
+    (``still`` share for waiting states in brackets). Returns False if the record has no probes."""
+    probes = record.get("probes") or []
+    if not probes:
+        return False
+    plt = _plt()
+    agents = list(probes[0]["agents"])
+    heights = [max(2.5, 0.32 * len(probes[0]["agents"][a]) + 1.2) for a in agents]
+    fig, axes = plt.subplots(
+        len(agents), 1, figsize=(4.0 + 1.1 * len(probes), sum(heights)), squeeze=False,
+        gridspec_kw={"height_ratios": heights},
+    )  # fmt: skip
+    cmap = plt.get_cmap("viridis_r").copy()
+    cmap.set_bad("#d9d9d9")
+    for ax, agent in zip(axes[:, 0], agents):
+        rows = probes[0]["agents"][agent]
+        states = [r["state"] for r in rows]
+        grid = np.full((len(states), len(probes)), np.nan)
+        for j, p in enumerate(probes):
+            for r in p["agents"].get(agent, []):
+                if r["state"] in states and r["steps"] is not None:
+                    grid[states.index(r["state"]), j] = r["steps"]
+        im = ax.imshow(np.ma.masked_invalid(grid), aspect="auto", cmap=cmap, vmin=0)
+        for j, p in enumerate(probes):
+            for r in p["agents"].get(agent, []):
+                if r["state"] not in states:
+                    continue
+                text = f"{r['success']:.0%}" + (f" [{r['still']:.0%}]" if r.get("still") is not None else "")
+                ax.text(j, states.index(r["state"]), text, ha="center", va="center", fontsize=6.5,
+                        color="white" if np.isfinite(grid[states.index(r["state"]), j]) else "black")  # fmt: skip
+        labels = [f"q{r['state']}: {_short(r['guard'])}" + (" (wait)" if r["waiting"] else "") for r in rows]
+        ax.set_yticks(range(len(states)))
+        ax.set_yticklabels(labels, fontsize=6.5)
+        ax.set_xticks(range(len(probes)))
+        ax.set_xticklabels([f"{p['wall_time'] / 60:.1f}" for p in probes], fontsize=7)
+        ax.set_xlabel("training time (min)")
+        ax.set_title(f"{record['task']} / {agent} / {record['method']} seed {record['seed']}: "
+                     "colour = steps to leave, label = success", fontsize=8)  # fmt: skip
+        fig.colorbar(im, ax=ax, fraction=0.03, pad=0.01)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _short(guard: str, width: int = 48) -> str:
+    return guard if len(guard) <= width else guard[: width - 1] + "…"

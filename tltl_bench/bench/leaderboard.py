@@ -102,10 +102,16 @@ def write_leaderboard(runs: str | Path, out: str | Path, command: str | None = N
         writer.writerows(rows)
     (out / "leaderboard.md").write_text(markdown(rows, records, command))
     if records:
-        from tltl_bench.bench.figures import cbf_over_training, success_bars
+        from tltl_bench.bench.figures import cbf_over_training, probe_heatmap, success_bars
 
         success_bars(rows, out / "success.png")
         cbf_over_training(records, out / "min_cbf.png")
+        for rec in records:  # the probing heat maps of the first seed of each probed method
+            first = min(
+                r["seed"] for r in records if (r["task"], r["method"]) == (rec["task"], rec["method"])
+            )
+            if rec["seed"] == first and rec.get("probes"):
+                probe_heatmap(rec, out / f"probe_{rec['task']}_{rec['method']}.png")
     return rows
 
 
