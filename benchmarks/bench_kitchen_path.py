@@ -8,11 +8,21 @@ Every figure is the whole `SpecCore.step` of both agents with the FSPA reward an
 own step (the rules and the linear model, no reward, no shield) is timed beside it. The robosuite
 backend (N = 1, one MuJoCo simulation) is measured in the same run, a few dozen steps. Torch runs on one
 thread (the machine is shared).
+
+A second table splits a step at N = 4096 into its parts (the same calls `SpecCore.step` makes, timed one
+by one, both agents summed): the world's step, the predicates at s_{t+1}, the reward and FSPA step, the
+shield's linearisation (`world.linearize`: the kitchen defers the values at the predicted state and
+their Jacobian, so their cost shows in the QP part, which reads only the barriers' columns and the
+corrected rows) and the shield's QP (selecting barriers, the feasibility test of a_rl, the solver for
+the rows that need it). Each part is the median over the steps of this thread's CPU time; "other" is
+the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only`` prints just
+that table.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -49,12 +59,78 @@ def time_core(core, steps: int) -> tuple[float, float]:
     return full, world
 
 
+PARTS = ("world step", "predicates", "reward + FSPA step", "shield linearisation", "shield QP")
+
+
+def breakdown(core, steps: int) -> dict[str, float]:
+    """CPU seconds per step of each part of `SpecCore.step` (both agents): the median over `steps`
+    random steps. The machine is shared: CPU time (of this thread) and the median keep most of a
+    neighbour's load out, which wall-clock totals cannot."""
+    n, world = core.num_envs, core.world
+    acts = _actions(n, min(steps, 8) + 1, seed=1)
+    core.reset(seed=0)
+    core.step(acts[-1])  # warm up
+    whole = []
+    for i in range(steps):
+        start = time.thread_time()
+        core.step(acts[i % (len(acts) - 1)])
+        whole.append(time.thread_time() - start)
+    core.reset(seed=0)
+    core.step(acts[-1])
+    times = {k: [0.0] * steps for k in PARTS}
+
+    def timed(i, part, fn, *args):
+        start = time.thread_time()
+        out = fn(*args)
+        times[part][i] += time.thread_time() - start
+        return out
+
+    for i in range(steps):
+        state = world.get_state()
+        executed = {}
+        for a in core.agents:
+            rt, act = core.runtimes[a], acts[i % (len(acts) - 1)][a]
+            vals_pred, jac = timed(i, "shield linearisation", world.linearize, a, state, act)
+            res = timed(i, "shield QP", rt.filter, core.q[a], act, core.values[a], vals_pred, jac)
+            low = torch.as_tensor(world.action_low[a], dtype=act.dtype)
+            high = torch.as_tensor(world.action_high[a], dtype=act.dtype)
+            executed[a] = torch.clamp(res.action, low, high)
+        timed(i, "world step", world.step, executed)
+        new_state = world.get_state()
+        for a in core.agents:
+            values = timed(i, "predicates", world.predicates, a, new_state)
+            out = timed(i, "reward + FSPA step", core.runtimes[a].step, core.q[a], values, executed[a])
+            core.q[a], core.values[a] = out.q_next, values
+    per_step = {k: statistics.median(v) for k, v in times.items()}
+    per_step["whole step"] = statistics.median(whole)
+    per_step["other"] = max(per_step["whole step"] - sum(per_step[k] for k in PARTS), 0.0)
+    per_step["whole step"] = per_step.pop("whole step")
+    return per_step
+
+
+def print_breakdown(n: int, parts: dict[str, float]) -> None:
+    whole = parts["whole step"]
+    print(f"\nParts of one step at N = {n} (both agents):\n")
+    print("| part | CPU ms per step | share | env steps/s if it were all |")
+    print("| --- | ---: | ---: | ---: |")
+    for name, sec in parts.items():
+        rate = f"{n / sec:,.0f}" if sec > 0 else "—"
+        print(f"| {name} | {sec * 1e3:.2f} | {sec / whole:.0%} | {rate} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="steps per size (default: by size)")
     parser.add_argument("--robosuite-steps", type=int, default=30)
+    parser.add_argument("--breakdown-steps", type=int, default=5, help="steps of the N = 4096 breakdown")
+    parser.add_argument("--breakdown-only", action="store_true", help="print only the breakdown table")
     args = parser.parse_args(argv if argv is not None else [])
     torch.set_num_threads(1)
+    big = SIZES[-1]
+    if args.breakdown_only:
+        core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
+        print_breakdown(big, breakdown(core, args.breakdown_steps))
+        return 0
     rows = []
     for n in SIZES:
         steps = args.steps or {1: 100, 256: 20, 4096: 3}[n]
@@ -74,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, steps, full, world in rows:
         print(f"| {name} | {steps} | {full:,.0f} | {full / base:.1f} | {world:,.0f} |")
+    core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
+    print_breakdown(big, breakdown(core, args.breakdown_steps))
     return 0
 
 

@@ -365,3 +365,25 @@ def test_the_shield_keeps_both_robots_in_their_safe_boxes_under_a_random_policy(
 
     assert all(v > 0 for v in run(True).values())
     assert all(v < 0 for v in run(False).values())
+
+
+def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
+    # `linearize` defers the Jacobian; the shield reads only the rows it corrects. Those rows must be
+    # the whole Jacobian's rows exactly, and any other use must see the whole tensor.
+    core = path_core(64)
+    core.reset(seed=3)
+    w = core.world
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        w.step({a: torch.rand(64, 7, generator=g) * 2 - 1 for a in AGENTS})
+    state = w.get_state()
+    for a in AGENTS:
+        act = torch.rand(64, 7, generator=g) * 2 - 1
+        values, jac = w.linearize(a, state, act)
+        ix = torch.tensor([0, 5, 17, 63])
+        part = jac.rows(ix)
+        assert type(part) is torch.Tensor
+        whole = jac.materialize()
+        assert torch.equal(part, whole[ix]) and torch.equal(jac.rows(ix), part)
+        assert torch.equal(jac * 1.0, whole) and jac.shape == (64, len(values[0]), 7)
+        assert whole.abs().sum() > 0

@@ -100,3 +100,59 @@ def test_predicate_columns_may_include_unused_ones_but_not_miss_used_ones():
     assert bool(c.accepting[q[0]])
     with pytest.raises(ValueError, match="missing"):
         CompiledFSPA(fspa, predicates=("z",))
+
+
+def _reference_step_and_reward(c: CompiledFSPA, q, values_next, action):
+    """`step` and `reward` as (N, K, L) masks over `literal_values`: the plain reading of the docstring."""
+    clauses = c.out_clause[q]
+    raw = c.literal_values(values_next, clauses)
+    cr = torch.where(c.out_valid[q], raw.amin(dim=-1), torch.full(clauses.shape, -torch.inf))
+    edge = c.clause_edge[clauses.gather(1, cr.argmax(dim=1, keepdim=True)).squeeze(1)]
+    act = c.lit_actionable[clauses]
+    clause_val, clause_lit = torch.where(act, raw, torch.inf).min(dim=-1)
+    env_ok = torch.where(act | (c.lit_sign[clauses] == 0), torch.ones_like(raw), raw) > 0
+    mask = c.progress_mask[q].gather(1, clauses) & c.out_valid[q] & env_ok.all(dim=-1)
+    best, k = torch.where(mask, clause_val, -torch.inf).max(dim=1)
+    waiting = ~mask.any(dim=1)
+    reward = torch.where(waiting, -torch.linalg.vector_norm(action, dim=-1), best)
+    literal = torch.where(waiting, -1, clause_lit.gather(1, k[:, None]).squeeze(1))
+    clause = torch.where(waiting, -1, clauses.gather(1, k[:, None]).squeeze(1))
+    return c.edge_dst[edge], edge, reward, waiting, clause, literal
+
+
+def _kitchen_automata():
+    from tltl_bench.envs import make
+
+    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True)
+    return [rt.compiled for rt in core.runtimes.values()]
+
+
+@pytest.mark.parametrize("which", ["nav", "jaco", "baxter"])
+def test_per_state_tables_give_the_masked_clause_computation(which):
+    # `step`, `reward` and `advance` read per-state tables of the real literals only; they must agree
+    # exactly with the (N, K, L) masks over every padded literal, ties included (values drawn from a
+    # few levels, so that clauses and literals tie often), in every state.
+    c = (
+        CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+        if which == "nav"
+        else _kitchen_automata()[which == "baxter"]
+    )
+    g = torch.Generator().manual_seed(0)
+    n, p = 4000, len(c.predicates)
+    q = torch.randint(0, c.num_states, (n,), generator=g)
+    levels = torch.tensor([-2.0, -0.5, -0.01, 0.0, 0.01, 0.5, 2.0])
+    vals = levels[torch.randint(0, len(levels), (n, p), generator=g)]
+    smooth = torch.rand(n, 1, generator=g) < 0.5
+    vals = torch.where(smooth, torch.rand(n, p, generator=g) * 4 - 2, vals)
+    action = torch.rand(n, 3, generator=g)
+    q_ref, edge_ref, reward_ref, waiting_ref, clause_ref, literal_ref = _reference_step_and_reward(
+        c, q, vals, action
+    )
+    q_next, edge = c.step(q, vals)
+    info = c.reward(q, vals, action)
+    info2, q_next2, edge2 = c.advance(q, vals, action)
+    for got_q, got_edge, got in ((q_next, edge, info), (q_next2, edge2, info2)):
+        assert torch.equal(got_q, q_ref) and torch.equal(got_edge, edge_ref)
+        assert torch.equal(got.reward, reward_ref) and torch.equal(got.waiting, waiting_ref)
+        assert torch.equal(got.clause, clause_ref) and torch.equal(got.literal, literal_ref)
+    assert len(set(q.tolist())) == c.num_states and (~waiting_ref).any() and waiting_ref.any()

@@ -120,3 +120,65 @@ def test_without_the_shield_a_random_policy_violates():
     _steps, min_cbf, violations, _ = run_random(shield=False)
     assert violations > 0
     assert min_cbf < 0
+
+
+def _kitchen_shields():
+    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield=True)
+    return [rt.shield for rt in core.runtimes.values()]
+
+
+@pytest.mark.parametrize("agent", [0, 1])
+def test_per_state_barrier_tables_match_the_per_step_selection(agent):
+    # Where every guarded clause has one actionable literal, the barriers are looked up per state
+    # (`_static`); the general per-step selection (`_select`) must give the same barriers, values and
+    # corrections in every state.
+    shield = _kitchen_shields()[agent]
+    assert shield._static
+    general = CBFShield(shield.fspa, shield.config)
+    general._static = False
+    g = torch.Generator().manual_seed(0)
+    n, p = 3000, len(shield.fspa.predicates)
+    q = torch.randint(0, shield.fspa.num_states, (n,), generator=g)
+    vt = torch.rand(n, p, generator=g) * 0.2 - 0.02
+    vp = vt + (torch.rand(n, p, generator=g) - 0.5) * 0.1
+    jac = torch.randn(n, p, 7, generator=g) * 0.05
+    a = torch.rand(n, 7, generator=g) * 2.2 - 1.1
+    for fast, slow in zip(shield.barrier_values(q, vt), general.barrier_values(q, vt)):
+        assert torch.equal(fast.nan_to_num(7.0), slow.nan_to_num(7.0))
+    assert torch.equal(shield.cbf_min(q, vt), general.cbf_min(q, vt))
+    h, m = shield.barriers_at(q, vt)
+    assert torch.equal(h.nan_to_num(7.0), general.barrier_values(q, vt)[0].nan_to_num(7.0))
+    assert torch.equal(m, general.cbf_min(q, vt))
+    res, ref = shield.correct(q, a, vt, vp, jac), general.correct(q, a, vt, vp, jac)
+    assert torch.equal(res.intervened, ref.intervened) and torch.equal(res.fallback, ref.fallback)
+    assert torch.allclose(res.action, ref.action, atol=1e-5)
+    assert torch.equal(res.cbf_values.nan_to_num(7.0), ref.cbf_values.nan_to_num(7.0))
+    assert res.intervened.sum() > 100 and (~res.intervened).sum() > 100
+
+
+def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
+    # The shield solves only the rows whose RL action breaks a linearised condition or the box; solving
+    # every row's QP must leave the others unchanged (ā = 0) and give the same corrections.
+    from tltl_bench.rl.qp import solve_batch
+
+    shield = _kitchen_shields()[0]
+    g = torch.Generator().manual_seed(1)
+    n, p = 2000, len(shield.fspa.predicates)
+    q = torch.randint(0, shield.fspa.num_states, (n,), generator=g)
+    vt = torch.rand(n, p, generator=g) * 0.2 - 0.02
+    vp = vt + (torch.rand(n, p, generator=g) - 0.5) * 0.1
+    jac = torch.randn(n, p, 7, generator=g) * 0.05
+    a = torch.rand(n, 7, generator=g) * 2.2 - 1.1
+    res = shield.correct(q, a, vt, vp, jac)
+    cfg, dims = shield.config, torch.tensor(shield.config.dims)
+    cols, sign, sel, _ = shield._barriers(q, vt)
+    h_t, h_p = vt.gather(1, cols) * sign, vp.gather(1, cols) * sign
+    rhs = (h_p - cfg.margin) - (1 - cfg.alpha) * (h_t - cfg.margin)
+    G = -(jac[..., dims].gather(1, cols[..., None].expand(-1, -1, len(dims))) * sign[..., None])
+    lb, ub = -1 - a[:, dims], 1 - a[:, dims]
+    every = solve_batch(G, rhs, lb, ub, mask=sel, fallback=(-a[:, dims]).clamp(lb, ub))
+    skipped = ~res.intervened & ~res.fallback
+    assert skipped.sum() > 100 and res.intervened.sum() > 100
+    assert every.x[skipped].abs().max() < 1e-5
+    solved = every.feasible & res.intervened
+    assert torch.allclose(res.correction[solved][:, dims], every.x[solved], atol=1e-5)

@@ -159,6 +159,136 @@ class CompiledFSPA:
         for q, r in enumerate(rows):
             self.out_clause[q, : len(r)] = r
             self.out_valid[q, : len(r)] = True
+        self._compile_out_tables()
+
+    def _compile_out_tables(self) -> None:
+        """Per-state gather tables of the literals of the clauses out of each state (see `advance`).
+
+        A step needs, per environment and out clause of its state, the min of the clause's actionable
+        literals (the reward), the min of its non-actionable ones (the clause is open when it is > 0) and
+        the min of all (the transition: the smaller of the two, and RHO_MAX where `literal_values` pads).
+        Both kinds of literal come from one gather of the columns of ``[values, −values, +inf]`` by a
+        per-state table, so signs and masks cost no pass of their own. Each kind has its own layout: the
+        clauses with several literals of that kind, padded to the longest and stored literal-major (their
+        min is then a chain of elementwise minima: a short inner reduction is far slower on CPU), then a
+        slot for each clause with one literal of the kind (most: a trap guard's clauses, the environment
+        part of a clause), then one +inf slot shared by the clauses with none. A step thus reads about the
+        real literals rather than (K, L) padded rows. `_out_perm` puts the clause values back in
+        `out_clause` order, so that ties go to the same clause as with `literal_values`.
+        """
+        P, Q, K = len(self.predicates), self.num_states, self.out_clause.shape[1]
+        inf_col = 2 * P
+        width = self.lit_index.shape[1]
+        idx, sign, act = self.lit_index.tolist(), self.lit_sign.tolist(), self.lit_actionable.tolist()
+        out, valid = self.out_clause.tolist(), self.out_valid.tolist()
+
+        def literals(c: int, actionable: bool) -> list[tuple[int, int]]:
+            """(column of ±values, position in the clause) of the literals of one kind of clause c."""
+            return [(idx[c][j] + (P if sign[c][j] < 0 else 0), j)
+                    for j in range(width) if sign[c][j] != 0 and act[c][j] == actionable]  # fmt: skip
+
+        tables, perms, layouts = [], [], []
+        for actionable in (True, False):
+            lits = [
+                [literals(out[q][k], actionable) if valid[q][k] else [] for k in range(K)] for q in range(Q)
+            ]
+            multi = [[k for k in range(K) if len(lits[q][k]) > 1] for q in range(Q)]
+            km = max(len(m) for m in multi)
+            lm = max((len(lits[q][k]) for q in range(Q) for k in multi[q]), default=0)
+            # Clauses with one literal of the kind get a slot each; those with none share the last slot
+            # (a +inf column).
+            one = [[k for k in range(K) if len(lits[q][k]) == 1] for q in range(Q)]
+            ks = max(len(o) for o in one) + 1
+            table = torch.full((Q, km * lm + ks), inf_col, dtype=torch.long)
+            perm = torch.full((Q, K), km + ks - 1, dtype=torch.long)
+            where = torch.zeros(Q, km + ks, max(lm, 1), dtype=torch.long)  # layout slot → clause position
+            for q in range(Q):
+                singles = one[q]
+                for slot, k in enumerate(multi[q]):
+                    perm[q, k] = slot
+                    for i, (col, j) in enumerate(lits[q][k]):
+                        table[q, i * km + slot] = col  # literal-major: literal i of every clause
+                        where[q, slot, i] = j
+                for slot, k in enumerate(singles):
+                    perm[q, k] = km + slot
+                    for col, j in lits[q][k]:
+                        table[q, km * lm + slot] = col
+                        where[q, km + slot, 0] = j
+            tables.append(table)
+            perms.append(perm)
+            layouts.append((km, lm, km * lm + ks))
+            if actionable:
+                self._act_where = where.reshape(-1).to(self.device)
+        n_lit = (self.lit_sign != 0).sum(dim=1)
+        dev = self.device
+        self._out_layouts = layouts
+        self._out_table = torch.cat(tables, dim=1).to(dev)
+        clause = self.out_clause
+        if self.clauses:
+            edge = self.clause_edge[clause]
+            progress = self.progress_mask.gather(1, clause) & self.out_valid
+            # `literal_values` pads a clause shorter than the widest with RHO_MAX, which its min sees.
+            pad = torch.where(n_lit[clause] < width, RHO_MAX, torch.inf)
+        else:
+            edge = torch.zeros_like(clause)
+            progress = self.out_valid.clone()
+            pad = torch.full(clause.shape, RHO_MAX)
+        # Per state, the clause slots of the actionable and the environment literals in the concatenated
+        # layouts, and one float row: what the min of all literals is
+        # floored by (−inf for absent clauses, so the transition skips them) and what the environment
+        # part is (−inf outside D(q): a clause that cannot give reward counts as closed).
+        slots = layouts[0][2] - layouts[0][0] * layouts[0][1] + layouts[0][0]
+        self._out_perm = torch.cat([perms[0], perms[1] + slots], dim=1).to(dev)
+        # Read only at the chosen clause, by flat index q·K + k.
+        self._out_edge = edge.reshape(-1).to(dev)
+        self._out_clause = clause.reshape(-1).to(dev)
+        self._out_slot = perms[0].reshape(-1).to(dev)
+        floor = torch.where(self.out_valid, pad, -torch.inf)
+        gate = torch.where(progress, torch.inf, -torch.inf)
+        self._out_float = torch.cat([floor, gate], dim=1).to(self.dtype).to(dev)
+
+    def _out_clause_values(self, q: torch.Tensor, values: torch.Tensor):
+        """Per out clause of q (N, K, in `out_clause` order): the min of all its literals as
+        `literal_values` pads them (−inf for absent clauses), the min of its actionable ones (+inf for
+        none), the min of its non-actionable ones (+inf for none; −inf outside D(q)); then q·K (the
+        offset of each environment's clauses in the flattened per-state tables) and the actionable
+        multi-literal block (for `_literal_position`)."""
+        n, k = q.shape[0], self.out_clause.shape[1]
+        ext = torch.cat([values, -values, torch.full((n, 1), torch.inf, dtype=values.dtype)], dim=1)
+        lit = ext.gather(1, self._out_table.index_select(0, q))
+        parts, start, act_block = [], 0, None
+        for kind, (km, lm, w) in enumerate(self._out_layouts):
+            block = lit[:, start : start + w]
+            start += w
+            if km:
+                # Literal-major (lm, km): the min is a chain of elementwise minima over lm column blocks.
+                multi = block[:, : km * lm].view(n, lm, km)
+                mins = multi[:, 0]
+                for i in range(1, lm):
+                    mins = torch.minimum(mins, multi[:, i])
+                parts.append(mins)
+                act_block = multi if kind == 0 else act_block
+            parts.append(block[:, km * lm :])
+        vals = torch.cat(parts, dim=1).gather(1, self._out_perm.index_select(0, q))
+        act_min, env_min = vals[:, :k], vals[:, k:]
+        bound = self._out_float.index_select(0, q).to(values.dtype)
+        all_min = torch.minimum(torch.minimum(act_min, env_min), bound[:, :k])
+        return all_min, act_min, torch.minimum(env_min, bound[:, k:]), q * k, act_block
+
+    def _literal_position(self, flat: torch.Tensor, act_block, best: torch.Tensor) -> torch.Tensor:
+        """(N,) the position within its clause of the actionable min of out clause `best` (N,), the
+        clauses of environment i being entries flat[i] + k of the flattened per-state tables."""
+        km, lm, w = self._out_layouts[0]
+        slots = w - km * lm + km
+        slot = self._out_slot[flat + best]  # the clause's slot in the actionable layout
+        if act_block is None:
+            j = torch.zeros_like(slot)
+        else:
+            # The first actionable literal of the clause at its min (single-literal slots: position 0).
+            row = act_block.gather(2, slot.clamp(max=km - 1)[:, None, None].expand(-1, lm, 1)).squeeze(2)
+            j = row.min(dim=1).indices * (slot < km)
+        k = self.out_clause.shape[1]
+        return self._act_where[((flat // k) * slots + slot) * max(lm, 1) + j]
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
     def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
@@ -196,11 +326,12 @@ class CompiledFSPA:
         Returns:
             (N,) next states and (N,) the index of the edge taken.
         """
-        clauses = self.out_clause[q]  # (N, K)
-        cr = self.literal_values(values, clauses).amin(dim=-1)
-        cr = torch.where(self.out_valid[q], cr, torch.full_like(cr, -torch.inf))
+        all_min, _, _, flat, _ = self._out_clause_values(q, values)
+        return self._transition(all_min, flat)
+
+    def _transition(self, all_min: torch.Tensor, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # The clause of largest robustness belongs to the edge of largest guard robustness (max of maxes).
-        edge = self.clause_edge[clauses.gather(1, cr.argmax(dim=1, keepdim=True)).squeeze(1)]
+        edge = self._out_edge[flat + all_min.max(dim=1).indices]
         return self.edge_dst[edge], edge
 
     def reward(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> RewardInfo:
@@ -211,31 +342,34 @@ class CompiledFSPA:
             values_next: (N, P) predicate values at s_{t+1}.
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
-        clauses = self.out_clause[q]  # (N, K): only the clauses out of q_t can be in D(q_t)
-        raw = self.literal_values(values_next, clauses)
-        act = self.lit_actionable[clauses]
-        lit = torch.where(act, raw, torch.full_like(raw, torch.inf))
-        clause_val, clause_lit = lit.min(dim=-1)  # (N, K)
-        # A clause is open when its environment literals hold (padding and actionable slots count as held).
-        env_ok = torch.where(act | (self.lit_sign[clauses] == 0), torch.ones_like(raw), raw) > 0
-        mask = self.progress_mask[q].gather(1, clauses) & self.out_valid[q] & env_ok.all(dim=-1)
-        masked = torch.where(mask, clause_val, torch.full_like(clause_val, -torch.inf))
-        if masked.shape[1]:
-            best, best_clause = masked.max(dim=1)
-        else:
-            best = torch.full((q.shape[0],), -torch.inf, dtype=values_next.dtype, device=values_next.device)
-            best_clause = torch.zeros_like(q)
-        waiting = ~mask.any(dim=1)
-        effort = -torch.linalg.vector_norm(action.to(values_next.dtype), dim=-1)
+        _, act_min, env_min, flat, act_block = self._out_clause_values(q, values_next)
+        return self._reward(act_min, env_min, flat, act_block, action, values_next.dtype)
+
+    def advance(
+        self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor
+    ) -> tuple[RewardInfo, torch.Tensor, torch.Tensor]:
+        """`reward` and `step` together, reading the literals once: (info, next states, edges)."""
+        all_min, act_min, env_min, flat, act_block = self._out_clause_values(q, values_next)
+        q_next, edge = self._transition(all_min, flat)
+        return self._reward(act_min, env_min, flat, act_block, action, values_next.dtype), q_next, edge
+
+    def _reward(self, act_min, env_min, flat, act_block, action, dtype) -> RewardInfo:
+        # Only the clauses of D(q_t) count (env_min is −inf elsewhere), and only the open ones: those
+        # whose environment literals hold (env_min > 0). The gate is +inf on open clauses and −inf on
+        # the others, from float operations only (`where` and comparisons on (N, K) cost far more).
+        gate = (torch.sign(env_min) - 0.5) * torch.inf
+        best, best_k = torch.minimum(act_min, gate).max(dim=1)
+        # An open clause of D(q) has an actionable literal, so a finite value: −inf means none is open.
+        waiting = best == -torch.inf
+        effort = -torch.linalg.vector_norm(action.to(dtype), dim=-1)
         reward = torch.where(waiting, effort, best)
-        literal = clause_lit.gather(1, best_clause[:, None]).squeeze(1) if masked.shape[1] else best_clause
-        best_clause = clauses.gather(1, best_clause[:, None]).squeeze(1)  # back to a global clause index
-        minus = torch.full_like(best_clause, -1)
+        literal = self._literal_position(flat, act_block, best_k)
+        best_clause = self._out_clause[flat + best_k]
         return RewardInfo(
             reward=reward,
             waiting=waiting,
-            clause=torch.where(waiting, minus, best_clause),
-            literal=torch.where(waiting, minus, literal),
+            clause=torch.where(waiting, -1, best_clause),
+            literal=torch.where(waiting, -1, literal),
         )
 
     # -- explanations ------------------------------------------------------------------------------------

@@ -79,7 +79,8 @@ class AgentRuntime:
 
     def one_hot(self, q: torch.Tensor) -> torch.Tensor:
         """(N, Q) one-hot encoding of FSPA states, the automaton part of an observation."""
-        return torch.nn.functional.one_hot(q, self.num_states).to(torch.float32)
+        out = torch.zeros(q.shape[0], self.num_states, dtype=torch.float32, device=q.device)
+        return out.scatter_(1, q[:, None], 1.0)
 
     def filter(self, q, action, values_t, values_pred, jac_pred) -> ShieldResult:
         """The shield's correction of an action (call only when `shielded`)."""
@@ -88,21 +89,19 @@ class AgentRuntime:
     def step(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> StepResult:
         """Advance the product MDP on the predicate values of s_{t+1}, given the executed action."""
         c = self.compiled
-        info = c.reward(q, values_next, action)
-        q_next, edge = c.step(q, values_next)
-        violated = c.is_trap[q_next] & ~c.is_trap[q]
-        h, sel = self.shield.barrier_values(q, values_next)
-        cbf_min = torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1)
+        info, q_next, edge = c.advance(q, values_next, action)
+        violated = c.is_trap.index_select(0, q_next) & ~c.is_trap.index_select(0, q)
+        h, cbf_min = self.shield.barriers_at(q, values_next)
         reward = info.reward
         # A violation ends the episode with the most negative barrier value as its reward.
-        penalty = torch.where(torch.isfinite(cbf_min), cbf_min, torch.full_like(cbf_min, -1.0))
-        reward = torch.where(violated, torch.minimum(penalty, torch.zeros_like(penalty)), reward)
+        penalty = torch.where(torch.isfinite(cbf_min), cbf_min, -1.0).clamp(max=0.0)
+        reward = torch.where(violated, penalty, reward)
         return StepResult(
             q_next=q_next,
             edge=edge,
             reward=reward,
             info=info,
-            accepted=c.accepting[q_next],
+            accepted=c.accepting.index_select(0, q_next),
             violated=violated,
             cbf_values=h,
             cbf_min=cbf_min,

@@ -21,7 +21,10 @@ under the RL action, ŝ = W1 s_t + W2 a_rl (exact for affine h):
 (applied to h − δ for a small margin δ, `ShieldConfig.margin`, so that barriers stay at least δ > 0)
 
 solved for the whole batch by `tltl_bench.rl.qp.solve_batch` (checked against piqp). Environments whose
-RL action already satisfies every condition are not sent to the solver (ā = 0).
+RL action already satisfies every condition are not sent to the solver (ā = 0), and only the rows sent
+read the Jacobian; an environment may supply it (and the predicted values) lazily, as the kitchen does
+(`predicates.LazyJacobian`, `LazyValues`: any object with ``rows(ix)`` / ``columns(cols)``), so that it
+is computed for those rows and the barriers' columns only.
 
 **Fallback.** A QP can be infeasible (a barrier already negative and unable to recover within the
 action bounds). Then the shield *holds*: ā = −a_rl on the shielded dimensions (zero commanded
@@ -87,7 +90,7 @@ class ShieldResult:
         action: (N, A) the safe action a_rl + ā.
         correction: (N, A) ā.
         correction_norm: (N,) ‖ā‖.
-        cbf_values: (N, K) the barrier values h(s_t) (NaN in unused slots).
+        cbf_values: (N, K) the barrier values h(s_t) (NaN in unused slots); made when first read.
         cbf_min: (N,) the smallest barrier value (+inf where q_t has no trap edge).
         intervened: (N,) the shield changed the action.
         fallback: (N,) the QP was infeasible and the shield held instead.
@@ -96,10 +99,19 @@ class ShieldResult:
     action: torch.Tensor
     correction: torch.Tensor
     correction_norm: torch.Tensor
-    cbf_values: torch.Tensor
+    cbf_values: torch.Tensor | Callable[[], torch.Tensor]
     cbf_min: torch.Tensor
     intervened: torch.Tensor
     fallback: torch.Tensor
+
+    def __getattribute__(self, name: str):
+        # `cbf_values` may be given as a function: the (N, K) layout is made only if it is read (a core
+        # reports the barriers at s_{t+1} instead).
+        value = object.__getattribute__(self, name)
+        if name == "cbf_values" and callable(value):
+            value = value()
+            object.__setattr__(self, name, value)
+        return value
 
 
 class CBFShield:
@@ -123,6 +135,91 @@ class CBFShield:
         act_any = compiled.lit_actionable.any(dim=1) if compiled.clauses else torch.zeros(0, dtype=torch.bool)
         if compiled.clauses:
             self.trap_valid &= act_any[self.trap_clause]
+        self._compile_barriers()
+        self._dims: dict[int, torch.Tensor] = {}
+
+    def _compile_barriers(self) -> None:
+        """Per-state tables of the barriers, when which barriers exist does not depend on the state.
+
+        With ``clauses="all"`` the barriers of q are fixed by q alone if each trap clause has at most one
+        actionable literal (then the decisive one is that literal) or if ``literals="all"``. Then a
+        barrier is a (column, sign) pair looked up per state, `_static` holds the tables and a step
+        reads only the real barriers: (N, B) values with B the most barriers of a state, rather than
+        (N, T·L) literals of padded clauses. Barrier slots keep the `_select` layout's order (clause,
+        then literal), and `_pos` places them back in it for the reported (N, T·L) values.
+        """
+        f, cfg = self.fspa, self.config
+        self._static = False
+        if cfg.clauses != "all" or not f.clauses:
+            return
+        act = f.lit_actionable.tolist()
+        clause, valid = self.trap_clause.tolist(), self.trap_valid.tolist()
+        guarded = {c for cs, oks in zip(clause, valid) for c, ok in zip(cs, oks) if ok}
+        if cfg.literals == "decisive" and any(sum(act[c]) > 1 for c in guarded):
+            return
+        width = f.lit_index.shape[1]
+        idx, sign = f.lit_index.tolist(), f.lit_sign.tolist()
+        entries = [
+            [(t * width + j, idx[c][j], -sign[c][j])
+             for t, (c, ok) in enumerate(zip(clause[q], valid[q])) if ok
+             for j in range(width) if act[c][j]]
+            for q in range(f.num_states)
+        ]  # fmt: skip
+        slots = self.trap_clause.shape[1] * width
+        b = max(max(len(e) for e in entries), 1)
+        col = torch.zeros(f.num_states, b, dtype=torch.long)
+        sgn = torch.zeros(f.num_states, b, dtype=f.dtype)
+        ok = torch.zeros(f.num_states, b, dtype=torch.bool)
+        pos = torch.zeros(f.num_states, b, dtype=torch.long)
+        for q, e in enumerate(entries):
+            # Unused barrier slots write their NaN into a layout slot that no barrier of q uses.
+            free = sorted(set(range(slots)) - {p for p, _, _ in e})
+            for k in range(b):
+                if k < len(e):
+                    pos[q, k], col[q, k], sgn[q, k] = e[k]
+                    ok[q, k] = True
+                else:
+                    pos[q, k] = free[0]
+        dev = f.device
+        self._col, self._sign, self._ok, self._pos = col.to(dev), sgn.to(dev), ok.to(dev), pos.to(dev)
+        # The predicate columns any barrier reads, and each barrier's place among them: the values at
+        # the predicted state are needed in these columns only.
+        used = sorted({c for e in entries for _, c, _ in e}) or [0]
+        self._used = torch.tensor(used, dtype=torch.long, device=dev)
+        place = {c: i for i, c in enumerate(used)}
+        col_used = torch.tensor([[place.get(c, 0) for c in row] for row in col.tolist()], dtype=torch.long)
+        # One long and one float row per state, so that a step reads them with two lookups: the
+        # barriers' columns (of the values, of `_used`) and layout slots; their signs and what an
+        # unused slot adds (0 to a used one; +inf to a min, NaN to a reported value).
+        self._long = torch.cat([col, col_used, pos], dim=1).to(dev)
+        unused = ~ok
+        self._float = (
+            torch.cat([sgn, torch.where(unused, torch.inf, 0.0), torch.where(unused, torch.nan, 0.0)], dim=1)
+            .to(f.dtype)
+            .to(dev)
+        )
+        self._width = b
+        self._slots = slots
+        self._static = True
+
+    def _barriers(self, q: torch.Tensor, values_t: torch.Tensor):
+        """(cols, sign, sel, pos) of the barriers at q_t; pos is None in the `_select` layout."""
+        if self._static:
+            return (self._col.index_select(0, q), self._sign.index_select(0, q),
+                    self._ok.index_select(0, q), self._pos.index_select(0, q))  # fmt: skip
+        return (*self._select(q, values_t), None)
+
+    def _layout(self, h: torch.Tensor, sel: torch.Tensor, pos: torch.Tensor | None, fill: float,
+                with_mask: bool = True):  # fmt: skip
+        """(N, T·L) barrier values in the `_select` layout (`fill` in unused slots), and its mask."""
+        if pos is None:
+            return torch.where(sel, h, fill), sel
+        n = h.shape[0]
+        out = torch.full((n, self._slots), fill, dtype=h.dtype, device=h.device)
+        out.scatter_(1, pos, torch.where(sel, h, fill))
+        if not with_mask:
+            return out, None
+        return out, torch.zeros(n, self._slots, dtype=torch.bool, device=h.device).scatter_(1, pos, sel)
 
     # -- barriers ----------------------------------------------------------------------------------
     def _select(self, q: torch.Tensor, values_t: torch.Tensor):
@@ -152,14 +249,32 @@ class CBFShield:
 
     def barrier_values(self, q: torch.Tensor, values: torch.Tensor, values_t: torch.Tensor | None = None):
         """(N, K) barrier values at `values` for the barriers chosen at `values_t` (default the same)."""
-        cols, sign, sel = self._select(q, values if values_t is None else values_t)
+        cols, sign, sel, pos = self._barriers(q, values if values_t is None else values_t)
+        return self._layout(values.gather(1, cols) * sign, sel, pos, torch.nan)
+
+    def barriers_at(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`barrier_values` (NaN in unused slots) and `cbf_min` at once, each barrier read once."""
+        if self._static:
+            long, flt = self._long.index_select(0, q), self._float.index_select(0, q)
+            b = self._width
+            h = values.gather(1, long[:, :b]) * flt[:, :b]
+            return self._scatter(h, long, flt), (h + flt[:, b : 2 * b]).amin(dim=1)
+        cols, sign, sel, pos = self._barriers(q, values)
         h = values.gather(1, cols) * sign
-        return torch.where(sel, h, torch.full_like(h, torch.nan)), sel
+        cbf_min = torch.where(sel, h, torch.inf).amin(dim=1)
+        return self._layout(h, sel, pos, torch.nan, with_mask=False)[0], cbf_min
+
+    def _scatter(self, h: torch.Tensor, long: torch.Tensor, flt: torch.Tensor) -> torch.Tensor:
+        """(N, T·L) the `_select` layout of per-state barrier values h (NaN in unused slots)."""
+        b = self._width
+        out = torch.full((h.shape[0], self._slots), torch.nan, dtype=h.dtype, device=h.device)
+        return out.scatter_(1, long[:, 2 * b :], h + flt[:, 2 * b :])
 
     def cbf_min(self, q: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """(N,) the smallest barrier value at q (+inf where q has no trap edge to guard)."""
-        h, sel = self.barrier_values(q, values)
-        return torch.where(sel, h, torch.full_like(h, torch.inf)).amin(dim=1)
+        cols, sign, sel, _ = self._barriers(q, values)
+        h = values.gather(1, cols) * sign
+        return torch.where(sel, h, torch.inf).amin(dim=1)
 
     # -- the QP ------------------------------------------------------------------------------------
     def correct(
@@ -181,43 +296,73 @@ class CBFShield:
         """
         cfg = self.config
         n, a_dim = action.shape
-        dims = torch.arange(a_dim, device=action.device) if cfg.dims is None else torch.as_tensor(cfg.dims)
-        cols, sign, sel = self._select(q, values_t)
-        h_t = values_t.gather(1, cols) * sign
-        h_pred = values_pred.gather(1, cols) * sign
-        jac = jac_pred.gather(1, cols[..., None].expand(-1, -1, a_dim)) * sign[..., None]  # (N, K, A)
-        jac = jac[..., dims]
-        delta = cfg.margin
-        rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
+        dims = self._dims.get(a_dim)
+        if dims is None:
+            dims = torch.arange(a_dim) if cfg.dims is None else torch.as_tensor(cfg.dims, dtype=torch.long)
+            dims = self._dims.setdefault(a_dim, dims.to(action.device))
         dtype = action.dtype
         low = torch.as_tensor(cfg.action_low, dtype=dtype, device=action.device).expand(len(dims))
         high = torch.as_tensor(cfg.action_high, dtype=dtype, device=action.device).expand(len(dims))
-        a_sub = action[:, dims]
+        a_sub = action.index_select(1, dims)
         lb = low - a_sub
         ub = high - a_sub
-        violated = sel & (rhs < 0)
-        need = violated.any(dim=1)
-        # Actions out of their own bounds are clipped as part of the shield's correction.
-        out_of_box = ((lb > 0) | (ub < 0)).any(dim=1)
-        need |= out_of_box
-        corr = torch.zeros_like(a_sub)
+        delta = cfg.margin
+        if self._static:
+            long, flt = self._long.index_select(0, q), self._float.index_select(0, q)
+            b = self._width
+            cols, sign = long[:, :b], flt[:, :b]
+            h_t = values_t.gather(1, cols) * sign
+            # Only the barriers' columns of the predicted values are read; lazy values (an
+            # environment's, e.g. the kitchen's) compute just those.
+            sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
+            sub = values_pred.index_select(1, self._used) if sub is None else sub
+            h_pred = sub.gather(1, long[:, b : 2 * b]) * sign
+            rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
+            # Row tests by float reductions (unused slots add +inf to a min), then on (N,) only.
+            need = (rhs + flt[:, b : 2 * b]).amin(dim=1) < 0
+            need |= (lb.amax(dim=1) > 0) | (ub.amin(dim=1) < 0)  # out of their own bounds: clipped
+            cbf_min = (h_t + flt[:, b : 2 * b]).amin(dim=1)
+            h_show = lambda: self._scatter(h_t, long, flt)  # noqa: E731
+            sel_rows = lambda ix: self._ok.index_select(0, q.index_select(0, ix))  # noqa: E731
+        else:
+            cols, sign, sel, pos = self._barriers(q, values_t)
+            h_t = values_t.gather(1, cols) * sign
+            h_pred = values_pred.gather(1, cols) * sign
+            rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
+            need = (sel & (rhs < 0)).any(dim=1)
+            # Actions out of their own bounds are clipped as part of the shield's correction.
+            need |= ((lb > 0) | (ub < 0)).any(dim=1)
+            cbf_min = torch.where(sel, h_t, torch.inf).amin(dim=1)
+            h_show, _ = self._layout(h_t, sel, pos, torch.nan, with_mask=False)
+            sel_rows = lambda ix: sel.index_select(0, ix)  # noqa: E731
+        correction = torch.zeros_like(action)
         fallback = torch.zeros(n, dtype=torch.bool, device=action.device)
-        if bool(need.any()):
-            ix = torch.nonzero(need).flatten()
-            hold = (-a_sub[ix]).clamp(lb[ix], ub[ix])
-            G, h = -jac[ix], torch.nan_to_num(rhs[ix], nan=0.0)
+        ix = torch.nonzero(need).flatten()
+        if len(ix):
+            # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
+            sub = cols.index_select(0, ix)
+            # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows.
+            rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
+            jac = rows.index_select(2, dims)
+            jac = (
+                jac.gather(1, sub[..., None].expand(-1, -1, len(dims))) * sign.index_select(0, ix)[..., None]
+            )
+            lb_i, ub_i, sel_i = lb.index_select(0, ix), ub.index_select(0, ix), sel_rows(ix)
+            hold = (-a_sub.index_select(0, ix)).clamp(lb_i, ub_i)
+            G, h = -jac, torch.nan_to_num(rhs.index_select(0, ix), nan=0.0)
             if len(ix) < cfg.piqp_below:
-                x, ok = _solve_each(G, h, lb[ix], ub[ix], sel[ix], hold)
+                x, ok = _solve_each(G, h, lb_i, ub_i, sel_i, hold)
             else:
-                res = solve_batch(G, h, lb[ix], ub[ix], mask=sel[ix], fallback=hold)
+                res = solve_batch(G, h, lb_i, ub_i, mask=sel_i, fallback=hold)
                 x, ok = res.x, res.feasible
+            corr = torch.zeros_like(a_sub)
             corr[ix] = x.to(dtype)
             fallback[ix] = ~ok
-        correction = torch.zeros_like(action)
-        correction[:, dims] = corr
-        h_show = torch.where(sel, h_t, torch.full_like(h_t, torch.nan))
-        cbf_min = torch.where(sel, h_t, torch.full_like(h_t, torch.inf)).amin(dim=1)
-        norm = torch.linalg.vector_norm(correction, dim=1)
+            correction[:, dims] = corr
+        if len(ix):
+            norm = torch.linalg.vector_norm(correction, dim=1)
+        else:
+            norm = torch.zeros(n, dtype=correction.dtype, device=action.device)
         return ShieldResult(
             action=action + correction,
             correction=correction,

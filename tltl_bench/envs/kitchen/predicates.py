@@ -41,6 +41,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import torch
+from torch.utils._pytree import tree_map
 
 from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, Layout
 from tltl_bench.envs.kitchen.state import KitchenState, Prediction
@@ -134,6 +135,14 @@ class PredicateLibrary:
         self.obj_index = {o: i for i, o in enumerate(OBJECTS)}
         self.red_rim = t([layout.plate_radius - 0.01, 0.0, 0.036])
         self.on_bun = t([0.0, 0.0, layout.bun_half[2] + layout.sausage_radius])
+        self._constants: dict[object, torch.Tensor] = {}
+
+    def constant(self, key, values: Callable[[], list], dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A small constant tensor of a family (radii, indices), made once per `key`."""
+        t = self._constants.get(key)
+        if t is None:
+            t = self._constants.setdefault(key, torch.tensor(values(), dtype=dtype or self.dtype))
+        return t
 
     def plan(self, keys: Sequence[str]) -> PredicatePlan:
         """An evaluator of `keys`, in that order (raises KeyError naming an unknown instance)."""
@@ -169,6 +178,15 @@ class PredicatePlan:
             offset += len(args)
         self.columns = torch.tensor([start[n] + i for n, i in where], dtype=torch.long)
         self.actionable = tuple(FAMILIES[parse_key(k)[0]].actionable for k in self.keys)
+        self._subplans: dict[tuple[int, ...], PredicatePlan] = {}
+
+    def subplan(self, columns: torch.Tensor) -> PredicatePlan:
+        """The plan of the predicates in `columns` (positions in `keys`), in that order (cached)."""
+        key = tuple(columns.tolist())
+        sub = self._subplans.get(key)
+        if sub is None:
+            sub = self._subplans.setdefault(key, PredicatePlan(self.library, [self.keys[i] for i in key]))
+        return sub
 
     def __call__(self, state: KitchenState, agent: str) -> torch.Tensor:
         parts = [fam.fn(self.library, state, agent, args) for fam, args in self.groups]
@@ -194,40 +212,127 @@ FD_STEP = 1e-3
 """The central-difference step of `linearised`: 1 mm of end-effector displacement, 0.001 of gripper."""
 
 
+class _Deferred(torch.Tensor):
+    """A tensor computed only when used; parts of it can be computed alone (see the subclasses).
+
+    Any operation on it (arithmetic, a comparison, a print) computes the whole tensor once and acts on
+    that, so to everything else it is an ordinary tensor.
+    """
+
+    __torch_function__ = torch._C._disabled_torch_function_impl
+
+    @staticmethod
+    def __new__(cls, shape, dtype, compute):
+        self = torch.Tensor._make_wrapper_subclass(cls, shape, dtype=dtype)
+        self._compute = compute
+        self._full = None
+        return self
+
+    def materialize(self) -> torch.Tensor:
+        """The whole tensor as a plain tensor (computed once)."""
+        if self._full is None:
+            self._full = self._compute(None)
+        return self._full
+
+    @classmethod
+    def __torch_dispatch__(cls, func, types, args=(), kwargs=None):
+        def plain(x):
+            return x.materialize() if isinstance(x, _Deferred) else x
+
+        return func(*tree_map(plain, args), **tree_map(plain, kwargs or {}))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.materialize()!r})"
+
+
+class LazyJacobian(_Deferred):
+    """An (N, P, A) Jacobian whose rows are computed when read.
+
+    The CBF shield reads the Jacobian only for the environments whose RL action breaks a linearised
+    barrier condition (usually few); `rows` computes just those. Each row is computed on its own, so
+    `rows(ix)` equals the whole tensor's rows `ix`.
+    """
+
+    def rows(self, ix: torch.Tensor) -> torch.Tensor:
+        """(len(ix), P, A) the Jacobian of environments `ix`, a plain tensor."""
+        return self._full.index_select(0, ix) if self._full is not None else self._compute(ix)
+
+
+class LazyValues(_Deferred):
+    """(N, P) predicate values whose columns can be computed alone.
+
+    The CBF shield reads the values at the predicted state only in the columns of its barriers (the
+    safe box, the grill, the other robot); `columns` evaluates just those predicates' families. Each
+    predicate is computed on its own, so `columns(cols)` equals the whole tensor's columns `cols`.
+    """
+
+    def columns(self, cols: torch.Tensor) -> torch.Tensor:
+        """(N, len(cols)) the values of predicate columns `cols`, a plain tensor."""
+        return self._full.index_select(1, cols) if self._full is not None else self._compute(cols)
+
+
 def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, P) predicate values at a predicted state and (N, P, A) their derivatives by the action.
 
     The state must come from `KitchenState.predict` (its `origin` says how). The Jacobian with respect
-    to z = (Δp, g') (see `Prediction`) is taken by central differences, all in one batched evaluation of
-    the plan (the state and 8 copies with z ± `FD_STEP` along each axis), and chained to the action. The
-    values are exact; the derivatives are exact for the affine predicates (the safe box, the gripper,
-    each face of `On`) up to float32 rounding (≈ 1e-5), within O(FD_STEP²) for the distances, and an
-    average of the one-sided slopes within `FD_STEP` of a kink (a min, an |·|).
+    to z = (Δp, g') (see `Prediction`) is taken by central differences, the plan evaluated on copies of
+    the state with z ± `FD_STEP` along each axis, and chained to the action. The values are exact; the
+    derivatives are exact for the affine predicates (the safe box, the gripper, each face of `On`) up to
+    float32 rounding (≈ 1e-5), within O(FD_STEP²) for the distances, and an average of the one-sided
+    slopes within `FD_STEP` of a kink (a min, an |·|).
+
+    Both are computed when used: the values are `LazyValues` (the shield reads only its barriers'
+    columns), the Jacobian a `LazyJacobian` (the shield reads only the rows of the environments it
+    corrects; 8 plan evaluations per row). Used as tensors, they are computed whole.
     """
     pred: Prediction = state.origin
     base, n, p = pred.base, state.num_envs, len(plan.keys)
+    a_dim = pred.action.shape[1]
     with torch.no_grad():
         z = torch.cat([state.eef_pos[agent] - base.eef_pos[agent], state.gripper[agent][:, None]], dim=1)
-        step = torch.eye(4, dtype=z.dtype) * FD_STEP
-        offsets = torch.cat([torch.zeros(1, 4, dtype=z.dtype), step, -step])  # (9, 4)
-        zs = (z[:, None, :] + offsets[None]).reshape(n * 9, 4)
-        if n == 1:  # a view, not a copy
-            rep = base.map(lambda x: x.expand(9, *x.shape[1:]))
-        else:
-            rep = base.map(lambda x: x.repeat_interleave(9, dim=0))
-        copies = replace(
-            rep,
-            eef_pos={**rep.eef_pos, agent: rep.eef_pos[agent] + zs[:, :3]},
-            gripper={**rep.gripper, agent: zs[:, 3]},
-            obj_pos=rep.obj_pos + rep.attached[agent][..., None] * zs[:, None, :3],
-        )
-        values = plan(copies, agent).reshape(n, 9, p)
-        jz = ((values[:, 1:5] - values[:, 5:9]) / (2 * FD_STEP)).transpose(1, 2)  # (N, P, 4)
-        a_dim = pred.action.shape[1]
-        jac = torch.zeros(n, p, a_dim, dtype=jz.dtype)
-        jac[..., :3] = pred.gain * jz[..., :3]
-        jac[..., 6] = pred.grip_slope.detach()[:, None] * jz[..., 3]
-    return values[:, 0], jac
+    moved_state = _moved(base, agent, z)
+    grip_slope = pred.grip_slope.detach()
+    dtype = plan.library.dtype
+
+    def compute_columns(cols: torch.Tensor | None) -> torch.Tensor:
+        with torch.no_grad():
+            return plan(moved_state, agent) if cols is None else plan.subplan(cols)(moved_state, agent)
+
+    def compute_rows(ix: torch.Tensor | None) -> torch.Tensor:
+        ix = torch.arange(n) if ix is None else ix
+        b = ix.shape[0]
+        jac = torch.zeros(b, p, a_dim, dtype=dtype)
+        if b == 0:
+            return jac
+        with torch.no_grad():
+            whole = b == n
+            sub = base if whole else base.map(lambda x: x.index_select(0, ix))
+            zb = z if whole else z.index_select(0, ix)
+            step = torch.eye(4, dtype=z.dtype) * FD_STEP
+            offsets = torch.cat([step, -step])  # (8, 4), copies offset-major: copy k of row i is k·b + i
+            zs = (zb[None] + offsets[:, None, :]).reshape(8 * b, 4)
+            if b == 1:  # a view, not a copy
+                rep = sub.map(lambda x: x.expand(8, *x.shape[1:]))
+            else:
+                rep = sub.map(lambda x: x.repeat(8, *([1] * (x.dim() - 1))))
+            moved = plan(_moved(rep, agent, zs), agent).reshape(8, b, p)
+            jz = ((moved[:4] - moved[4:]) / (2 * FD_STEP)).permute(1, 2, 0)  # (B, P, 4)
+            slope = grip_slope if whole else grip_slope.index_select(0, ix)
+            jac[..., :3] = pred.gain * jz[..., :3]
+            jac[..., 6] = slope[:, None] * jz[..., 3]
+        return jac
+
+    return LazyValues((n, p), dtype, compute_columns), LazyJacobian((n, p, a_dim), dtype, compute_rows)
+
+
+def _moved(base: KitchenState, agent: str, z: torch.Tensor) -> KitchenState:
+    """`base` with the agent's end effector displaced by z[:, :3] (attached objects too), gripper z[:, 3]."""
+    return replace(
+        base,
+        eef_pos={**base.eef_pos, agent: base.eef_pos[agent] + z[:, :3]},
+        gripper={**base.gripper, agent: z[:, 3]},
+        obj_pos=base.obj_pos + base.attached[agent][..., None] * z[:, None, :3],
+    )
 
 
 def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
@@ -238,7 +343,7 @@ def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Te
     product with the Jacobian found in one batched evaluation.
     """
     values, jac = jacobian(plan, state, agent)
-    return _WithJacobian.apply(state.origin.action, values, jac)
+    return _WithJacobian.apply(state.origin.action, values.materialize(), jac.materialize())
 
 
 # -- geometry helpers -----------------------------------------------------------------------------------
@@ -272,8 +377,9 @@ def _point(lib: PredicateLibrary, state: KitchenState, agent: str, target: str) 
 def reached(lib, state, agent, args):
     p = state.eef_pos[agent]
     targets = torch.stack([_point(lib, state, agent, a[0]) for a in args], dim=1)  # (N, M, 3)
-    radius = torch.tensor(
-        [lib.layout.home_radius if a[0] == "home" else lib.layout.reach_radius for a in args], dtype=lib.dtype
+    radius = lib.constant(
+        ("reach", args),
+        lambda: [lib.layout.home_radius if a[0] == "home" else lib.layout.reach_radius for a in args],
     )
     return radius - torch.linalg.vector_norm(targets - p[:, None, :], dim=-1)
 
@@ -290,7 +396,7 @@ def gripper_closed(lib, state, agent, args):
 
 @family("Holding", ("object",), domain=[("sausage",), ("ketchup",), ("red",)], actionable=False)
 def holding(lib, state, agent, args):
-    idx = torch.tensor([lib.obj_index[a[0]] for a in args])
+    idx = lib.constant(("held", args), lambda: [lib.obj_index[a[0]] for a in args], torch.long)
     return torch.where(state.held[agent][:, None] == idx[None], 0.5, -0.5).to(lib.dtype)
 
 
@@ -317,7 +423,7 @@ def on(lib, state, agent, args):
     obj = torch.stack([state.obj(o) for o, _ in args], dim=1)
     rest = torch.stack([_rest(lib, state, o, p) for o, p in args], dim=1)
     d = obj - rest
-    r = torch.tensor([_ON_RADIUS[p] for _, p in args], dtype=lib.dtype)
+    r = lib.constant(("on", args), lambda: [_ON_RADIUS[p] for _, p in args])
     xy = r - torch.linalg.vector_norm(d[..., :2], dim=-1)
     z = _ON_TOL_Z - d[..., 2].abs()
     return torch.minimum(xy, z)
@@ -368,7 +474,7 @@ def safe_box(lib, state, agent, args):
     p = state.eef_pos[agent]
     inner = torch.cat([p - lib.box_lo[agent], lib.box_hi[agent] - p], dim=1)  # xmin ymin zmin xmax ymax zmax
     order = {"xmin": 0, "ymin": 1, "zmin": 2, "xmax": 3, "ymax": 4, "zmax": 5}
-    return inner[:, [order[a[0]] for a in args]]
+    return inner.index_select(1, lib.constant(("box", args), lambda: [order[a[0]] for a in args], torch.long))
 
 
 @family("AwayFromGrill")
