@@ -84,7 +84,9 @@ def test_the_kitchen_expert_records_both_robots_on_the_path_backend():
     demos = record_demos("cook_serve-v0", 1, seed=0, num_envs=2, max_tries=2)
     assert set(demos.agents) == {"jaco", "baxter"}
     for a in demos.agents:
-        assert demos.meta["agents"][a]["tried"] == 2 and demos.meta["env_options"]["backend"] == "path"
+        # tried counts the episodes examined until the agent had enough: 1 if the first succeeded
+        assert 1 <= demos.meta["agents"][a]["tried"] <= 2 and demos.meta["env_options"]["backend"] == "path"
+        assert demos.meta["agents"][a]["kept"] == 1 or demos.meta["agents"][a]["tried"] == 2
         if demos.kept(a):
             assert demos.data[a]["action"].shape[-1] == 7
 

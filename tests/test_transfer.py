@@ -29,3 +29,17 @@ def test_a_robosuite_evaluation_runs_its_trials_one_by_one():
 def test_the_transfer_command_refuses_other_environments(capsys):
     assert main(["transfer", "nav2d-v0"]) == 2
     assert "cook_serve-v0" in capsys.readouterr().err
+
+
+def test_with_expert_partners_each_agent_is_scored_on_its_own_trials():
+    calls = []
+
+    def zero(agent, obs):
+        calls.append(agent)
+        return torch.zeros(obs.shape[0], 7)
+
+    res = evaluate(zero, "cook_serve-v0", {"backend": "path"}, trials=2, steps=20, partner="expert")
+    assert res["jaco"].trials == 2 and res["baxter"].trials == 2
+    assert res["jaco"].successes == 0 and res["baxter"].successes == 0  # standing still fails
+    # the policy plays one robot at a time; the expert plays the other
+    assert calls == ["jaco"] * 20 + ["baxter"] * 20

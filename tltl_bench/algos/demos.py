@@ -124,6 +124,7 @@ def record_demos(
     kept: dict[str, list[TensorDict]] = {a: [] for a in agents}
     rhos: dict[str, list[float]] = {a: [] for a in agents}
     tried, run, start = 0, 0, time.perf_counter()
+    looked = dict.fromkeys(agents, 0)
     try:
         while any(len(kept[a]) < episodes for a in agents) and tried < max_tries:
             expert = expert_cls(core, noise=noise, seed=seed + run)
@@ -163,11 +164,14 @@ def record_demos(
                 values = torch.stack(traces[a], dim=1).numpy()
                 stacked = {k: torch.stack([s[k] for s in steps[a]], dim=1) for k in steps[a][0]}
                 for k in range(n):
+                    if len(kept[a]) >= episodes:
+                        break
+                    looked[a] += 1  # episodes examined until this agent had enough
                     m = int(length[a][k])
                     rho = float(
                         robustness(rt.spec.task, {key: values[k, : m + 1, j] for j, key in enumerate(keys)})
                     )
-                    if rho > 0 and len(kept[a]) < episodes:
+                    if rho > 0:
                         kept[a].append(_episode(stacked, k, m, len(kept[a])))
                         rhos[a].append(rho)
             tried += n
@@ -190,7 +194,7 @@ def record_demos(
         "agents": {
             a: {
                 "kept": len(kept[a]),
-                "tried": tried,
+                "tried": looked[a],
                 "transitions": int(data[a].shape[0]),
                 "robustness": rhos[a],
             }

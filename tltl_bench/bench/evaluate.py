@@ -61,6 +61,8 @@ def evaluate(
     steps: int = 400,
     seed: int = 10_000,
     batch: int | None = None,
+    partner: str | None = None,
+    _alone: str | None = None,
 ) -> dict[str, AgentEvaluation]:
     """Run `trials` episodes of at most `steps` steps and score every agent.
 
@@ -73,12 +75,46 @@ def evaluate(
             `seed`). ``batch=1`` runs the trials one after another in one environment reset with seeds
             ``seed, seed + 1, …`` (an environment that simulates one world at a time: the robosuite
             kitchen), with a progress bar on a terminal.
+        partner: None (every agent runs `policy` at once) or ``"expert"``: each agent is evaluated in
+            its own trials with the other agents played by the environment's scripted expert
+            (`tltl_bench.algos.demos.EXPERTS`), so that one agent's score does not hang on another's
+            (Baxter can serve only once Jaco has cooked).
     """
+    if partner not in (None, "expert"):
+        raise ValueError(f"partner must be None or 'expert', got {partner!r}")
+    if partner == "expert":
+        from tltl_bench.algos.demos import EXPERTS
+
+        if env_id not in EXPERTS:
+            raise ValueError(f"{env_id} has no scripted expert to play the partners")
+        from tltl_bench.envs import make as _make
+
+        probe_core = _make(env_id, **{**dict(env_options or {}), "num_envs": 1, "batched": True})
+        agents = probe_core.agents
+        close = getattr(probe_core.world, "close", None)
+        if close is not None:
+            close()
+        if len(agents) > 1:
+            out = {}
+            for agent in agents:
+                res = evaluate(policy, env_id, env_options, trials=trials, steps=steps, seed=seed,
+                               batch=batch, partner=None, _alone=agent)  # fmt: skip
+                out[agent] = res[agent]
+            return out
     from tltl_bench.envs import make
 
     batch = trials if batch is None else max(1, min(int(batch), trials))
     options = {**dict(env_options or {}), "num_envs": batch, "batched": True, "horizon": steps}
     core = make(env_id, **options)
+    if _alone is not None:  # `_alone` runs `policy`, the expert plays everyone else
+        from tltl_bench.algos.demos import EXPERTS
+
+        expert = EXPERTS[env_id]()[0](core)
+        own = policy
+
+        def policy(agent, obs):
+            return own(agent, obs) if agent == _alone else expert.act(agent)
+
     runs = []
     try:
         if batch == trials:

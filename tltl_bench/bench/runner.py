@@ -136,6 +136,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             steps=task.steps,
             seed=10_000 + seed,
             batch=ev.batch,
+            partner=ev.partner,
         )
         record["evaluation"].append({"label": ev.label, "env": ev.env_id, "options": options,
                                      "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip

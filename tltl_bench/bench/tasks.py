@@ -13,6 +13,8 @@ class EvalSpec:
 
     ``batch``: environments run at once (None: every trial in one batched environment; 1: one trial after
     another, for a simulator that runs one world at a time). ``trials``: the task's number unless set.
+    ``partner``: ``"expert"`` evaluates each agent in its own trials with the other agents played by the
+    scripted expert (`tltl_bench.bench.evaluate.evaluate`).
     """
 
     label: str
@@ -20,6 +22,7 @@ class EvalSpec:
     options: dict = field(default_factory=dict)
     batch: int | None = None
     trials: int | None = None
+    partner: str | None = None
 
 
 @dataclass(frozen=True)
@@ -44,19 +47,26 @@ class BenchTask:
 
 TASKS: dict[str, BenchTask] = {
     "nav2d": BenchTask("nav2d", "nav2d-v0", evals=(EvalSpec("default", "nav2d-v0"),)),
-    # The kitchen: methods train on the batched path-level kitchen and are evaluated there and in the
-    # robosuite kitchen (the paper learns at the path level and executes on the robots). 800 steps, not
-    # the paper's 400: the scripted expert itself needs 436-514 steps for both tasks (Baxter serves after
-    # Jaco has cooked; 64 randomised path episodes), so a 400-step cut would fail every method. The
-    # robosuite evaluation runs 10 trials, not 30: one trial is up to 800 physics-kitchen steps at about
-    # 40 steps/s, 20 s, and every run of a suite pays it.
+    # The kitchen. Methods train on the batched path-level kitchen, in episodes of 200 steps (the
+    # curriculum starts them in random stages of the task, so short episodes see many stages; the
+    # paper probes Jaco's stages over 200 steps), and are evaluated from the start of the task in both
+    # backends (the paper learns at the path level and executes on the robots).
+    #
+    # * 800 evaluation steps, not the paper's 400: the scripted expert itself needs 436-514 steps for
+    #   both tasks (64 randomised path episodes), so a 400-step cut would fail every method.
+    # * Each robot is evaluated with the other played by the scripted expert (partner="expert"):
+    #   Baxter can serve only once a hot dog is ready, and its score must not hang on Jaco's policy.
+    # * The robosuite evaluation runs 5 trials per robot, not 30: a trial is up to 800 physics-kitchen
+    #   steps at about 40 steps/s (20 s), and every run of a suite pays it.
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
-        options={"backend": "path"},
+        options={"backend": "path", "horizon": 200},
         evals=(
-            EvalSpec("path", "cook_serve-v0", {"backend": "path"}),
-            EvalSpec("robosuite", "cook_serve-v0", {"backend": "robosuite"}, batch=1, trials=10),
+            EvalSpec("path", "cook_serve-v0", {"backend": "path"}, partner="expert"),
+            EvalSpec(
+                "robosuite", "cook_serve-v0", {"backend": "robosuite"}, batch=1, trials=5, partner="expert"
+            ),
         ),
         steps=800,
     ),
