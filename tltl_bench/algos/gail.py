@@ -13,7 +13,8 @@ ending early, at the trap as well). ``env_reward`` > 0 adds that multiple of the
 One iteration: the shared `Collector` gathers ``frames_per_batch`` steps; per agent, ``disc_steps``
 discriminator minibatches (``disc_minibatch`` expert and as many policy transitions the agent acted
 in); the batch's rewards are replaced by the discriminator's; then PPO's update (GAE and clipped PPO,
-`tltl_bench.algos.ppo._update`). The networks, the loss, the observation normalisation (random
+`tltl_bench.algos.ppo._update`). GAIL is `train_ppo` with a `GAILReward`: the networks, the loss, the
+observation normalisation (random
 rollouts), the metrics and the checkpoints are PPO's (`tltl_bench.algos.ppo`); the budget ``frames`` is
 in environment steps, as for PPO. The demonstrations are recorded as for BC
 (`tltl_bench.algos.demos.demos_for_run`, cached beside the checkpoint).
@@ -21,37 +22,21 @@ in environment steps, as for PPO. The demonstrations are recorded as for BC
 
 from __future__ import annotations
 
+import dataclasses
 import os
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.collectors import Collector
-from torchrl.envs import ObservationNorm, TransformedEnv
 from torchrl.modules import MLP
 from torchrl.objectives import GAILLoss
 
 from tltl_bench.algos.demos import DemoSet, demos_for_run
-from tltl_bench.algos.ppo import (
-    EpisodeStats,
-    PPOConfig,
-    TrainResult,
-    _run_key,
-    _save_atomic,
-    _update,
-    fit_obs_norm,
-    make_actor,
-    make_critic,
-    make_loss,
-)
-from tltl_bench.envs.torchrl import make_torch_env
+from tltl_bench.algos.ppo import PPOConfig, RewardModel, TrainResult, train_ppo
 
-CHECKPOINT_VERSION = 1
 REWARD_CLIP = 10.0
 
 
@@ -128,6 +113,58 @@ class GAILResult(TrainResult):
         return self.discriminators[agent](td).get("d_logits")[:, 0]
 
 
+class GAILReward(RewardModel):
+    """GAIL's reward for `train_ppo`: per agent a discriminator trained on each batch with `GAILLoss`
+    (the expert's transitions against the policy's), whose log D − log(1 − D) replaces the reward."""
+
+    def __init__(self, demos: DemoSet, config: GAILConfig) -> None:
+        self.demos, self.config = demos, config
+
+    def setup(self, env, agents: tuple[str, ...]) -> None:
+        for a in agents:
+            if self.demos.data[a].shape[0] == 0:
+                raise ValueError(f"no demonstrations of {a} (the expert succeeded in none of its episodes)")
+        cfg = self.config
+        self.discs = {a: make_discriminator(env, a, cfg) for a in agents}
+        self.losses = {a: GAILLoss(self.discs[a], use_grad_penalty=cfg.grad_penalty > 0,
+                                   gp_lambda=cfg.grad_penalty) for a in agents}  # fmt: skip
+        self.optims = {a: torch.optim.Adam(self.discs[a].parameters(), lr=cfg.disc_lr) for a in agents}
+
+    def use_norm(self, norm: dict, bounds: dict) -> None:
+        self.expert = {}
+        for a, d in self.demos.data.items():
+            loc, scale = norm[a]
+            self.expert[a] = TensorDict({"observation": (d.get("observation").clamp(*bounds[a]) - loc) / scale,
+                                         "action": d.get("action")}, batch_size=d.shape)  # fmt: skip
+
+    def rewrite(self, data: TensorDictBase, agent: str) -> dict:
+        a, cfg = agent, self.config
+        metrics = _discriminator_update(
+            self.losses[a], self.optims[a], self.discs[a], self.expert[a], data, a, cfg
+        )
+        reward = _gail_reward(self.discs[a], data, a)
+        if cfg.env_reward:
+            reward = reward + cfg.env_reward * data.get(("next", a, "reward"))
+        acted = data.get((a, "mask")).reshape(reward.shape)
+        reward = torch.where(acted, reward, torch.zeros_like(reward))
+        metrics["gail_reward"] = float(reward[acted].mean()) if bool(acted.any()) else 0.0
+        data.set(("next", a, "reward"), reward)
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"discriminators": {a: d.state_dict() for a, d in self.discs.items()},
+                "optimizers": {a: o.state_dict() for a, o in self.optims.items()}}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        for a in self.discs:
+            self.discs[a].load_state_dict(state["discriminators"][a])
+            self.optims[a].load_state_dict(state["optimizers"][a])
+
+    def result(self, result: TrainResult) -> GAILResult:
+        fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(TrainResult)}
+        return GAILResult(**fields, discriminators=dict(self.discs))
+
+
 def train_gail(
     env_id: str,
     env_options: Mapping[str, object],
@@ -136,145 +173,25 @@ def train_gail(
     *,
     checkpoint_path: str | os.PathLike | None = None,
     on_iteration: Callable[[dict], None] | None = None,
+    on_policy: Callable[[dict, Callable], None] | None = None,
     demos: DemoSet | None = None,
 ) -> GAILResult:
-    """GAIL: one policy and one discriminator per agent (the interface of `train_ppo`).
+    """GAIL: one policy and one discriminator per agent; `train_ppo` with `GAILReward`.
 
     Args:
-        env_id, env_options, seed, checkpoint_path: as for `tltl_bench.algos.ppo.train_ppo`; the
-            demonstrations are cached in ``demos/`` beside the checkpoint.
+        env_id, env_options, seed, checkpoint_path, on_policy: as for `tltl_bench.algos.ppo.train_ppo`;
+            the demonstrations are cached in ``demos/`` beside the checkpoint.
         config: the hyperparameters and budget (environment frames).
         on_iteration: PPO's metrics (``return`` and ``success`` of the environment's reward and
             acceptance, ...) and per agent ``disc_loss``, ``expert_accuracy`` (D > ½ on expert
             transitions), ``policy_accuracy`` (D < ½ on the batch's) and ``gail_reward`` (its mean).
         demos: use these demonstrations instead of recording (or reading the cache).
     """
-    torch.manual_seed(seed)
-    options = dict(env_options)
-    key = _run_key(env_id, options, config, seed)
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
-    saved = None
-    if path is not None and path.exists():
-        saved = torch.load(path, weights_only=False)
-        if saved.get("version") != CHECKPOINT_VERSION or saved["key"] != key:
-            raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
     if demos is None:
-        demos = demos_for_run(env_id, options, config.demos, config.demo_noise, config.demo_backend, seed,
-                              path)  # fmt: skip
-    base = make_torch_env(
-        env_id, num_envs=config.num_envs, curriculum=config.curriculum, seed=seed, **options
-    )
-    agents = base.agents
-    bounds = {a: (base.observation_spec[a, "observation"].space.low[0, 0],
-                  base.observation_spec[a, "observation"].space.high[0, 0]) for a in agents}  # fmt: skip
-    actors = {a: make_actor(base, a, config) for a in agents}
-    critics = {a: make_critic(base, a, config) for a in agents}
-    losses = {a: make_loss(actors[a], critics[a], a, config) for a in agents}
-    optims = {a: torch.optim.Adam(losses[a].parameters(), lr=config.lr, fused=True) for a in agents}
-    discs = {a: make_discriminator(base, a, config) for a in agents}
-    gail = {a: GAILLoss(discs[a], use_grad_penalty=config.grad_penalty > 0, gp_lambda=config.grad_penalty)
-            for a in agents}  # fmt: skip
-    d_optims = {a: torch.optim.Adam(discs[a].parameters(), lr=config.disc_lr) for a in agents}
-    for a in agents:
-        if demos.data[a].shape[0] == 0:
-            raise ValueError(f"no demonstrations of {a} (the expert succeeded in none of its episodes)")
-
-    if saved is None:
-        norm = {a: fit_obs_norm(base, a, config.norm_steps) for a in agents}
-        frames, iteration, wall, history = 0, 0, 0.0, []
-    else:
-        norm = {a: tuple(saved["obs_norm"][a]) for a in agents}
-        for a in agents:
-            actors[a].load_state_dict(saved["actors"][a])
-            critics[a].load_state_dict(saved["critics"][a])
-            optims[a].load_state_dict(saved["optimizers"][a])
-            discs[a].load_state_dict(saved["discriminators"][a])
-            d_optims[a].load_state_dict(saved["disc_optimizers"][a])
-        torch.set_rng_state(saved["rng"]["torch"])
-        base.core.generator.set_state(saved["rng"]["env"])
-        frames, iteration, wall, history = (
-            saved["frames"],
-            saved["iteration"],
-            saved["wall_time"],
-            saved["history"],
-        )
-    expert = {}
-    for a in agents:
-        loc, scale = norm[a]
-        d = demos.data[a]
-        expert[a] = TensorDict({"observation": (d.get("observation").clamp(*bounds[a]) - loc) / scale,
-                                "action": d.get("action")}, batch_size=d.shape)  # fmt: skip
-
-    def result() -> GAILResult:
-        return GAILResult(dict(actors), norm, history, frames, wall, config, env_id, options, seed, agents,
-                          bounds, discriminators=dict(discs))  # fmt: skip
-
-    if frames >= config.frames:
-        return result()
-
-    env = TransformedEnv(base)
-    for a in agents:
-        loc, scale = norm[a]
-        env.append_transform(
-            ObservationNorm(loc=loc, scale=scale, in_keys=[(a, "observation")], standard_normal=True)
-        )
-    collector = Collector(env, TensorDictSequential(*actors.values()), frames_per_batch=config.frames_per_batch,
-                          total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
-    stats = EpisodeStats(agents, config.num_envs)
-
-    def checkpoint() -> None:
-        if path is None:
-            return
-        _save_atomic(path, {
-            "version": CHECKPOINT_VERSION, "key": key, "frames": frames, "iteration": iteration,
-            "wall_time": wall, "history": history,
-            "actors": {a: actors[a].state_dict() for a in agents},
-            "critics": {a: critics[a].state_dict() for a in agents},
-            "optimizers": {a: optims[a].state_dict() for a in agents},
-            "discriminators": {a: discs[a].state_dict() for a in agents},
-            "disc_optimizers": {a: d_optims[a].state_dict() for a in agents},
-            "obs_norm": {a: norm[a] for a in agents},
-            "rng": {"torch": torch.get_rng_state(), "env": base.core.generator.get_state()},
-        })  # fmt: skip
-
-    start = time.perf_counter() - wall
-    mark = time.perf_counter()
-    try:
-        for data in collector:
-            collected = time.perf_counter()
-            metrics = stats(data)  # of the environment's own reward
-            for a in agents:
-                metrics[a].update(
-                    _discriminator_update(gail[a], d_optims[a], discs[a], expert[a], data, a, config)
-                )
-                reward = _gail_reward(discs[a], data, a)
-                if config.env_reward:
-                    reward = reward + config.env_reward * data.get(("next", a, "reward"))
-                acted = data.get((a, "mask")).reshape(reward.shape)
-                reward = torch.where(acted, reward, torch.zeros_like(reward))
-                metrics[a]["gail_reward"] = float(reward[acted].mean()) if bool(acted.any()) else 0.0
-                data.set(("next", a, "reward"), reward)
-                metrics[a].update(_update(losses[a], optims[a], data, a, config))
-            collector.update_policy_weights_()
-            frames += data.numel()
-            iteration += 1
-            now = time.perf_counter()
-            wall = now - start
-            record = {"iteration": iteration, "frames": frames, "wall_time": wall,
-                      "fps": data.numel() / (now - mark), "collect_time": collected - mark,
-                      "update_time": now - collected, "agents": metrics}  # fmt: skip
-            history.append(record)
-            done = frames >= config.frames
-            if done or iteration % config.checkpoint_every == 0:
-                checkpoint()
-            if on_iteration is not None:
-                on_iteration(record)
-            if done:
-                break
-            mark = time.perf_counter()
-    finally:
-        collector.shutdown()
-    return result()
+        demos = demos_for_run(env_id, dict(env_options), config.demos, config.demo_noise, config.demo_backend,
+                              seed, checkpoint_path)  # fmt: skip
+    return train_ppo(env_id, env_options, config, seed, checkpoint_path=checkpoint_path,
+                     on_iteration=on_iteration, on_policy=on_policy, reward_model=GAILReward(demos, config))  # fmt: skip
 
 
 def _policy_transitions(data: TensorDictBase, agent: str) -> TensorDict:

@@ -329,6 +329,34 @@ def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) ->
 
 
 # -- training --------------------------------------------------------------------------------------------
+class RewardModel:
+    """A learned reward that replaces the environment's in PPO's batches (GAIL's discriminator).
+
+    `train_ppo` calls `setup` once the environment exists (before a checkpoint is restored),
+    `use_norm` with the observation normalisation, `rewrite` on every batch and agent before the
+    update (it sets ``("next", agent, "reward")`` and returns metrics), `state_dict` /
+    `load_state_dict` for checkpoints and `result` on the finished `TrainResult`.
+    """
+
+    def setup(self, env, agents: tuple[str, ...]) -> None:
+        raise NotImplementedError
+
+    def use_norm(self, norm: dict, bounds: dict) -> None:
+        """The observation normalisation ``(loc, scale)`` and bounds per agent (fixed for the run)."""
+
+    def rewrite(self, data: TensorDictBase, agent: str) -> dict:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what `state_dict` returned."""
+
+    def result(self, result: TrainResult) -> TrainResult:
+        return result
+
+
 def train_ppo(
     env_id: str,
     env_options: Mapping[str, object],
@@ -338,6 +366,7 @@ def train_ppo(
     checkpoint_path: str | os.PathLike | None = None,
     on_iteration: Callable[[dict], None] | None = None,
     on_policy: Callable[[dict, Callable], None] | None = None,
+    reward_model: RewardModel | None = None,
 ) -> TrainResult:
     """Train one policy per agent with PPO.
 
@@ -359,6 +388,8 @@ def train_ppo(
             An exception raised there stops training; the last checkpoint stays.
         on_policy: called after ``on_iteration`` with the same metrics and the current deterministic
             policy (`TrainResult.act`), for measurements of the policy during training (probing).
+        reward_model: replaces each batch's rewards before PPO's update (GAIL's discriminator,
+            `RewardModel`); its state goes into the checkpoint.
 
     Returns:
         the trained policies and the metrics history.
@@ -384,6 +415,8 @@ def train_ppo(
     losses = {a: make_loss(actors[a], critics[a], a, config) for a in agents}
     # fused: one kernel for all parameters, about twice as fast on CPU as the per-tensor loop
     optims = {a: torch.optim.Adam(losses[a].parameters(), lr=config.lr, fused=True) for a in agents}
+    if reward_model is not None:
+        reward_model.setup(base, agents)
 
     if saved is None:
         norm = {a: fit_obs_norm(base, a, config.norm_steps) for a in agents}
@@ -394,6 +427,8 @@ def train_ppo(
             actors[a].load_state_dict(saved["actors"][a])
             critics[a].load_state_dict(saved["critics"][a])
             optims[a].load_state_dict(saved["optimizers"][a])
+        if reward_model is not None:
+            reward_model.load_state_dict(saved["reward_model"])
         torch.set_rng_state(saved["rng"]["torch"])
         base.core.generator.set_state(saved["rng"]["env"])
         frames, iteration, wall, history = (
@@ -403,10 +438,14 @@ def train_ppo(
             saved["history"],
         )
 
+    if reward_model is not None:
+        reward_model.use_norm(norm, bounds)
+
     def result() -> TrainResult:
-        return TrainResult(
+        out = TrainResult(
             dict(actors), norm, history, frames, wall, config, env_id, options, seed, agents, bounds
         )
+        return out if reward_model is None else reward_model.result(out)
 
     if frames >= config.frames:
         return result()
@@ -443,6 +482,7 @@ def train_ppo(
             "optimizers": {a: optims[a].state_dict() for a in agents},
             "obs_norm": {a: norm[a] for a in agents},
             "rng": {"torch": torch.get_rng_state(), "env": base.core.generator.get_state()},
+            "reward_model": reward_model.state_dict() if reward_model is not None else None,
         })  # fmt: skip
 
     start = time.perf_counter() - wall
@@ -458,6 +498,8 @@ def train_ppo(
                         ("next", a, "reward"),
                         reward + progress_shaping(data, a, dist[a], config.progress_bonus),
                     )
+                if reward_model is not None:
+                    metrics[a].update(reward_model.rewrite(data, a))
                 metrics[a].update(_update(losses[a], optims[a], data, a, config))
             collector.update_policy_weights_()
             frames += data.numel()
