@@ -22,7 +22,6 @@ import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -31,7 +30,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import BCLoss
 
 from tltl_bench.algos.demos import DemoSet, demos_for_run
-from tltl_bench.algos.ppo import TrainResult, _run_key, _save_atomic, make_actor
+from tltl_bench.algos.ppo import TrainResult, _run_key, _save_atomic, make_actor, open_checkpoint
 from tltl_bench.envs.torchrl import make_torch_env
 
 CHECKPOINT_VERSION = 1
@@ -179,12 +178,7 @@ def train_bc(
     torch.manual_seed(seed)
     options = dict(env_options)
     key = _run_key(env_id, options, config, seed)
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
-    saved = None
-    if path is not None and path.exists():
-        saved = torch.load(path, weights_only=False)
-        if saved.get("version") != CHECKPOINT_VERSION or saved["key"] != key:
-            raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
+    path, saved = open_checkpoint(checkpoint_path, key, CHECKPOINT_VERSION)
     if demos is None:
         demos = demos_for_run(env_id, options, config.demos, config.demo_noise, config.demo_backend, seed,
                               path)  # fmt: skip

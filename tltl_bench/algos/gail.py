@@ -14,9 +14,8 @@ One iteration: the shared `Collector` gathers ``frames_per_batch`` steps; per ag
 discriminator minibatches (``disc_minibatch`` expert and as many policy transitions the agent acted
 in); the batch's rewards are replaced by the discriminator's; then PPO's update (GAE and clipped PPO,
 `tltl_bench.algos.ppo._update`). GAIL is `train_ppo` with a `GAILReward`: the networks, the loss, the
-observation normalisation (random
-rollouts), the metrics and the checkpoints are PPO's (`tltl_bench.algos.ppo`); the budget ``frames`` is
-in environment steps, as for PPO. The demonstrations are recorded as for BC
+observation normalisation (random rollouts), the metrics and the checkpoints are PPO's
+(`tltl_bench.algos.ppo`); the budget ``frames`` is in environment steps, as for PPO. The demonstrations are recorded as for BC
 (`tltl_bench.algos.demos.demos_for_run`, cached beside the checkpoint).
 """
 

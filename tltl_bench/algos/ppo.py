@@ -329,6 +329,18 @@ def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) ->
 
 
 # -- training --------------------------------------------------------------------------------------------
+def open_checkpoint(checkpoint_path, key: str, version: int) -> tuple[Path | None, dict | None]:
+    """The checkpoint's path and, if the file exists, its content; a checkpoint of another run (another
+    key or format version) is refused, so a resumed run never mixes two configurations."""
+    path = Path(checkpoint_path) if checkpoint_path is not None else None
+    if path is None or not path.exists():
+        return path, None
+    saved = torch.load(path, weights_only=False)
+    if saved.get("version") != version or saved["key"] != key:
+        raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
+    return path, saved
+
+
 class RewardModel:
     """A learned reward that replaces the environment's in PPO's batches (GAIL's discriminator).
 
@@ -397,12 +409,7 @@ def train_ppo(
     torch.manual_seed(seed)
     options = dict(env_options)
     key = _run_key(env_id, options, config, seed)
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
-    saved = None
-    if path is not None and path.exists():
-        saved = torch.load(path, weights_only=False)
-        if saved.get("version") != CHECKPOINT_VERSION or saved["key"] != key:
-            raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
+    path, saved = open_checkpoint(checkpoint_path, key, CHECKPOINT_VERSION)
 
     base = make_torch_env(
         env_id, num_envs=config.num_envs, curriculum=config.curriculum, seed=seed, **options
