@@ -315,6 +315,39 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_probe(args) -> int:
+    """Probe a saved policy FSPA state by FSPA state; write the probe and its heat map."""
+    import torch
+
+    from tltl_bench.algos.config import load_policy
+    from tltl_bench.bench.figures import probe_heatmap
+    from tltl_bench.bench.probe import probe
+    from tltl_bench.bench.records import write_json_atomic
+
+    torch.set_num_threads(1)
+    run = Path(args.run)
+    rec_path, ckpt = run / "record.json", run / "checkpoint.pt"
+    if not rec_path.is_file() or not ckpt.is_file():
+        raise UsageError(f"{run} is not a run folder with record.json and checkpoint.pt")
+    record = json.loads(rec_path.read_text())
+    result = load_policy(ckpt, record["config"]["algorithm"], record["config"]["hyperparameters"])
+    rows = probe(result.act, result.env_id, result.env_options, trials=args.trials, seed=args.seed)
+    point = {"iteration": len(result.history), "frames": result.frames, "wall_time": result.wall_time,
+             "agents": rows}  # fmt: skip
+    out = {"task": record.get("task"), "method": record.get("method"), "seed": record.get("seed"),
+           "probes": [point], "command": "tltl-bench " + " ".join(args.argv)}  # fmt: skip
+    write_json_atomic(run / "probe_saved.json", out)
+    for agent, agent_rows in rows.items():
+        for r in agent_rows:
+            steps = "-" if r["steps"] is None else f"{r['steps']:.0f}"
+            still = "" if r["still"] is None else f", still {r['still']:.0%}"
+            print(f"{agent} q{r['state']}: leaves {r['success']:.0%}, steps {steps}{still}  ({r['guard']})")
+    png = args.out or str(run / "probe_saved.png")
+    probe_heatmap(out, png)
+    print(f"wrote {run / 'probe_saved.json'} and {png}")
+    return 0
+
+
 def cmd_transfer(args) -> int:
     """The scripted expert in both kitchen backends from matched initial conditions."""
     from tltl_bench.bench.transfer import main as transfer_main
@@ -425,6 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("record", metavar="RECORD", help="a run's record.json or its folder")
     p.add_argument("--out", metavar="OUT.png")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("probe", help="probe a saved policy in every FSPA state (paper Fig. 5)")
+    p.add_argument("run", metavar="RUN_DIR", help="a run folder (record.json + checkpoint.pt)")
+    p.add_argument("--trials", type=int, default=30)
+    p.add_argument("--seed", type=int, default=30_000)
+    p.add_argument("--out", metavar="OUT.png")
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("transfer", help="the expert in the robosuite and the path kitchen, matched episodes")
     p.add_argument("env", metavar="ENV", help="cook_serve-v0")

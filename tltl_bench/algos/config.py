@@ -292,3 +292,29 @@ def load_method(name: str, directory: str | Path | None = None) -> MethodConfig:
             f"method file {path}: `name` is {method.name!r}, expected {name!r} (the file's stem)"
         )
     return method
+
+
+def load_policy(checkpoint_path: str | Path, algorithm: str, hyperparameters: Mapping[str, object]):
+    """The trained policy of a saved run (`TrainResult`, whose ``act`` is the deterministic policy) from
+    its checkpoint and its record's ``config`` (``algorithm`` and ``hyperparameters``): PPO, GAIL and BC
+    checkpoints keep the actors and the observation normalisation."""
+    import torch
+
+    from tltl_bench.algos.ppo import TrainResult, make_actor
+    from tltl_bench.envs.torchrl import make_torch_env
+
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algorithm!r}; known: {', '.join(ALGORITHMS)}")
+    config = ALGORITHMS[algorithm](**dict(hyperparameters))
+    saved = torch.load(Path(checkpoint_path), weights_only=False)
+    key = saved["key"]
+    env = make_torch_env(key["env_id"], num_envs=1, **key["env_options"])
+    agents = env.agents
+    actors = {a: make_actor(env, a, config) for a in agents}
+    for a in agents:
+        actors[a].load_state_dict(saved["actors"][a])
+    bounds = {a: (env.observation_spec[a, "observation"].space.low[0, 0],
+                  env.observation_spec[a, "observation"].space.high[0, 0]) for a in agents}  # fmt: skip
+    norm = {a: tuple(saved["obs_norm"][a]) for a in agents}
+    return TrainResult(actors, norm, saved["history"], saved["frames"], saved["wall_time"], config,
+                       key["env_id"], key["env_options"], key["seed"], agents, bounds)  # fmt: skip

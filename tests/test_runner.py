@@ -1,0 +1,36 @@
+"""The runner end to end on nav2d: a tiny run records its curves, probes and evaluation; a saved run is
+probed again from its checkpoint; the leaderboard and the probe heat map are built from the records."""
+
+from __future__ import annotations
+
+import json
+
+from tltl_bench.bench.leaderboard import write_leaderboard
+from tltl_bench.bench.runner import run_one
+from tltl_bench.cli import main
+
+
+def test_a_tiny_run_is_recorded_probed_and_ranked(tmp_path, capsys):
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    assert record["status"] == "done" and record["curves"] and record["evaluation"]
+    probes = record["probes"]  # ppo-fspa-cbf-kb probes at the end of training ([probe] in its file)
+    assert len(probes) == 1 and {r["state"] for r in probes[0]["agents"]["robot"]}
+    assert json.loads((runs / "nav2d/ppo-fspa-cbf-kb/seed0/record.json").read_text())["probes"] == probes
+
+    run_dir = runs / "nav2d" / "ppo-fspa-cbf-kb" / "seed0"
+    assert main(["probe", str(run_dir), "--trials", "3"]) == 0
+    saved = json.loads((run_dir / "probe_saved.json").read_text())
+    assert saved["probes"][0]["frames"] == record["curves"][-1]["frames"]
+    assert "leaves" in capsys.readouterr().out
+
+    rows = write_leaderboard(runs, out)
+    assert [r["method"] for r in rows] == ["ppo-fspa-cbf-kb"]
+    assert (out / "probe_nav2d_ppo-fspa-cbf-kb.png").stat().st_size > 5_000
+    # a finished run is not trained again
+    assert run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)["finished"] == record["finished"]
+
+
+def test_probing_a_folder_that_is_not_a_run_is_a_clear_error(tmp_path, capsys):
+    assert main(["probe", str(tmp_path)]) == 2
+    assert "not a run folder" in capsys.readouterr().err
