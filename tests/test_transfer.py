@@ -43,3 +43,35 @@ def test_with_expert_partners_each_agent_is_scored_on_its_own_trials():
     assert res["jaco"].successes == 0 and res["baxter"].successes == 0  # standing still fails
     # the policy plays one robot at a time; the expert plays the other
     assert calls == ["jaco"] * 20 + ["baxter"] * 20
+
+
+def test_a_saved_policy_runs_in_both_backends(tmp_path, capsys):
+    import json
+    from dataclasses import asdict
+
+    from tltl_bench.algos import PPOConfig, train_ppo
+
+    config = PPOConfig(frames=128, num_envs=2, frames_per_batch=128, hidden=(16,), epochs=1, minibatch=64)
+    train_ppo("cook_serve-v0", {"backend": "path", "horizon": 10}, config, 0,
+              checkpoint_path=tmp_path / "checkpoint.pt")  # fmt: skip
+    hyper = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
+    (tmp_path / "record.json").write_text(
+        json.dumps({"config": {"algorithm": "ppo", "hyperparameters": hyper}})
+    )
+    out = tmp_path / "report.json"
+    argv = [
+        "transfer",
+        "cook_serve-v0",
+        "--episodes",
+        "1",
+        "--steps",
+        "5",
+        "--run",
+        str(tmp_path),
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["policy"] == str(tmp_path) and report["episodes"][0]["robosuite"]["jaco"]["steps"] == 5
+    assert "| jaco |" in capsys.readouterr().out

@@ -357,7 +357,11 @@ def cmd_transfer(args) -> int:
     if args.episodes < 1:
         raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
     argv = ["--episodes", str(args.episodes), "--seed", str(args.seed), "--steps", str(args.steps)]
-    return transfer_main(argv + (["--out", args.out] if args.out else []))
+    argv += ["--out", args.out] if args.out else []
+    argv += ["--run", args.run] if args.run else []
+    if args.run and not (Path(args.run) / "checkpoint.pt").is_file():
+        raise UsageError(f"{args.run} is not a run folder with record.json and checkpoint.pt")
+    return transfer_main(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -472,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=20_000, help="first episode's seed (then +1, +2, ...)")
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--out", metavar="FILE.json", help="write the full report (every FSPA-state sequence)")
+    p.add_argument("--run", metavar="RUN_DIR", help="a saved run: its policy instead of the expert")
     p.set_defaults(func=cmd_transfer)
     return parser
 

@@ -136,8 +136,8 @@ def format_report(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m tltl_bench.bench.transfer [--episodes N] [--seed S] [--out FILE.json]``: the expert's
-    transfer check (``tltl-bench transfer`` runs the same)."""
+    """``python -m tltl_bench.bench.transfer [--episodes N] [--seed S] [--out FILE.json] [--run RUN_DIR]``:
+    the transfer check of the expert or of a saved run's policy (``tltl-bench transfer`` runs the same)."""
     import argparse
     import json
     import shlex
@@ -149,8 +149,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=20_000)
     parser.add_argument("--steps", type=int, default=800)
     parser.add_argument("--out", default=None, help="write the full report as JSON here")
+    parser.add_argument("--run", default=None, help="a saved run's folder: its policy instead of the expert")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    policy, options = "expert", {}
+    if args.run:
+        from tltl_bench.algos.config import load_policy
+
+        record = json.loads((Path(args.run) / "record.json").read_text())
+        result = load_policy(Path(args.run) / "checkpoint.pt", record["config"]["algorithm"],
+                             record["config"]["hyperparameters"])  # fmt: skip
+        policy = result.act
+        options = {k: v for k, v in result.env_options.items() if k in ("shield", "knowledge")}
 
     def progress(k, row):
         same = ", ".join(f"{a} {'same' if v else 'DIFFERENT'}" for a, v in row["same"].items())
@@ -160,7 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"episode {k + 1}/{args.episodes} (seed {row['seed']}): {ok}; {same}", flush=True)
 
-    report = transfer_check(episodes=args.episodes, seed=args.seed, steps=args.steps, progress=progress)
+    report = transfer_check(policy, episodes=args.episodes, seed=args.seed, steps=args.steps, progress=progress,
+                            **options)  # fmt: skip
+    report["policy"] = args.run or "expert"
     report["command"] = "python -m tltl_bench.bench.transfer " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
