@@ -387,3 +387,15 @@ def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
         assert torch.equal(part, whole[ix]) and torch.equal(jac.rows(ix), part)
         assert torch.equal(jac * 1.0, whole) and jac.shape == (64, len(values[0]), 7)
         assert whole.abs().sum() > 0
+
+
+def test_the_lazy_linearisation_converts_like_a_tensor():
+    import copy
+    import pickle
+
+    core = make("cook_serve-v0", backend="path", num_envs=3, stages=None)
+    core.reset(seed=0)
+    values, jac = core.world.linearize("jaco", core.world.get_state(), torch.zeros(3, 7))
+    plain = jac.materialize()
+    assert values.tolist() == values.materialize().tolist() and values.numpy().shape == tuple(values.shape)
+    assert torch.equal(copy.deepcopy(jac), plain) and torch.equal(pickle.loads(pickle.dumps(jac)), plain)

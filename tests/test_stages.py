@@ -89,8 +89,22 @@ def test_snapshot_and_restore_round_trip(path_core):
 
 
 def test_an_unrecorded_state_is_a_clear_error(path_core):
-    with pytest.raises(ValueError, match="it can start in"):
+    with pytest.raises(ValueError, match="the agents can start in"):
         path_core.reset(seed=0, initial_states={"jaco": torch.tensor(22)}, strict=True)
+
+
+def test_a_strict_start_honours_every_requested_state_or_refuses(path_core):
+    # Baxter picks up the plate only after Jaco has cooked: no recorded world has Jaco at its start
+    with pytest.raises(ValueError, match="no world state recorded with jaco in 0, baxter in 3"):
+        path_core.reset(
+            seed=0, initial_states={"jaco": torch.tensor(0), "baxter": torch.tensor(3)}, strict=True
+        )
+    bank = path_core.stage_bank
+    jaco = int(bank.q[bank.q[:, 1] == 3][0, 0])
+    _obs, info = path_core.reset(
+        seed=0, initial_states={"jaco": torch.tensor(jaco), "baxter": torch.tensor(3)}, strict=True
+    )
+    assert info["jaco"].fspa_state.tolist() == [jaco] * 8 and info["baxter"].fspa_state.tolist() == [3] * 8
 
 
 def test_the_bank_is_cached_and_loads(path_core, tmp_path):
@@ -123,6 +137,25 @@ def test_the_curriculum_starts_from_the_bank(path_core):
     q = td["jaco", "info", "fspa_state"].flatten()
     assert len(set(q.tolist())) > 1
     assert set(q.tolist()) <= set(path_core.stage_bank.states("jaco"))
+
+
+def test_robosuite_restore_is_exact_after_a_reset():
+    core = make("cook_serve-v0", batched=True, stages=None)
+    try:
+        core.reset(seed=1)
+        expert = KitchenExpert(core)
+        for _ in range(60):
+            core.step(expert.actions())
+        snap, action = core.world.snapshot(), expert.actions()
+        core.world.step(action)
+        after = core.world.snapshot()
+        core.reset(seed=7)  # another world first: the controllers' cached state must not leak through
+        core.world.restore(torch.ones(1, dtype=torch.bool), snap)
+        core.world.step(action)
+        again = core.world.snapshot()
+        assert all(torch.equal(again[k], after[k]) for k in after)
+    finally:
+        core.world.close()
 
 
 def test_robosuite_mid_task_start_is_consistent():

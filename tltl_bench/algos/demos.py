@@ -318,15 +318,18 @@ def _versions() -> dict:
 def demos_for_run(env_id: str, env_options: Mapping, episodes: int, noise: float, backend: str, seed: int,
                   checkpoint_path: str | os.PathLike | None) -> DemoSet:  # fmt: skip
     """The demonstrations of one training run: cached in ``<checkpoint's folder>/demos/`` (a resumed run
-    reuses them), recorded with the training env's options but the shield on (the expert's setting)."""
-    options = dict(env_options)
+    reuses them), recorded with the training env's options but with the shield on and the expert's
+    episode length (the expert's settings: a method may train without the shield or in short episodes,
+    its demonstrations are whole, safe episodes)."""
+    options = {k: v for k, v in env_options.items() if k != "horizon"}
+    options["shield"] = True
     env_backend = options.pop("backend", None)
     backend = backend or env_backend
     cache = Path(checkpoint_path).parent / "demos" if checkpoint_path is not None else None
     if cache is not None and (cache / "meta.json").is_file():
         demos = load_demos(cache)
         m = demos.meta
-        want = {**EXPERTS[env_id]()[1], "shield": True, **options}
+        want = {**EXPERTS[env_id]()[1], **options}
         if backend is not None:
             want["backend"] = backend
         if (m["env_id"], m["episodes"], m["noise"], m["seed"], m["env_options"]) == (

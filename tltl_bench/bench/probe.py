@@ -89,7 +89,7 @@ def _probe_agent(core, policy, agent, states, trials, horizon, seed, effort_thre
         with torch.no_grad():
             actions = {a: policy(a, obs[a]) for a in core.agents}
         obs, *_ = core.step(actions)
-        here = left_at < 0
+        here = left_at == -1  # still in q (−2: fell to the trap, which ends the trial)
         effort += here * torch.linalg.vector_norm(actions[agent], dim=1)
         inside += here.float()
         q = core.q[agent]

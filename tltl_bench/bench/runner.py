@@ -124,6 +124,10 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
                            checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration,
                            **hooks)  # fmt: skip
+    if hooks and not any(p["frames"] >= result.frames for p in record.get("probes", [])):
+        # a run resumed after its last checkpoint returns at once: the probe at the end is still owed
+        hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
+                            "wall_time": result.wall_time}, result.act)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
     record["evaluation"] = []
     for ev in task.evals:

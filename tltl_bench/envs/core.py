@@ -60,7 +60,8 @@ class BatchedWorld:
         """Reset the environments in `mask` to world states consistent with the agents' FSPA states.
 
         `agent_states` maps each agent to an (N,) tensor of the FSPA states its episodes start in (the
-        curriculum over task stages, paper "Training"): a world whose start distribution depends on the
+        curriculum over task stages, paper "Training"; −1: no request, the state read from s_0): a
+        world whose start distribution depends on the
         stage (an object already on the grill in a later cooking stage) overrides this. The default is
         the plain `reset`, right for worlds that are consistent with every non-trap, non-accepting stage
         (nav2d).
@@ -267,19 +268,28 @@ class SpecCore:
             rt = self.runtimes[a]
             natural[a], _ = rt.compiled.step(rt.compiled.initial(n), self.world.predicates(a, state).detach())
         need = {a: mask & (q >= 0) & (q != natural[a]) for a, q in want.items()}
-        if not any(bool(v.any()) for v in need.values()):
+        restoring = torch.zeros(n, dtype=torch.bool)
+        for v in need.values():
+            restoring |= v
+        if not bool(restoring.any()):
             return natural
+        if strict:  # a snapshot replaces the whole world: every requested state must hold in it
+            need = {a: need[a] | (restoring & (q >= 0)) for a, q in want.items()}
         idx = bank.draw(want, need, self.generator)
         hit = idx >= 0
         if strict:
+            got = {a: bank.q[idx.clamp(min=0), bank.agents.index(a)] for a in want}
+            bad = restoring & ~hit
             for a, q in want.items():
-                bad = need[a] & (~hit | (bank.q[idx.clamp(min=0), bank.agents.index(a)] != q))
-                if bool(bad.any()):
-                    i = int(torch.nonzero(bad)[0])
-                    raise ValueError(
-                        f"no world state recorded for agent {a!r} in FSPA state {int(q[i])}; "
-                        f"it can start in {bank.states(a)}"
-                    )
+                bad |= restoring & (q >= 0) & (got[a] != q)
+            if bool(bad.any()):
+                i = int(torch.nonzero(bad)[0])
+                asked = ", ".join(f"{a} in {int(q[i])}" for a, q in want.items() if int(q[i]) >= 0)
+                raise ValueError(
+                    f"no world state recorded with {asked}; the agents can start in "
+                    + "; ".join(f"{a}: {bank.states(a)}" for a in want)
+                    + " (not every combination: the bank holds the joint states the expert passed through)"
+                )
         if bool(hit.any()):
             self.world.restore(hit, bank.take(idx[hit]))
         k = idx.clamp(min=0)

@@ -22,16 +22,26 @@ import hashlib
 import json
 import os
 import sys
+from importlib import metadata
 from pathlib import Path
+
+import torch
 
 from tltl_bench.envs.stages import StageBank
 
 HERE = Path(__file__).resolve().parent
+PACKAGE = HERE.parent.parent
 SOURCES = (
-    "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "scene.py", "state.py", "world.py",
-    "cook_serve.py", "config/dynamics.json",
+    *(f"envs/kitchen/{name}" for name in (
+        "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "scene.py", "state.py", "world.py",
+        "cook_serve.py",
+    )),
+    "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/core.py", "rl",
 )  # fmt: skip
-"""Files whose content enters the cache key (relative to this package)."""
+"""Files and folders (relative to the package) whose content enters the cache key: the world, its
+physics and controllers, the expert, the recording, and the FSPA stepping and shield it runs under."""
+PACKAGES = ("torch", "mujoco", "robosuite")
+"""Whose versions enter the cache key (a robosuite bank stores raw MuJoCo state)."""
 
 RECORDING = {"path": {"num_envs": 64, "rounds": 1}, "robosuite": {"num_envs": 1, "rounds": 3}}
 """How many kitchens and resets each backend records the bank over."""
@@ -58,7 +68,16 @@ def cache_key(core, backend: str, options: dict) -> str:
     for a in core.agents:
         h.update(json.dumps(core.runtimes[a].fspa.to_dict(), sort_keys=True, default=repr).encode())
     for name in SOURCES:
-        h.update((HERE / name).read_bytes())
+        path = PACKAGE / name
+        for f in sorted(path.rglob("*")) if path.is_dir() else [path]:
+            if f.is_file() and f.suffix in (".py", ".json", ".xml"):
+                h.update(f.relative_to(PACKAGE).as_posix().encode())
+                h.update(f.read_bytes())
+    for pkg in PACKAGES:
+        try:
+            h.update(f"{pkg}=={metadata.version(pkg)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{pkg} missing".encode())
     return h.hexdigest()[:16]
 
 
@@ -79,9 +98,11 @@ def expert_bank(backend: str, options: dict):
         path = cache_dir() / f"cook_serve-{backend}-{key}.pt"
         if path.exists():
             try:
-                return StageBank.load(path)
+                bank = StageBank.load(path)
             except Exception:  # a truncated or foreign file: record again
-                pass
+                bank = None
+            if bank is not None and _fits(bank, key, core):
+                return bank
         from tltl_bench.envs import make
         from tltl_bench.envs.kitchen.expert import KitchenExpert
 
@@ -105,6 +126,18 @@ def expert_bank(backend: str, options: dict):
         return bank
 
     return build
+
+
+def _fits(bank: StageBank, key: str, core) -> bool:
+    """Whether a cached bank was recorded under `key` and restores into `core`'s world (same snapshot
+    entries and shapes, states of its automata)."""
+    if bank.meta.get("key") != key or bank.agents != tuple(core.agents):
+        return False
+    snap = core.world.snapshot()
+    if set(snap) != set(bank.rows) or any(snap[k].shape[1:] != bank.rows[k].shape[1:] for k in snap):
+        return False
+    sizes = torch.tensor([core.runtimes[a].num_states for a in bank.agents])
+    return bool(((bank.q >= 0) & (bank.q < sizes)).all())
 
 
 __all__ = ["cache_dir", "cache_key", "expert_bank"]

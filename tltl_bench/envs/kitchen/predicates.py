@@ -244,6 +244,19 @@ class _Deferred(torch.Tensor):
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.materialize()!r})"
 
+    # Conversions that bypass dispatch (a wrapper subclass has no storage of its own) act on the whole.
+    def tolist(self):
+        return self.materialize().tolist()
+
+    def numpy(self, *args, **kwargs):
+        return self.materialize().numpy(*args, **kwargs)
+
+    def __deepcopy__(self, memo):
+        return self.materialize().clone()
+
+    def __reduce_ex__(self, protocol):
+        return self.materialize().clone().__reduce_ex__(protocol)
+
 
 class LazyJacobian(_Deferred):
     """An (N, P, A) Jacobian whose rows are computed when read.

@@ -328,6 +328,12 @@ class KitchenScene(ManipulationEnv):
             if hasattr(g, "current_action"):
                 g.current_action = np.array(slot[1 : 1 + int(slot[0])])
         mujoco.mj_forward(raw_m, raw_d)
+        # The controllers cache the robot's state (pose, Jacobian, mass matrix) until told it is stale:
+        # without this the first command after a restore would steer from the pose before it. (Their
+        # goals need no restoring: each delta command is applied to the achieved pose.)
+        for r in self.robots:
+            for c in r.composite_controller.part_controllers.values():
+                c.new_update = True
 
     def set_switch_target(self, angle: float) -> None:
         """The rest angle of the switch's joint spring (the lever swings there under the spring)."""
