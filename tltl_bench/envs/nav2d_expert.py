@@ -19,25 +19,14 @@ automaton.
 
 from __future__ import annotations
 
-import re
-
 import torch
+
+from tltl_bench.logic.ast import parse_key
 
 INFLUENCE = 0.15
 """Distance from an avoided region's border within which the expert steers around it."""
 SLOW = 0.1
 """Distance to the target centre within which the expert slows down (proportionally)."""
-
-
-_KEY = re.compile(r"(\w+)\((.*)\)")
-
-
-def parse_key(key: str) -> tuple[str, tuple[str, ...]]:
-    """``"In(A)"`` → ``("In", ("A",))``."""
-    m = _KEY.fullmatch(key)
-    if m is None:
-        return key, ()
-    return m.group(1), tuple(a.strip() for a in m.group(2).split(",") if a.strip())
 
 
 class Nav2dExpert:

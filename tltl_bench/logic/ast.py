@@ -10,6 +10,7 @@ Operations over formulas (printing, robustness, automaton construction) live in 
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 
@@ -177,6 +178,24 @@ def atoms(formula: Formula) -> tuple[Atom, ...]:
 def predicate_keys(formula: Formula) -> tuple[str, ...]:
     """The trace keys (`Atom.key`) a formula reads, in order of first appearance."""
     return tuple(a.key for a in atoms(formula))
+
+
+_KEY = re.compile(r"^\s*([A-Za-z_]\w*)\s*(?:\((.*)\))?\s*$")
+
+
+def parse_key(key: str) -> tuple[str, tuple[str, ...]]:
+    """A trace key split back into its predicate and arguments (the inverse of `Atom.key`):
+    ``"On(sausage, grill)"`` → ``("On", ("sausage", "grill"))``, ``"GripperOpen"`` → ``("GripperOpen", ())``."""
+    m = _KEY.match(key)
+    if m is None:
+        raise ValueError(f"not a predicate instance: {key!r}")
+    args = tuple(a.strip() for a in m.group(2).split(",")) if m.group(2) else ()
+    return m.group(1), args
+
+
+def format_key(name: str, args: tuple[str, ...]) -> str:
+    """`Atom.key` of a predicate and its arguments."""
+    return f"{name}({', '.join(args)})" if args else name
 
 
 def conjunction(*formulas: Formula) -> Formula:

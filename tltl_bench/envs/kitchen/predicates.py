@@ -36,7 +36,6 @@ Apart                             ‖p − p_other‖ − 15 cm                 
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
@@ -45,6 +44,7 @@ from torch.utils._pytree import tree_map
 
 from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, Layout
 from tltl_bench.envs.kitchen.state import KitchenState, Prediction
+from tltl_bench.logic.ast import format_key, parse_key
 
 BOUND = 2.0
 
@@ -81,22 +81,6 @@ def family(name: str, params: tuple[str, ...] = (), domain=((),), actionable: bo
         return fn
 
     return wrap
-
-
-_KEY = re.compile(r"^\s*([A-Za-z_]\w*)\s*(?:\((.*)\))?\s*$")
-
-
-def parse_key(key: str) -> tuple[str, tuple[str, ...]]:
-    """``"On(sausage, grill)"`` → ``("On", ("sausage", "grill"))``."""
-    m = _KEY.match(key)
-    if m is None:
-        raise ValueError(f"not a predicate instance: {key!r}")
-    args = tuple(a.strip() for a in m.group(2).split(",")) if m.group(2) else ()
-    return m.group(1), args
-
-
-def format_key(name: str, args: tuple[str, ...]) -> str:
-    return f"{name}({', '.join(args)})" if args else name
 
 
 def all_keys() -> tuple[str, ...]:
