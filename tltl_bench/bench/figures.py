@@ -208,7 +208,7 @@ def probe_heatmap(record: dict, out: str | Path) -> bool:
     agents = list(probes[0]["agents"])
     heights = [max(2.5, 0.32 * len(probes[0]["agents"][a]) + 1.2) for a in agents]
     fig, axes = plt.subplots(
-        len(agents), 1, figsize=(4.0 + 1.1 * len(probes), sum(heights)), squeeze=False,
+        len(agents), 1, figsize=(6.0 + 1.1 * len(probes), sum(heights)), squeeze=False,
         gridspec_kw={"height_ratios": heights},
     )  # fmt: skip
     cmap = plt.get_cmap("viridis_r").copy()
@@ -227,16 +227,18 @@ def probe_heatmap(record: dict, out: str | Path) -> bool:
                 if r["state"] not in states:
                     continue
                 text = f"{r['success']:.0%}" + (f" [{r['still']:.0%}]" if r.get("still") is not None else "")
+                v = grid[states.index(r["state"]), j]
+                dark = np.isfinite(v) and v > 0.6 * np.nanmax(grid)  # the dark end of viridis_r
                 ax.text(j, states.index(r["state"]), text, ha="center", va="center", fontsize=6.5,
-                        color="white" if np.isfinite(grid[states.index(r["state"]), j]) else "black")  # fmt: skip
+                        color="white" if dark else "black")  # fmt: skip
         labels = [f"q{r['state']}: {_short(r['guard'])}" + (" (wait)" if r["waiting"] else "") for r in rows]
         ax.set_yticks(range(len(states)))
         ax.set_yticklabels(labels, fontsize=6.5)
         ax.set_xticks(range(len(probes)))
         ax.set_xticklabels([f"{p['wall_time'] / 60:.1f}" for p in probes], fontsize=7)
         ax.set_xlabel("training time (min)")
-        ax.set_title(f"{record['task']} / {agent} / {record['method']} seed {record['seed']}: "
-                     "colour = steps to leave, label = success", fontsize=8)  # fmt: skip
+        ax.set_title(f"{record['task']} / {agent} / {record['method']} seed {record['seed']}\n"
+                     "colour: mean steps to leave · label: success [share holding still]", fontsize=8)  # fmt: skip
         fig.colorbar(im, ax=ax, fraction=0.03, pad=0.01)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
