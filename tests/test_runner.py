@@ -34,3 +34,19 @@ def test_a_tiny_run_is_recorded_probed_and_ranked(tmp_path, capsys):
 def test_probing_a_folder_that_is_not_a_run_is_a_clear_error(tmp_path, capsys):
     assert main(["probe", str(tmp_path)]) == 2
     assert "not a run folder" in capsys.readouterr().err
+
+
+def test_a_per_task_table_for_an_unknown_task_is_refused(tmp_path):
+    import pytest
+
+    from tltl_bench.algos.config import load_method
+    from tltl_bench.bench.runner import check_method_tasks
+
+    (tmp_path / "typo.toml").write_text(
+        'algorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n[ppo]\nframes = 64\n'
+        "[ppo.per_task.cook_serv]\nframes = 128\n"
+    )
+    with pytest.raises(ValueError, match="Did you mean 'cook_serve'"):
+        check_method_tasks(load_method("typo", tmp_path))
+    for name in ("ppo-fspa", "ppo-fspa-cbf", "ppo-fspa-kb", "ppo-fspa-cbf-kb", "bc", "gail"):
+        check_method_tasks(load_method(name))

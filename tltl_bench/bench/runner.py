@@ -68,6 +68,22 @@ def _curve_point(metrics: dict) -> dict:
             "iteration": int(metrics.get("iteration", 0)), "agents": agents}  # fmt: skip
 
 
+def check_method_tasks(method) -> None:
+    """A method file's ``[<algorithm>.per_task.NAME]`` tables must name benchmark tasks (a typo would
+    silently leave the task on the file's defaults)."""
+    from tltl_bench.algos.config import PER_TASK
+    from tltl_bench.bench.tasks import TASKS
+
+    for name in method.hyperparameters.get(PER_TASK, {}):
+        if name not in TASKS:
+            guess = closest(name, TASKS)
+            hint = f" Did you mean {guess!r}?" if guess else ""
+            raise ValueError(
+                f"method {method.name!r}: [{method.algorithm}.{PER_TASK}.{name}] names no task; "
+                f"known tasks: {', '.join(sorted(TASKS))}.{hint}"
+            )
+
+
 def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
             command: str = "", progress: Callable[[dict], None] | None = None) -> dict:  # fmt: skip
     """Train, evaluate and record one (task, method, seed); resume or skip as the record says."""
@@ -75,6 +91,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
 
     task = get_task(task_name)
     method = load_method(method_name)
+    check_method_tasks(method)
     if not method.supports(task_name):
         raise ValueError(f"method {method_name} does not support task {task_name}")
     run_dir = Path(runs) / task_name / method_name / f"seed{seed}"
@@ -171,7 +188,7 @@ def run_suite(
     for t in tasks:
         get_task(t)  # unknown names fail before anything runs
     for m in methods:
-        load_method(m)
+        check_method_tasks(load_method(m))
     command = "tltl-bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
     jobs = [(t, m, s) for t in tasks for m in methods for s in seeds]
     records = []
