@@ -104,7 +104,6 @@ def record_demos(
         KeyError: for an environment without a scripted expert (the message lists those with one).
     """
     from tltl_bench.envs import make
-    from tltl_bench.logic.robustness import robustness
 
     if env_id not in EXPERTS:
         raise KeyError(f"no scripted expert for {env_id!r}; environments with one: {', '.join(EXPERTS)}")
@@ -159,18 +158,15 @@ def record_demos(
                     break
             n = min(batch, max_tries - tried)
             for a in agents:
-                rt = core.runtimes[a]
-                keys = rt.compiled.predicates
-                values = torch.stack(traces[a], dim=1).numpy()
+                rhos_a = core.runtimes[a].trajectory_robustness(
+                    torch.stack(traces[a], dim=1)[:n], length[a][:n]
+                )
                 stacked = {k: torch.stack([s[k] for s in steps[a]], dim=1) for k in steps[a][0]}
                 for k in range(n):
                     if len(kept[a]) >= episodes:
                         break
                     looked[a] += 1  # episodes examined until this agent had enough
-                    m = int(length[a][k])
-                    rho = float(
-                        robustness(rt.spec.task, {key: values[k, : m + 1, j] for j, key in enumerate(keys)})
-                    )
+                    m, rho = int(length[a][k]), rhos_a[k]
                     if rho > 0:
                         kept[a].append(_episode(stacked, k, m, len(kept[a])))
                         rhos[a].append(rho)

@@ -14,8 +14,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tltl_bench.logic.robustness import robustness
-
 Policy = Callable[[str, torch.Tensor], torch.Tensor]  # (agent, obs (N, D)) -> action (N, A)
 
 
@@ -184,15 +182,7 @@ def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = N
         if all(bool(d[live_rows].all()) for d in done.values()):
             break
     for a in agents:
-        rt = core.runtimes[a]
-        keys = rt.compiled.predicates
-        values = torch.stack(traces[a], dim=1).numpy()  # (n, T + 1, P)
-        rhos = []
-        for k in range(limit):
-            m = int(length[a][k]) + 1  # states s_0 .. s_len
-            rhos.append(
-                float(robustness(rt.spec.task, {key: values[k, :m, j] for j, key in enumerate(keys)}))
-            )
-        stats[a]["rhos"] = rhos
+        values = torch.stack(traces[a], dim=1)[:limit]  # (limit, T + 1, P)
+        stats[a]["rhos"] = core.runtimes[a].trajectory_robustness(values, length[a][:limit])
         stats[a]["steps"] = [int(x) for x in length[a][:limit]]
     return stats

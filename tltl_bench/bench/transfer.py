@@ -16,8 +16,6 @@ from collections.abc import Callable, Iterable
 
 import torch
 
-from tltl_bench.logic.robustness import robustness
-
 Policy = Callable[[str, torch.Tensor], torch.Tensor]
 
 
@@ -53,9 +51,8 @@ def run_episode(core, policy: Policy | str, seed: int, steps: int) -> dict[str, 
             break
     out = {}
     for a in agents:
-        rt = core.runtimes[a]
-        values = torch.stack(traces[a]).numpy()
-        rho = float(robustness(rt.spec.task, {k: values[:, j] for j, k in enumerate(rt.compiled.predicates)}))
+        values = torch.stack(traces[a])[None]  # (1, T + 1, P)
+        rho = core.runtimes[a].trajectory_robustness(values, [len(traces[a]) - 1])[0]
         out[a] = {"states": seq[a], "robustness": rho, "success": rho > 0, "trap": trapped[a],
                   "steps": len(traces[a]) - 1}  # fmt: skip
     return out

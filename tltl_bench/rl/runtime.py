@@ -106,3 +106,17 @@ class AgentRuntime:
             cbf_values=h,
             cbf_min=cbf_min,
         )
+
+    def trajectory_robustness(self, values: torch.Tensor, lengths) -> list[float]:
+        """The TLTL robustness of each trajectory against the agent's task (the benchmark's success
+        criterion: > 0): `values` (n, T + 1, P) the predicate values of s_0 … s_T in the columns of
+        `compiled.predicates`, `lengths` (n,) the steps of each trajectory (it reads s_0 … s_len)."""
+        from tltl_bench.logic.robustness import robustness
+
+        keys = self.compiled.predicates
+        array = values.detach().cpu().numpy()
+        out = []
+        for k, m in enumerate(torch.as_tensor(lengths).tolist()):
+            trace = {key: array[k, : int(m) + 1, j] for j, key in enumerate(keys)}
+            out.append(float(robustness(self.spec.task, trace)))
+        return out

@@ -313,7 +313,6 @@ def run_expert(
         "robustness": {agent: [float]}, "steps": [int]}``.
     """
     from tltl_bench.envs import make
-    from tltl_bench.logic.robustness import robustness
 
     opts = {"batched": True, "horizon": horizon, "shield": shield, **options}
     if backend not in (None, "robosuite"):
@@ -369,13 +368,8 @@ def run_expert(
                 frames.append(core.world.render())
             for a in agents:
                 rt = core.runtimes[a]
-                keys = rt.compiled.predicates
-                values = torch.stack(traces[a], dim=1).numpy()
-                for k in range(n):
-                    m = int(length[a][k]) + 1
-                    rho = float(
-                        robustness(rt.spec.task, {key: values[k, :m, j] for j, key in enumerate(keys)})
-                    )
+                rhos = rt.trajectory_robustness(torch.stack(traces[a], dim=1)[:n], length[a][:n])
+                for k, rho in enumerate(rhos):
                     out["robustness"][a].append(rho)
                     out["successes"][a] += int(rho > 0)
                     out["traps"][a] += int(trapped[a][k])
