@@ -35,6 +35,10 @@ sys.path.insert(0, str(ROOT))
 from tltl_bench.envs import make  # noqa: E402
 
 SIZES = (1, 256, 4096)
+WARMUP = 100
+"""Random steps before timing: half the 200-step horizon. By then the end effectors have wandered
+to the edges of the workspace and the shield corrects a share of the actions close to what it does
+over a whole episode; at reset it corrects almost none, so timing the first steps flatters it."""
 
 
 def _actions(n: int, steps: int, seed: int = 0) -> list[dict[str, torch.Tensor]]:
@@ -42,41 +46,48 @@ def _actions(n: int, steps: int, seed: int = 0) -> list[dict[str, torch.Tensor]]
     return [{a: torch.rand(n, 7, generator=g) * 2 - 1 for a in ("jaco", "baxter")} for _ in range(steps)]
 
 
-def time_core(core, steps: int) -> tuple[float, float]:
-    """(env steps/s of `core.step`, env steps/s of `core.world.step`) over `steps` random steps."""
-    n = core.num_envs
+def warm_up(core, steps: int, acts) -> None:
+    """Reset, then `steps` random steps: the end effectors wander off their homes and towards the
+    edges of the workspace, where the shield has QPs to solve (at the start it has almost none)."""
     core.reset(seed=0)
-    acts = _actions(n, min(steps, 8))
-    core.step(acts[0])  # warm up (imports, first allocations)
+    for i in range(max(steps, 1)):
+        core.step(acts[i % len(acts)])
+
+
+def time_core(core, steps: int, warm: int) -> tuple[float, float, float]:
+    """(env steps/s of `core.step`, env steps/s of `core.world.step`, share of the agents' steps that
+    the shield corrected) over `steps` random steps after `warm` of them."""
+    n = core.num_envs
+    acts = _actions(n, 8)
+    warm_up(core, warm, acts)
+    corrected = 0.0
     start = time.perf_counter()
     for i in range(steps):
-        core.step(acts[i % len(acts)])
+        _, _, _, _, info = core.step(acts[i % len(acts)])
+        corrected += sum(float(v.shield_intervened.float().mean()) for v in info.values())
     full = n * steps / (time.perf_counter() - start)
     start = time.perf_counter()
     for i in range(steps):
         core.world.step(acts[i % len(acts)])
     world = n * steps / (time.perf_counter() - start)
-    return full, world
+    return full, world, corrected / (steps * len(core.agents))
 
 
 PARTS = ("world step", "predicates", "reward + FSPA step", "shield linearisation", "shield QP")
 
 
-def breakdown(core, steps: int) -> dict[str, float]:
+def breakdown(core, steps: int, warm: int) -> dict[str, float]:
     """CPU seconds per step of each part of `SpecCore.step` (both agents): the median over `steps`
     random steps. The machine is shared: CPU time (of this thread) and the median keep most of a
     neighbour's load out, which wall-clock totals cannot."""
     n, world = core.num_envs, core.world
-    acts = _actions(n, min(steps, 8) + 1, seed=1)
-    core.reset(seed=0)
-    core.step(acts[-1])  # warm up
+    acts = _actions(n, 9, seed=1)
+    warm_up(core, warm, acts)
     whole = []
     for i in range(steps):
         start = time.thread_time()
         core.step(acts[i % (len(acts) - 1)])
         whole.append(time.thread_time() - start)
-    core.reset(seed=0)
-    core.step(acts[-1])
     times = {k: [0.0] * steps for k in PARTS}
 
     def timed(i, part, fn, *args):
@@ -121,6 +132,7 @@ def print_breakdown(n: int, parts: dict[str, float]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="steps per size (default: by size)")
+    parser.add_argument("--warmup", type=int, default=WARMUP, help="random steps before timing")
     parser.add_argument("--robosuite-steps", type=int, default=30)
     parser.add_argument("--breakdown-steps", type=int, default=5, help="steps of the N = 4096 breakdown")
     parser.add_argument("--breakdown-only", action="store_true", help="print only the breakdown table")
@@ -129,29 +141,29 @@ def main(argv: list[str] | None = None) -> int:
     big = SIZES[-1]
     if args.breakdown_only:
         core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
-        print_breakdown(big, breakdown(core, args.breakdown_steps))
+        print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
         return 0
     rows = []
     for n in SIZES:
-        steps = args.steps or {1: 100, 256: 20, 4096: 3}[n]
+        steps = args.steps or {1: 100, 256: 20, 4096: 10}[n]
         core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
-        full, world = time_core(core, steps)
-        rows.append((f"path, N = {n}", steps, full, world))
+        rows.append((f"path, N = {n}", steps, *time_core(core, steps, args.warmup)))
     core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
     try:
-        full, world = time_core(core, args.robosuite_steps)
+        rows.append(("robosuite, N = 1", args.robosuite_steps, *time_core(core, args.robosuite_steps, 1)))
     finally:
         core.world.close()
-    rows.append(("robosuite, N = 1", args.robosuite_steps, full, world))
     base = rows[-1][2]
+    print(f"After {args.warmup} random steps (the robosuite backend: 1):\n")
     print(
-        "| backend | steps | env steps/s (reward + shield) | ratio to robosuite | world step only, env steps/s |"
+        "| backend | steps | env steps/s (reward + shield) | ratio to robosuite | world step only, env steps/s "
+        "| agent steps corrected by the shield |"
     )
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for name, steps, full, world in rows:
-        print(f"| {name} | {steps} | {full:,.0f} | {full / base:.1f} | {world:,.0f} |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for name, steps, full, world, corrected in rows:
+        print(f"| {name} | {steps} | {full:,.0f} | {full / base:.1f} | {world:,.0f} | {corrected:.0%} |")
     core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
-    print_breakdown(big, breakdown(core, args.breakdown_steps))
+    print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
     return 0
 
 

@@ -1,7 +1,9 @@
 """Benchmark: batched CBF-shield QP solver versus PIQP (via qpsolvers) in a Python loop.
 
 Run with ``.venv/bin/python benchmarks/bench_qp.py``. Prints a markdown table for batches of
-N = 1, 64 and 4096 problems with n = 4 variables and m = 6 rows (plus the box). The problems
+N = 1, 8, 64 and 4096 problems with n = 4 variables and m = 6 rows (plus the box): the default
+``method="auto"`` (the batched active-set method, the interior-point method for what it leaves)
+beside ``method="ipm"`` (the interior-point method alone) and PIQP, measured side by side. The problems
 look like a shield's: project a nominal action u onto the safe set,
 ``min ½‖x - u‖² s.t. Gx ≤ h, lb ≤ x ≤ ub``, with rows drawn so that a known point is feasible.
 
@@ -24,7 +26,7 @@ from tltl_bench.rl.qp import QPResult, solve_batch, solve_piqp
 
 N_VARS = 4
 N_ROWS = 6
-BATCH_SIZES = (1, 64, 4096)
+BATCH_SIZES = (1, 8, 64, 4096)
 PIQP_SUBSET = 256  # problems timed with PIQP per batch size
 
 
@@ -38,13 +40,13 @@ def make_problems(rng: np.random.Generator, N: int, n: int, m: int) -> dict[str,
     return {"G": G, "h": h, "lb": lb, "ub": ub, "P_diag": np.ones((N, n)), "q": -u}
 
 
-def time_batched(t: dict[str, torch.Tensor], repeats: int) -> tuple[float, QPResult]:
+def time_batched(t: dict[str, torch.Tensor], repeats: int, method: str = "auto") -> tuple[float, QPResult]:
     """Best wall time of one solve_batch call over ``repeats`` calls (after a warm-up).
 
     The minimum, not the mean, because on a shared machine the noise only ever adds time.
     """
     args = (t["G"], t["h"], t["lb"], t["ub"])
-    kwargs = {"P_diag": t["P_diag"], "q": t["q"]}
+    kwargs = {"P_diag": t["P_diag"], "q": t["q"], "method": method}
     res = solve_batch(*args, **kwargs)
     times = []
     for _ in range(repeats):
@@ -89,15 +91,16 @@ def main() -> None:
         f" vs PIQP {_piqp_version()} via qpsolvers {qpsolvers.__version__}; n = {N_VARS}, m = {N_ROWS}\n"
     )
     print(
-        "| N | batched: per batch | batched: per problem | iterations | PIQP loop: per problem"
-        " | PIQP loop: per batch | speed-up | PIQP problems | max abs(x_batch - x_piqp) |"
+        "| N | auto: per batch | auto: per problem | iterations | ipm: per batch | ipm iterations"
+        " | PIQP loop: per batch | auto vs ipm | auto vs PIQP | max abs(x_auto - x_piqp) |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for N in BATCH_SIZES:
         p = make_problems(rng, N, N_VARS, N_ROWS)
         t = {key: torch.as_tensor(v) for key, v in p.items()}
         repeats = 50 if N <= 64 else 5
         t_batch, res = time_batched(t, repeats)
+        t_ipm, res_ipm = time_batched(t, repeats, method="ipm")
         k = min(N, PIQP_SUBSET)
         t_piqp = time_piqp(p, k)
         err = 0.0
@@ -109,9 +112,9 @@ def main() -> None:
             err = max(err, float(np.abs(res.x[i].numpy() - ref).max()))
         piqp_batch = t_piqp * N
         print(
-            f"| {N} | {fmt_time(t_batch)} | {fmt_time(t_batch / N)} | {res.iterations} | {fmt_time(t_piqp)}"
-            f" | {fmt_time(piqp_batch)}{'' if k == N else ' (scaled)'} | {piqp_batch / t_batch:.2g}x"
-            f" | {k} | {err:.1e} |"
+            f"| {N} | {fmt_time(t_batch)} | {fmt_time(t_batch / N)} | {res.iterations} | {fmt_time(t_ipm)}"
+            f" | {res_ipm.iterations} | {fmt_time(piqp_batch)}{'' if k == N else ' (scaled)'}"
+            f" | {t_ipm / t_batch:.2g}x | {piqp_batch / t_batch:.2g}x | {err:.1e} |"
         )
 
 

@@ -1,7 +1,7 @@
 """Reward and shield cost per environment-step on nav2d, at N = 1, 64 and 4096 environments.
 
 Rows: the FSPA transition + Eq. 11 reward (`CompiledFSPA`), the barrier linearisation (autograd), the CBF
-shield with its QPs (batched interior point, piqp below `piqp_below`), and a whole `SpecCore.step`
+shield with its QPs (the batched solver, piqp below `piqp_below`), and a whole `SpecCore.step`
 (world, reward, shield, bookkeeping). Random positions over the arena, random actions, so that a share
 of the environments need a correction. Times are medians of repeated runs, in µs per environment-step.
 """

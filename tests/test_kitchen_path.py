@@ -389,6 +389,37 @@ def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
         assert whole.abs().sum() > 0
 
 
+def test_exact_predicate_derivatives_match_central_differences():
+    # The families the shield reads (and the grippers') have exact derivatives by z = (Δp, g'); they
+    # must agree with central differences, including a target the hand holds (it moves with it: 0).
+    from tltl_bench.envs.kitchen.predicates import FAMILIES, _central_differences, all_keys
+
+    core = path_core(64)
+    core.reset(seed=5)
+    w = core.world
+    g = torch.Generator().manual_seed(2)
+    for _ in range(15):
+        w.step({a: torch.rand(64, 7, generator=g) * 2 - 1 for a in AGENTS})
+    s = w.get_state()
+    held = {a: s.attached[a].clone() for a in AGENTS}
+    held["baxter"][::2, OBJECTS.index("red")] = 1.0  # Baxter holds the plate in every other env
+    held["jaco"][1::4, OBJECTS.index("ketchup")] = 1.0
+    s = replace(s, attached=held)
+    keys = [k for k in all_keys() if FAMILIES[k.split("(")[0]].grad is not None]
+    assert {"SafeBox(xmin)", "AwayFromGrill", "Apart", "Reached(red)"} <= set(keys)
+    for a in AGENTS:
+        plan = w.library.plan(keys)
+        assert plan.exact_gradient
+        exact = plan.gradient(s, a)
+        z = torch.cat([torch.zeros(64, 3), s.gripper[a][:, None]], dim=1)
+        numeric = _central_differences(plan, s, a, z, torch.arange(64), True)
+        assert exact.shape == numeric.shape == (64, len(keys), 4)
+        torch.testing.assert_close(exact, numeric, atol=5e-3, rtol=0)  # FD: O(h²/d²) near a target
+        red = keys.index("Reached(red)")
+        if a == "baxter":
+            assert exact[::2, red].abs().max() == 0 and exact[1::2, red].abs().max() > 0.5
+
+
 def test_the_lazy_linearisation_converts_like_a_tensor():
     import copy
     import pickle

@@ -81,15 +81,19 @@ def test_piqp_hand_solved_cases() -> None:
 # --- Agreement with the reference ----------------------------------------------------------------
 
 
+METHODS = ("auto", "active_set", "ipm")
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize(
     ("n", "m", "cost"),
     [(4, 6, False), (4, 6, True), (2, 3, True), (8, 16, True), (1, 1, True)],
 )
-def test_matches_piqp_on_random_feasible(n: int, m: int, cost: bool) -> None:
+def test_matches_piqp_on_random_feasible(n: int, m: int, cost: bool, method: str) -> None:
     rng = np.random.default_rng(1000 * n + m + cost)
     N = 80
     p = random_feasible(rng, N, n, m, cost=cost)
-    res = batch(p)
+    res = batch(p, method=method)
     assert res.x.shape == (N, n) and res.x.dtype == torch.float64
     assert res.feasible.all()
     assert res.max_violation.max() <= 1e-6
@@ -100,26 +104,28 @@ def test_matches_piqp_on_random_feasible(n: int, m: int, cost: bool) -> None:
         np.testing.assert_allclose(res.x[i].numpy(), ref, atol=XTOL, rtol=0)
 
 
-def test_matches_piqp_without_box() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_matches_piqp_without_box(method: str) -> None:
     rng = np.random.default_rng(7)
     N, n, m = 50, 3, 5
     p = random_feasible(rng, N, n, m)
     p["lb"] = np.full((N, n), -np.inf)
     p["ub"] = np.full((N, n), np.inf)
-    res = batch(p)
+    res = batch(p, method=method)
     assert res.feasible.all()
     for i in range(N):
         np.testing.assert_allclose(res.x[i].numpy(), reference(p, i), atol=XTOL, rtol=0)
 
 
-def test_matches_piqp_on_degenerate_problems() -> None:
+@pytest.mark.parametrize("method", ("auto", "ipm"))
+def test_matches_piqp_on_degenerate_problems(method: str) -> None:
     """Duplicated rows and equalities written as two opposite rows (dependent active rows)."""
     rng = np.random.default_rng(11)
     N, n, m = 60, 4, 6
     p = random_feasible(rng, N, n, m)
     p["G"][:, 1], p["h"][:, 1] = p["G"][:, 0], p["h"][:, 0]  # duplicate
     p["G"][:, 3], p["h"][:, 3] = -p["G"][:, 2], -p["h"][:, 2]  # g2·x = h2
-    res = batch(p)
+    res = batch(p, method=method)
     for i in range(N):
         ref = reference(p, i)
         assert bool(res.feasible[i]) == (ref is not None)
@@ -203,7 +209,8 @@ def test_nan_data_mark_only_their_problem() -> None:
     torch.testing.assert_close(res.x[[0, 2, 5]], clean.x[[0, 2, 5]])
 
 
-def test_mixed_batch() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_mixed_batch(method: str) -> None:
     rng = np.random.default_rng(9)
     N, n, m = 64, 4, 6
     p = random_feasible(rng, N, n, m)
@@ -212,7 +219,7 @@ def test_mixed_batch() -> None:
     p["G"][bad, 1] = -p["G"][bad, 0]
     p["h"][bad, 1] = -p["h"][bad, 0] - rng.uniform(0.1, 1.0, size=bad.sum())
     fallback = torch.as_tensor(rng.normal(size=(N, n)))
-    res = batch(p, fallback=fallback)
+    res = batch(p, fallback=fallback, method=method)
     assert_no_nan(res)
     assert res.feasible.numpy().tolist() == (~bad).tolist()
     torch.testing.assert_close(res.x[torch.as_tensor(bad)], fallback[torch.as_tensor(bad)])
@@ -336,6 +343,54 @@ def test_max_iter_zero_never_claims_convergence() -> None:
     assert not res.feasible.any()
     assert res.iterations == 0
     assert_no_nan(res)
+
+
+def _active_set_status(p: dict[str, np.ndarray]) -> torch.Tensor:
+    t = {k: torch.as_tensor(v) for k, v in p.items()}
+    norm = torch.linalg.vector_norm(t["G"], dim=2, keepdim=True)
+    real = torch.ones(t["h"].shape, dtype=torch.bool)
+    _, status, _ = qp_module._active_set(
+        t["G"] / norm, t["h"] / norm[..., 0], real, t["lb"], t["ub"], t["P_diag"], t["q"], 1e-7, 50
+    )
+    return status
+
+
+def test_active_set_settles_shield_sized_problems_and_proves_infeasibility() -> None:
+    """On problems of a shield's size the active-set method settles every problem itself (exactly, in
+    a few steps): the feasible ones optimal, the contradictory ones with a checked Farkas proof."""
+    rng = np.random.default_rng(31)
+    N, n, m = 200, 4, 10
+    p = random_feasible(rng, N, n, m, cost=False)
+    bad = rng.uniform(size=N) < 0.3
+    p["G"][bad, 1] = -p["G"][bad, 0]
+    p["h"][bad, 1] = -p["h"][bad, 0] - rng.uniform(0.1, 1.0, size=bad.sum())
+    status = _active_set_status(p)
+    assert (status[torch.as_tensor(~bad)] == qp_module._OPTIMAL).all()
+    assert (status[torch.as_tensor(bad)] == qp_module._INFEASIBLE).all()
+    res = batch(p, method="active_set")
+    assert res.iterations <= 2 * n + 2
+    for i in range(N):
+        if not bad[i]:
+            np.testing.assert_allclose(res.x[i].numpy(), reference(p, i), atol=1e-8, rtol=0)
+
+
+def test_auto_hands_what_the_active_set_cannot_prove_to_the_interior_point_method() -> None:
+    # Contradictory rows and no box: no bound to check a Farkas certificate against.
+    G = torch.tensor([[[1.0, 0.0], [-1.0, 0.0]]], dtype=torch.float64)
+    h = torch.tensor([[-1.0, -1.0]], dtype=torch.float64)
+    inf = torch.full((1, 2), float("inf"), dtype=torch.float64)
+    p = {"G": G.numpy(), "h": h.numpy(), "lb": (-inf).numpy(), "ub": inf.numpy(),
+         "P_diag": np.ones((1, 2)), "q": np.zeros((1, 2))}  # fmt: skip
+    assert int(_active_set_status(p)[0]) == qp_module._UNSETTLED
+    assert not solve_batch(G, h, -inf, inf, method="active_set").feasible.any()
+    res = solve_batch(G, h, -inf, inf)  # auto: the interior-point method certifies it
+    assert not res.feasible.any() and res.iterations > 0
+
+
+def test_unknown_method_raises() -> None:
+    lb, ub = torch.zeros(1, 2), torch.ones(1, 2)
+    with pytest.raises(ValueError, match="method"):
+        solve_batch(None, None, lb, ub, method="simplex")
 
 
 def test_max_violation_helper() -> None:

@@ -60,8 +60,8 @@ class ShieldConfig:
             enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
             and, in floating point, reach it exactly (a robot pressed against a wall).
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
-            batched solver has a fixed cost of a few ms per step, about 40-80 µs per problem for piqp;
-            `make perf` measures the crossover, `benchmarks/bench_qp.py`).
+            batched solver has a fixed cost of 1-3 ms per call, piqp about 0.1-0.3 ms per problem
+            with the conversions; `make perf` measures both, `benchmarks/bench_qp.py`).
     """
 
     alpha: float = 0.5
@@ -71,7 +71,7 @@ class ShieldConfig:
     clauses: str = "all"
     literals: str = "decisive"
     margin: float = 1e-3
-    piqp_below: int = 128
+    piqp_below: int = 8
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -340,9 +340,14 @@ class CBFShield:
         ix = torch.nonzero(need).flatten()
         if len(ix):
             # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
-            sub = cols.index_select(0, ix)
-            # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows.
-            rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
+            # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows, and in
+            # the static layout just the barriers' columns.
+            if self._static and hasattr(jac_pred, "rows"):
+                rows, sub = jac_pred.rows(ix, self._used), long.index_select(0, ix)[:, b : 2 * b]
+            elif hasattr(jac_pred, "rows"):
+                rows, sub = jac_pred.rows(ix), cols.index_select(0, ix)
+            else:
+                rows, sub = jac_pred.index_select(0, ix), cols.index_select(0, ix)
             jac = rows.index_select(2, dims)
             jac = (
                 jac.gather(1, sub[..., None].expand(-1, -1, len(dims))) * sign.index_select(0, ix)[..., None]

@@ -61,6 +61,9 @@ class PredicateFamily:
         domain: every allowed argument tuple.
         actionable: the agent can raise its value.
         fn: ``fn(library, state, agent, args_list) -> (N, len(args_list))``.
+        grad: optional, ``grad(library, state, agent, args_list) -> (N, len(args_list), 4)``: the exact
+            derivatives by z = (Δp, g'), the agent's end-effector displacement (which what it holds
+            shares) and its gripper (see `jacobian`); without it they are taken by central differences.
     """
 
     name: str
@@ -68,6 +71,7 @@ class PredicateFamily:
     domain: tuple[tuple[str, ...], ...]
     actionable: bool
     fn: Family
+    grad: Family | None = None
 
 
 FAMILIES: dict[str, PredicateFamily] = {}
@@ -78,6 +82,16 @@ def family(name: str, params: tuple[str, ...] = (), domain=((),), actionable: bo
 
     def wrap(fn: Family) -> Family:
         FAMILIES[name] = PredicateFamily(name, params, tuple(tuple(d) for d in domain), actionable, fn)
+        return fn
+
+    return wrap
+
+
+def gradient(name: str):
+    """Register the exact z-derivatives of family `name` (a decorator; see `PredicateFamily.grad`)."""
+
+    def wrap(fn: Family) -> Family:
+        FAMILIES[name] = replace(FAMILIES[name], grad=fn)
         return fn
 
     return wrap
@@ -177,6 +191,19 @@ class PredicatePlan:
         values = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         return values.index_select(1, self.columns).clamp(-BOUND, BOUND)
 
+    @property
+    def exact_gradient(self) -> bool:
+        """Every family of the plan has exact derivatives (`PredicateFamily.grad`)."""
+        return all(fam.grad is not None for fam, _ in self.groups)
+
+    def gradient(self, state: KitchenState, agent: str) -> torch.Tensor:
+        """(N, P, 4) the exact derivatives of the (clamped) values by z = (Δp, g'); needs
+        `exact_gradient`. Where a value is clamped at ±`BOUND` its derivative is 0."""
+        parts = [fam.grad(self.library, state, agent, args) for fam, args in self.groups]
+        grads = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        inside = self(state, agent).abs() < BOUND
+        return grads.index_select(1, self.columns) * inside.unsqueeze(-1)
+
 
 class _WithJacobian(torch.autograd.Function):
     """Values (N, P) whose gradient with respect to the action (N, A) is a given Jacobian (N, P, A)."""
@@ -246,13 +273,17 @@ class LazyJacobian(_Deferred):
     """An (N, P, A) Jacobian whose rows are computed when read.
 
     The CBF shield reads the Jacobian only for the environments whose RL action breaks a linearised
-    barrier condition (usually few); `rows` computes just those. Each row is computed on its own, so
-    `rows(ix)` equals the whole tensor's rows `ix`.
+    barrier condition, and only in its barriers' columns; `rows` computes just those. Each entry is
+    computed on its own, so `rows(ix, cols)` equals the whole tensor's entries.
     """
 
-    def rows(self, ix: torch.Tensor) -> torch.Tensor:
-        """(len(ix), P, A) the Jacobian of environments `ix`, a plain tensor."""
-        return self._full.index_select(0, ix) if self._full is not None else self._compute(ix)
+    def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
+        """(len(ix), P, A) the Jacobian of environments `ix`, a plain tensor; with `cols`, (len(ix),
+        len(cols), A): just the derivatives of those predicate columns."""
+        if self._full is not None:
+            out = self._full.index_select(0, ix)
+            return out if cols is None else out.index_select(1, cols)
+        return self._compute(ix, cols)
 
 
 class LazyValues(_Deferred):
@@ -272,15 +303,18 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
     """(N, P) predicate values at a predicted state and (N, P, A) their derivatives by the action.
 
     The state must come from `KitchenState.predict` (its `origin` says how). The Jacobian with respect
-    to z = (Δp, g') (see `Prediction`) is taken by central differences, the plan evaluated on copies of
-    the state with z ± `FD_STEP` along each axis, and chained to the action. The values are exact; the
+    to z = (Δp, g') (see `Prediction`) is exact where every family of the predicates asked for has
+    exact derivatives (`PredicateFamily.grad`: the shield's barriers do), else taken by central
+    differences, the plan evaluated on copies of the state with z ± `FD_STEP` along each axis; it is
+    chained to the action. The values are exact; the
     derivatives are exact for the affine predicates (the safe box, the gripper, each face of `On`) up to
     float32 rounding (≈ 1e-5), within O(FD_STEP²) for the distances, and an average of the one-sided
     slopes within `FD_STEP` of a kink (a min, an |·|).
 
     Both are computed when used: the values are `LazyValues` (the shield reads only its barriers'
     columns), the Jacobian a `LazyJacobian` (the shield reads only the rows of the environments it
-    corrects; 8 plan evaluations per row). Used as tensors, they are computed whole.
+    corrects, in its barriers' columns; 8 evaluations of those predicates per row). Used as tensors,
+    they are computed whole.
     """
     pred: Prediction = state.origin
     base, n, p = pred.base, state.num_envs, len(plan.keys)
@@ -295,31 +329,52 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
         with torch.no_grad():
             return plan(moved_state, agent) if cols is None else plan.subplan(cols)(moved_state, agent)
 
-    def compute_rows(ix: torch.Tensor | None) -> torch.Tensor:
+    # Which of the plan's columns have exact derivatives (the rest are taken by central differences).
+    exact = torch.tensor([FAMILIES[parse_key(k)[0]].grad is not None for k in plan.keys], dtype=torch.bool)
+
+    def compute_rows(ix: torch.Tensor | None, cols: torch.Tensor | None = None) -> torch.Tensor:
         ix = torch.arange(n) if ix is None else ix
+        cols = torch.arange(p) if cols is None else cols
         b = ix.shape[0]
-        jac = torch.zeros(b, p, a_dim, dtype=dtype)
+        jz = torch.zeros(b, len(cols), 4, dtype=dtype)
+        jac = torch.zeros(b, len(cols), a_dim, dtype=dtype)
         if b == 0:
             return jac
+        whole = b == n
+        at_exact = exact.index_select(0, cols)
         with torch.no_grad():
-            whole = b == n
-            sub = base if whole else base.map(lambda x: x.index_select(0, ix))
-            zb = z if whole else z.index_select(0, ix)
-            step = torch.eye(4, dtype=z.dtype) * FD_STEP
-            offsets = torch.cat([step, -step])  # (8, 4), copies offset-major: copy k of row i is k·b + i
-            zs = (zb[None] + offsets[:, None, :]).reshape(8 * b, 4)
-            if b == 1:  # a view, not a copy
-                rep = sub.map(lambda x: x.expand(8, *x.shape[1:]))
-            else:
-                rep = sub.map(lambda x: x.repeat(8, *([1] * (x.dim() - 1))))
-            moved = plan(_moved(rep, agent, zs), agent).reshape(8, b, p)
-            jz = ((moved[:4] - moved[4:]) / (2 * FD_STEP)).permute(1, 2, 0)  # (B, P, 4)
+            if bool(at_exact.any()):  # a few operations on every row beat 8 evaluations on b of them
+                k = torch.nonzero(at_exact).flatten()
+                g = plan.subplan(cols.index_select(0, k)).gradient(moved_state, agent)
+                jz[:, k] = g if whole else g.index_select(0, ix)
+            if not bool(at_exact.all()):
+                k = torch.nonzero(~at_exact).flatten()
+                jz[:, k] = _central_differences(plan.subplan(cols.index_select(0, k)), base, agent, z, ix, whole)
             slope = grip_slope if whole else grip_slope.index_select(0, ix)
             jac[..., :3] = pred.gain * jz[..., :3]
             jac[..., 6] = slope[:, None] * jz[..., 3]
         return jac
 
     return LazyValues((n, p), dtype, compute_columns), LazyJacobian((n, p, a_dim), dtype, compute_rows)
+
+
+def _central_differences(
+    part: PredicatePlan, base: KitchenState, agent: str, z: torch.Tensor, ix: torch.Tensor, whole: bool
+) -> torch.Tensor:
+    """(b, P, 4) the derivatives of `part` by z at rows `ix`: the plan evaluated on 8 copies of those
+    rows with z ± `FD_STEP` along each axis."""
+    b, p = ix.shape[0], len(part.keys)
+    sub = base if whole else base.map(lambda x: x.index_select(0, ix))
+    zb = z if whole else z.index_select(0, ix)
+    step = torch.eye(4, dtype=z.dtype) * FD_STEP
+    offsets = torch.cat([step, -step])  # (8, 4), copies offset-major: copy k of row i is k·b + i
+    zs = (zb[None] + offsets[:, None, :]).reshape(8 * b, 4)
+    if b == 1:  # a view, not a copy
+        rep = sub.map(lambda x: x.expand(8, *x.shape[1:]))
+    else:
+        rep = sub.map(lambda x: x.repeat(8, *([1] * (x.dim() - 1))))
+    moved = part(_moved(rep, agent, zs), agent).reshape(8, b, p)
+    return ((moved[:4] - moved[4:]) / (2 * FD_STEP)).permute(1, 2, 0)
 
 
 def _moved(base: KitchenState, agent: str, z: torch.Tensor) -> KitchenState:
@@ -484,6 +539,66 @@ def away_from_grill(lib, state, agent, args):
 def apart(lib, state, agent, args):
     d = state.eef_pos[agent] - state.eef_pos[_other(agent)]
     return (torch.linalg.vector_norm(d, dim=1) - lib.layout.apart_margin)[:, None]
+
+
+# -- exact derivatives by z = (Δp, g') (the agent's end effector moves, with what it holds) --------------
+def _zeros_grad(state: KitchenState, k: int, dtype: torch.dtype) -> torch.Tensor:
+    return torch.zeros(state.num_envs, k, 4, dtype=dtype)
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    """v / ‖v‖ along the last axis (0 where v = 0)."""
+    norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    return torch.where(norm > 0, v / norm.clamp_min(1e-12), 0.0)
+
+
+@gradient("Reached")
+def _reached_grad(lib, state, agent, args):
+    p = state.eef_pos[agent]
+    targets = torch.stack([_point(lib, state, agent, a[0]) for a in args], dim=1)  # (N, M, 3)
+    g = _zeros_grad(state, len(args), lib.dtype)
+    # radius − ‖t − p‖: the derivative by p is the unit vector towards t; a target the agent holds
+    # moves with its hand (0). The switch and home stay put.
+    idx = lib.constant(("reach-obj", args), lambda: [lib.obj_index.get(a[0], -1) for a in args], torch.long)
+    held = state.attached[agent].index_select(1, idx.clamp(min=0)) * (idx >= 0)
+    g[..., :3] = _unit(targets - p[:, None, :]) * (1.0 - held).unsqueeze(-1)
+    return g
+
+
+@gradient("GripperOpen")
+def _gripper_open_grad(lib, state, agent, args):
+    g = _zeros_grad(state, 1, lib.dtype)
+    g[..., 3] = -1.0
+    return g
+
+
+@gradient("GripperClosed")
+def _gripper_closed_grad(lib, state, agent, args):
+    g = _zeros_grad(state, 1, lib.dtype)
+    g[..., 3] = 1.0
+    return g
+
+
+@gradient("SafeBox")
+def _safe_box_grad(lib, state, agent, args):
+    order = {"xmin": (0, 1.0), "ymin": (1, 1.0), "zmin": (2, 1.0), "xmax": (0, -1.0), "ymax": (1, -1.0), "zmax": (2, -1.0)}  # fmt: skip
+    rows = lib.constant(("box-grad", args), lambda: [[order[a[0]][1] * (k == order[a[0]][0]) for k in range(4)] for a in args])  # fmt: skip
+    return rows.expand(state.num_envs, len(args), 4)
+
+
+@gradient("AwayFromGrill")
+def _away_from_grill_grad(lib, state, agent, args):
+    e = (state.eef_pos[agent] - lib.grill_c) / lib.grill_axes
+    g = _zeros_grad(state, 1, lib.dtype)
+    g[:, 0, :3] = lib.grill_scale * _unit(e) / lib.grill_axes
+    return g
+
+
+@gradient("Apart")
+def _apart_grad(lib, state, agent, args):
+    g = _zeros_grad(state, 1, lib.dtype)
+    g[:, 0, :3] = _unit(state.eef_pos[agent] - state.eef_pos[_other(agent)])
+    return g
 
 
 def observation(library: PredicateLibrary, state: KitchenState, agent: str) -> torch.Tensor:
