@@ -1,22 +1,24 @@
 """cook_serve-v0, path backend: env steps per second at N = 1, 256, 4096, beside the robosuite backend.
 
-Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--robosuite-steps R]``; prints a
-markdown table.
+Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]``;
+prints markdown tables.
 
 Every figure is the whole `SpecCore.step` of both agents with the FSPA reward and the CBF shield on
-(random actions in [−1, 1]), in env steps per second (N environments × steps / seconds); the world's
-own step (the rules and the linear model, no reward, no shield) is timed beside it. The robosuite
-backend (N = 1, one MuJoCo simulation) is measured in the same run, a few dozen steps. Torch runs on one
-thread (the machine is shared).
+(random actions in [−1, 1]), in env steps per second (N environments × steps / seconds), timed after
+`WARMUP` random steps from reset: by then the end effectors have wandered to the edges of their safe
+boxes and the shield corrects a share of the actions (printed beside each figure) close to what it does
+over an episode. The world's own step (the rules and the linear model, no reward, no shield) is timed
+beside it. The robosuite backend (N = 1, one MuJoCo simulation) is measured in the same run, a few dozen
+steps. Torch runs on one thread (the machine is shared).
 
 A second table splits a step at N = 4096 into its parts (the same calls `SpecCore.step` makes, timed one
 by one, both agents summed): the world's step, the predicates at s_{t+1}, the reward and FSPA step, the
 shield's linearisation (`world.linearize`: the kitchen defers the values at the predicted state and
 their Jacobian, so their cost shows in the QP part, which reads only the barriers' columns and the
-corrected rows) and the shield's QP (selecting barriers, the feasibility test of a_rl, the solver for
-the rows that need it). Each part is the median over the steps of this thread's CPU time; "other" is
-the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only`` prints just
-that table.
+corrected rows) and the shield's QP (selecting barriers, the feasibility test of a_rl, one solve for
+both agents' rows that need it). Each part is the median over the steps of this thread's CPU time;
+"other" is the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only``
+prints just that table.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from tltl_bench.envs import make  # noqa: E402
+from tltl_bench.rl.shield import correct_jointly  # noqa: E402
 
 SIZES = (1, 256, 4096)
 WARMUP = 100
@@ -98,13 +101,15 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
 
     for i in range(steps):
         state = world.get_state()
-        executed = {}
+        executed, calls = {}, []
         for a in core.agents:
             rt, act = core.runtimes[a], acts[i % (len(acts) - 1)][a]
             vals_pred, jac = timed(i, "shield linearisation", world.linearize, a, state, act)
-            res = timed(i, "shield QP", rt.filter, core.q[a], act, core.values[a], vals_pred, jac)
-            low = torch.as_tensor(world.action_low[a], dtype=act.dtype)
-            high = torch.as_tensor(world.action_high[a], dtype=act.dtype)
+            calls.append((rt.shield, core.q[a], act, core.values[a], vals_pred, jac))
+        results = timed(i, "shield QP", correct_jointly, calls)  # both agents' QPs in one solve
+        for a, res in zip(core.agents, results):
+            low = torch.as_tensor(world.action_low[a], dtype=res.action.dtype)
+            high = torch.as_tensor(world.action_high[a], dtype=res.action.dtype)
             executed[a] = torch.clamp(res.action, low, high)
         timed(i, "world step", world.step, executed)
         new_state = world.get_state()

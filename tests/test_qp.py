@@ -349,8 +349,9 @@ def _active_set_status(p: dict[str, np.ndarray]) -> torch.Tensor:
     t = {k: torch.as_tensor(v) for k, v in p.items()}
     norm = torch.linalg.vector_norm(t["G"], dim=2, keepdim=True)
     real = torch.ones(t["h"].shape, dtype=torch.bool)
+    G = (t["G"] / norm).permute(1, 2, 0)  # batch-last
     _, status, _ = qp_module._active_set(
-        t["G"] / norm, t["h"] / norm[..., 0], real, t["lb"], t["ub"], t["P_diag"], t["q"], 1e-7, 50
+        G, t["h"] / norm[..., 0], real, t["lb"], t["ub"], t["P_diag"], t["q"], 1e-7, 50
     )
     return status
 

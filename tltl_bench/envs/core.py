@@ -7,7 +7,8 @@ Step of one agent (all N environments at once):
 
 0. at reset the automaton reads s_0 (it takes its first edge on the initial state);
 1. the predicate values at s_t are known from the previous step;
-2. with the shield on, the RL action is corrected so that no trap edge can fire (`CBFShield`);
+2. with the shield on, the RL action is corrected so that no trap edge can fire (`CBFShield`; the
+   agents' QPs of a step are solved in one batch, each shield treating the other robots as static);
 3. the world steps with the executed actions;
 4. the predicate values at s_{t+1} give the Eq. 11 reward for (s_t, q_t) and the FSPA edge q_t → q_{t+1};
 5. the episode terminates at acceptance or at the trap (a violation: without the shield its reward is
@@ -23,7 +24,7 @@ import torch
 
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.runtime import AgentRuntime
-from tltl_bench.rl.shield import ShieldConfig, linearize
+from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
 
 
 class BatchedWorld:
@@ -300,10 +301,13 @@ class SpecCore:
         state = self.world.get_state()
         executed: dict[str, torch.Tensor] = {}
         shield_out = {}
-        for a in self.agents:
-            act = torch.as_tensor(actions[a], dtype=torch.float32).reshape(self.num_envs, -1)
-            rt = self.runtimes[a]
-            if self.shield_on:
+        proposed = {a: torch.as_tensor(actions[a], dtype=torch.float32).reshape(self.num_envs, -1)
+                    for a in self.agents}  # fmt: skip
+        if self.shield_on:
+            # Each agent's shield sees the other robot where it is now; their QPs are solved at once.
+            calls = []
+            for a in self.agents:
+                act = proposed[a]
                 if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
                     vals_pred, jac = self.world.linearize(a, state, act)
                 else:
@@ -313,9 +317,10 @@ class SpecCore:
                         state,
                         act,
                     )
-                res = rt.filter(self.q[a], act, self.values[a], vals_pred, jac)
-                shield_out[a] = res
-                act = res.action
+                calls.append((self.runtimes[a].shield, self.q[a], act, self.values[a], vals_pred, jac))
+            shield_out = dict(zip(self.agents, correct_jointly(calls)))
+        for a in self.agents:
+            act = shield_out[a].action if a in shield_out else proposed[a]
             low = torch.as_tensor(self.world.action_low[a], dtype=act.dtype)
             high = torch.as_tensor(self.world.action_high[a], dtype=act.dtype)
             executed[a] = torch.clamp(act, low, high)

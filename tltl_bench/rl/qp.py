@@ -249,7 +249,8 @@ def solve_batch(
     # NaN anywhere (or ±inf in a real row of G) makes the problem meaningless: flag it, don't raise,
     # since one corrupted environment must not take down a whole vectorised rollout.
     # G is the one big array: it is checked entry by entry only when it has a non-finite entry.
-    G_finite = bool(torch.isfinite(G_w).all())
+    # (A sum is finite iff every entry is, unless it overflows: then the entry by entry check runs.)
+    G_finite = bool(torch.isfinite(G_w.sum()))
     invalid = (
         torch.isnan(lb_w).any(1)
         | torch.isnan(ub_w).any(1)
@@ -293,9 +294,12 @@ def solve_batch(
             G_i, h_i, real_i, lb_i, ub_i, norm_i = (
                 t[idx] for t in (G_w, h_w, real, lb_w, ub_w, row_norm)
             )
-        # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here).
+        # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here). Batch-last
+        # (m, n, B), as the active-set method works: products over the short n axis are then
+        # elementwise passes over contiguous length-B vectors.
         inv = torch.where(real_i, 1.0 / torch.where(real_i, norm_i, 1.0), 0.0)
-        G_n = G_i * inv.unsqueeze(-1)
+        G_t = torch.empty(m, n, G_i.shape[0], dtype=_WORK_DTYPE, device=device)
+        torch.mul(G_i.permute(1, 2, 0), inv.t().unsqueeze(1), out=G_t)
         h_n = torch.where(real_i, h_i * inv, 0.0)
         B = idx.numel()
         x_i = torch.zeros(B, n, dtype=_WORK_DTYPE, device=device)
@@ -303,7 +307,7 @@ def solve_batch(
         certified = torch.zeros(B, dtype=torch.bool, device=device)
         rest = torch.arange(B, device=device)
         if method in ("auto", "active_set"):
-            x_a, status, steps = _active_set(G_n, h_n, real_i, lb_i, ub_i, Pd[idx], q_w[idx], tol, max_iter)
+            x_a, status, steps = _active_set(G_t, h_n, real_i, lb_i, ub_i, Pd[idx], q_w[idx], tol, max_iter)
             iterations = int(steps.max())
             x_i, converged, certified = x_a, status == _OPTIMAL, status == _INFEASIBLE
             # What the active-set method could not settle (near-dependent rows, the iteration limit,
@@ -319,7 +323,7 @@ def solve_batch(
         # within the solver tolerance for a converged problem.
         x_i = x_i.clamp(min=lb_i).clamp(max=ub_i)
         # Accept only points that really satisfy the (row-normalised) constraints.
-        excess = torch.bmm(G_n, x_i.unsqueeze(-1)).squeeze(-1) - h_n - _FEAS_SLACK * tol * (1.0 + h_n.abs())
+        excess = _rows_dot(G_t, x_i.t()).t() - h_n - _FEAS_SLACK * tol * (1.0 + h_n.abs())
         excess = torch.where(real_i, excess, -torch.inf)
         ok = converged & ~certified & ~(excess.amax(1) > 0) & torch.isfinite(x_i).all(1)
         x_sol[idx] = torch.where(ok.unsqueeze(1), x_i, 0.0)
@@ -619,16 +623,16 @@ def _active_set(
     arrays are batch-last, so that every operation is an elementwise pass over contiguous length-B
     vectors, and problems leave the working set as they finish.
 
-    ``G`` (B, m, n) has rows of unit norm (zero where ``real`` is False).
+    ``G`` is batch-last, (m, n, B), with rows of unit norm (zero where ``real`` is False).
 
     Returns:
         ``(x, status, steps)``: ``status`` is ``_OPTIMAL``, ``_INFEASIBLE`` (certified) or
         ``_UNSETTLED`` (the caller's interior-point method takes over), ``steps`` the iterations.
     """
-    B, m, n = G.shape
+    m, n, B = G.shape
     M = m + 2 * n  # the rows of G, then the upper faces x_k ≤ ub_k, then the lower ones −x_k ≤ −lb_k
     dev, dt = G.device, G.dtype
-    Gt = G.permute(1, 2, 0).contiguous()  # (m, n, B)
+    Gt = G
     ht = h.t()
     live = real.t()
     plain = bool((Pd == 1).all()) and not bool(q.any())
@@ -638,8 +642,8 @@ def _active_set(
     else:
         D, c = Pd.sqrt().t(), (q / Pd.sqrt()).t()
         Gt = Gt / D
-        ht = ht + (Gt * c).sum(1)
-        norm = (Gt * Gt).sum(1).sqrt()
+        ht = ht + _rows_dot(Gt, c)
+        norm = _rows_dot(Gt * Gt, torch.ones_like(c)).sqrt()
         live = live & (norm > 0)
         scale = torch.where(live, norm, 1.0)
         Gt, ht = Gt / scale.unsqueeze(1), ht / scale
@@ -683,7 +687,7 @@ def _active_set(
         # The most violated row, where none is being added; none violated: optimal.
         pick = run & (p < 0)
         if bool(pick.any()):
-            viol = torch.cat([(Gt * y).sum(1), y, -y]) - bt_tol + pen[:M]
+            viol = torch.cat([_rows_dot(Gt, y), y, -y]) - bt_tol + pen[:M]
             worst, arg = viol.max(0)
             optimal = pick & ~(worst > 0)
             status = torch.where(optimal, _OPTIMAL, status)
@@ -728,7 +732,7 @@ def _active_set(
         it += 1
         steps = steps + run.long()
         free = ~used
-        na = (N * a_p).sum(1)  # (slots, B): each active row · ã_p
+        na = _rows_dot(N, a_p)  # (slots, B): each active row · ã_p
         r, ok = _spd_solve(gram, na)
         z = a_p - (r.unsqueeze(1) * N).sum(0)
         zz = (z * z).sum(0)
@@ -789,6 +793,15 @@ def _active_set(
     status_out = torch.where(status_out == _RUNNING, _UNSETTLED, status_out)
     x = y_out if plain else (y_out - c) / D
     return x.t().contiguous(), status_out, steps_out
+
+
+def _rows_dot(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(k, B) the products of batch-last rows R (k, n, B) with vectors v (n, B): a sum of n
+    elementwise products (a reduction over a short middle axis is several times slower on CPU)."""
+    out = R[:, 0] * v[0]
+    for i in range(1, R.shape[1]):
+        out = out + R[:, i] * v[i]
+    return out
 
 
 def _spd_solve(M: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

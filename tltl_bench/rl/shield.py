@@ -294,6 +294,10 @@ class CBFShield:
             values_pred: (N, P) predicate values at ŝ, the state predicted under a_rl.
             jac_pred: (N, P, A) their gradients with respect to the action at ŝ.
         """
+        return correct_jointly([(self, q, action, values_t, values_pred, jac_pred)])[0]
+
+    def _pose(self, q, action, values_t, values_pred, jac_pred) -> _Posed:
+        """The QPs of the rows whose RL action breaks a linearised barrier condition (or its bounds)."""
         cfg = self.config
         n, a_dim = action.shape
         dims = self._dims.get(a_dim)
@@ -335,9 +339,8 @@ class CBFShield:
             cbf_min = torch.where(sel, h_t, torch.inf).amin(dim=1)
             h_show, _ = self._layout(h_t, sel, pos, torch.nan, with_mask=False)
             sel_rows = lambda ix: sel.index_select(0, ix)  # noqa: E731
-        correction = torch.zeros_like(action)
-        fallback = torch.zeros(n, dtype=torch.bool, device=action.device)
-        ix = torch.nonzero(need).flatten()
+        posed = _Posed(self, action, dims, h_show, cbf_min, torch.nonzero(need).flatten())
+        ix = posed.ix
         if len(ix):
             # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
             # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows, and in
@@ -348,23 +351,27 @@ class CBFShield:
                 rows, sub = jac_pred.rows(ix), cols.index_select(0, ix)
             else:
                 rows, sub = jac_pred.index_select(0, ix), cols.index_select(0, ix)
+            # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
+            # product broadcast over the short last axis is very slow on CPU).
             jac = rows.index_select(2, dims)
-            jac = (
-                jac.gather(1, sub[..., None].expand(-1, -1, len(dims))) * sign.index_select(0, ix)[..., None]
-            )
-            lb_i, ub_i, sel_i = lb.index_select(0, ix), ub.index_select(0, ix), sel_rows(ix)
-            hold = (-a_sub.index_select(0, ix)).clamp(lb_i, ub_i)
-            G, h = -jac, torch.nan_to_num(rhs.index_select(0, ix), nan=0.0)
-            if len(ix) < cfg.piqp_below:
-                x, ok = _solve_each(G, h, lb_i, ub_i, sel_i, hold)
-            else:
-                res = solve_batch(G, h, lb_i, ub_i, mask=sel_i, fallback=hold)
-                x, ok = res.x, res.feasible
-            corr = torch.zeros_like(a_sub)
-            corr[ix] = x.to(dtype)
+            flip = (sign.index_select(0, ix) < 0).long() * jac.shape[1]
+            jac = torch.cat([jac, -jac], dim=1).gather(1, (sub + flip)[..., None].expand(-1, -1, len(dims)))
+            posed.lb, posed.ub, posed.sel = lb.index_select(0, ix), ub.index_select(0, ix), sel_rows(ix)
+            posed.hold = (-a_sub.index_select(0, ix)).clamp(posed.lb, posed.ub)
+            posed.G, posed.h = -jac, torch.nan_to_num(rhs.index_select(0, ix), nan=0.0)
+        return posed
+
+    def _finish(self, posed: _Posed, x: torch.Tensor | None, ok: torch.Tensor | None) -> ShieldResult:
+        """The shield's result from the solutions x (and their feasibility) of the posed rows."""
+        action, dims, ix = posed.action, posed.dims, posed.ix
+        n = action.shape[0]
+        correction = torch.zeros_like(action)
+        fallback = torch.zeros(n, dtype=torch.bool, device=action.device)
+        if len(ix):
+            corr = torch.zeros(n, len(dims), dtype=action.dtype, device=action.device)
+            corr[ix] = x.to(action.dtype)
             fallback[ix] = ~ok
             correction[:, dims] = corr
-        if len(ix):
             norm = torch.linalg.vector_norm(correction, dim=1)
         else:
             norm = torch.zeros(n, dtype=correction.dtype, device=action.device)
@@ -372,11 +379,78 @@ class CBFShield:
             action=action + correction,
             correction=correction,
             correction_norm=norm,
-            cbf_values=h_show,
-            cbf_min=cbf_min,
+            cbf_values=posed.h_show,
+            cbf_min=posed.cbf_min,
             intervened=norm > 1e-7,
             fallback=fallback,
         )
+
+
+@dataclass
+class _Posed:
+    """One shield's QPs of a step: the rows `ix` that need a correction and their data (G ā ≤ h,
+    lb ≤ ā ≤ ub on the shielded dimensions, `sel` the real rows of G, `hold` the fallback)."""
+
+    shield: CBFShield
+    action: torch.Tensor
+    dims: torch.Tensor
+    h_show: object
+    cbf_min: torch.Tensor
+    ix: torch.Tensor
+    G: torch.Tensor | None = None
+    h: torch.Tensor | None = None
+    lb: torch.Tensor | None = None
+    ub: torch.Tensor | None = None
+    sel: torch.Tensor | None = None
+    hold: torch.Tensor | None = None
+
+
+def correct_jointly(calls) -> list[ShieldResult]:
+    """Several shields' corrections of one step (one per agent) with one QP solve for all their rows.
+
+    `calls` holds ``(shield, q, action, values_t, values_pred, jac_pred)`` tuples, the arguments of
+    `CBFShield.correct`; the results are the same as separate calls give (to the solver's tolerance),
+    but the batched solver's fixed cost is paid once. When fewer rows than the smallest ``piqp_below``
+    of the shields need a correction, each goes to piqp directly.
+    """
+    posed = [sh._pose(*args) for sh, *args in calls]
+    todo = [p for p in posed if len(p.ix)]
+    out: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    if todo:
+        total = sum(len(p.ix) for p in todo)
+        if total < min(p.shield.config.piqp_below for p in todo):
+            for p in todo:
+                out[id(p)] = _solve_each(p.G, p.h, p.lb, p.ub, p.sel, p.hold)
+        else:
+            # One batch per number of shielded dimensions; rows of G padded to the widest (masked out).
+            groups: dict[int, list[_Posed]] = {}
+            for p in todo:
+                groups.setdefault(p.G.shape[2], []).append(p)
+            for group in groups.values():
+                width = max(p.G.shape[1] for p in group)
+
+                def pad(t: torch.Tensor, fill) -> torch.Tensor:
+                    extra = width - t.shape[1]
+                    if extra == 0:
+                        return t
+                    shape = (t.shape[0], extra, *t.shape[2:])
+                    return torch.cat([t, torch.full(shape, fill, dtype=t.dtype, device=t.device)], dim=1)
+
+                cat = lambda ts: ts[0] if len(ts) == 1 else torch.cat(ts)  # noqa: E731
+                res = solve_batch(
+                    cat([pad(p.G, 0.0) for p in group]),
+                    cat([pad(p.h, 0.0) for p in group]),
+                    cat([p.lb for p in group]),
+                    cat([p.ub for p in group]),
+                    mask=cat([pad(p.sel, False) for p in group]),
+                    fallback=cat([p.hold for p in group]),
+                )
+                start = 0
+                for p in group:
+                    stop = start + len(p.ix)
+                    out[id(p)] = res.x[start:stop], res.feasible[start:stop]
+                    start = stop
+    return [p.shield._finish(p, *out.get(id(p), (None, None))) for p in posed]
 
 
 def _solve_each(G, h, lb, ub, mask, hold, tol: float = 1e-6):

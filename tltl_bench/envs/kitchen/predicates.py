@@ -201,8 +201,9 @@ class PredicatePlan:
         `exact_gradient`. Where a value is clamped at ±`BOUND` its derivative is 0."""
         parts = [fam.grad(self.library, state, agent, args) for fam, args in self.groups]
         grads = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        grads = grads.index_select(1, self.columns)
         inside = self(state, agent).abs() < BOUND
-        return grads.index_select(1, self.columns) * inside.unsqueeze(-1)
+        return grads if bool(inside.all()) else grads * inside.unsqueeze(-1)
 
 
 class _WithJacobian(torch.autograd.Function):
@@ -343,7 +344,10 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
         whole = b == n
         at_exact = exact.index_select(0, cols)
         with torch.no_grad():
-            if bool(at_exact.any()):  # a few operations on every row beat 8 evaluations on b of them
+            if bool(at_exact.all()):  # a few operations on every row beat 8 evaluations on b of them
+                g = plan.subplan(cols).gradient(moved_state, agent)
+                jz = g if whole else g.index_select(0, ix)
+            elif bool(at_exact.any()):
                 k = torch.nonzero(at_exact).flatten()
                 g = plan.subplan(cols.index_select(0, k)).gradient(moved_state, agent)
                 jz[:, k] = g if whole else g.index_select(0, ix)
