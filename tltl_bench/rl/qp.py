@@ -291,9 +291,7 @@ def solve_batch(
         if idx.numel() == N:  # the usual case: no copies
             G_i, h_i, real_i, lb_i, ub_i, norm_i = G_w, h_w, real, lb_w, ub_w, row_norm
         else:
-            G_i, h_i, real_i, lb_i, ub_i, norm_i = (
-                t[idx] for t in (G_w, h_w, real, lb_w, ub_w, row_norm)
-            )
+            G_i, h_i, real_i, lb_i, ub_i, norm_i = (t[idx] for t in (G_w, h_w, real, lb_w, ub_w, row_norm))
         # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here). Batch-last
         # (m, n, B), as the active-set method works: products over the short n axis are then
         # elementwise passes over contiguous length-B vectors.
@@ -819,20 +817,20 @@ def _spd_solve(M: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.
         L[j][j] = d.clamp_min(torch.finfo(M.dtype).tiny).sqrt()
         for i in range(j + 1, k):
             v = M[i, j]
-            for l in range(j):
-                v = v - L[i][l] * L[j][l]
+            for c in range(j):
+                v = v - L[i][c] * L[j][c]
             L[i][j] = v / L[j][j]
     u: list[torch.Tensor] = []
     for i in range(k):
         v = rhs[i]
-        for l in range(i):
-            v = v - L[i][l] * u[l]
+        for c in range(i):
+            v = v - L[i][c] * u[c]
         u.append(v / L[i][i])
     x: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
     for i in reversed(range(k)):
         v = u[i]
-        for l in range(i + 1, k):
-            v = v - L[l][i] * x[l]
+        for c in range(i + 1, k):
+            v = v - L[c][i] * x[c]
         x[i] = v / L[i][i]
     return torch.stack(x), ok
 

@@ -299,7 +299,7 @@ class CBFShield:
     def _pose(self, q, action, values_t, values_pred, jac_pred) -> _Posed:
         """The QPs of the rows whose RL action breaks a linearised barrier condition (or its bounds)."""
         cfg = self.config
-        n, a_dim = action.shape
+        a_dim = action.shape[1]
         dims = self._dims.get(a_dim)
         if dims is None:
             dims = torch.arange(a_dim) if cfg.dims is None else torch.as_tensor(cfg.dims, dtype=torch.long)
@@ -429,7 +429,7 @@ def correct_jointly(calls) -> list[ShieldResult]:
             for group in groups.values():
                 width = max(p.G.shape[1] for p in group)
 
-                def pad(t: torch.Tensor, fill) -> torch.Tensor:
+                def pad(t: torch.Tensor, fill, width: int = width) -> torch.Tensor:
                     extra = width - t.shape[1]
                     if extra == 0:
                         return t

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -103,9 +104,15 @@ _PLATES = (_RED, _BLUE, _GREEN)
 
 
 def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
+    """Hamilton product of (..., 4) quaternions (w, x, y, z).
+
+    The components are first made contiguous rows (the ``unbind`` of a (..., 4) tensor gives stride-4
+    columns, on which torch's CPU kernels run several times slower): the same written-out formula, so
+    the same result to the bit, at a fraction of the cost for large batches.
+    """
+    a, b = torch.broadcast_tensors(a, b)
+    aw, ax, ay, az = a.movedim(-1, 0).contiguous()
+    bw, bx, by, bz = b.movedim(-1, 0).contiguous()
     return torch.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -155,6 +162,7 @@ class PathKitchenWorld(BatchedWorld):
         self.homes = {a: np.array(HOMES[a]) for a in AGENTS}
         self.library = PredicateLibrary(lay, self.homes)
         self.dynamics = load_dynamics()
+        self._constants_key = None  # see `_dynamics_constants`
         self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
         self.plans = {a: self.library.plan(self.predicate_keys[a]) for a in AGENTS}
         self.actionable = {a: {k: is_actionable(k) for k in self.predicate_keys[a]} for a in AGENTS}
@@ -313,54 +321,90 @@ class PathKitchenWorld(BatchedWorld):
 
     # -- step ----------------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, torch.Tensor]) -> None:
+        """Advance every environment one step (the rules of the module docstring).
+
+        Why it is written the way it is: at N in the thousands a step costs per tensor op more than per
+        element, and most rules concern a few rows per step (a gripper crosses ½ in ~1 % of the
+        environments, objects are attached in a few, the customer arrives once per episode). So the two
+        agents' end-effector models run as one (2, N, ...) pass, and the rules run on the rows they
+        concern (`torch.nonzero`, compute, `index_copy` back) or are skipped. Every row still computes
+        exactly what the dense formulas give it (the rows a rule leaves out would get ``x + 0`` or
+        ``where(False, ·, x)``), so the results are the same to the bit. Tensors of the old state are
+        never written in place (callers keep states): the object poses, which some rule changes in a few
+        rows nearly every step, are copied once and then written in place.
+        """
         lay, s, n = self.layout, self._state, self.num_envs
-        act = {
-            a: torch.as_tensor(actions[a], dtype=torch.float32)
-            .reshape(n, -1)[:, :ACTION_DIM]
-            .clamp(-1.0, 1.0)
-            for a in AGENTS
-        }
-        grip, held, attached = dict(s.gripper), dict(s.held), dict(s.attached)
-        obj_pos, obj_quat = s.obj_pos, s.obj_quat
+        act = torch.stack(
+            [torch.as_tensor(actions[a], dtype=torch.float32).reshape(n, -1)[:, :ACTION_DIM] for a in AGENTS]
+        ).clamp(-1.0, 1.0)  # (2, N, A)
+        # the gripper, then rule 1: grasps, the switch and releases act before the move (Jaco's first)
+        g0 = torch.stack([s.gripper[a] for a in AGENTS])
+        g1 = torch.clamp(g0 + lay.gripper_rate * act[..., 6], 0.0, 1.0)
+        # closing with a full hand does nothing: only empty hands grasp or toggle
+        closing = (g0 < 0.5) & (g1 >= 0.5) & (torch.stack([s.held[a] for a in AGENTS]) < 0)
+        opening = (g1 < 0.5) & (g0 >= 0.5)
+        any_opening = opening.any(dim=1).tolist()
+        grip, held, attached = dict(zip(AGENTS, g1)), dict(s.held), dict(s.attached)
+        carrying = {}  # per agent, (N,) where its hand moves objects (its attached row is nonzero)
+        obj_pos, obj_quat = s.obj_pos.clone(), s.obj_quat.clone()
         target = self._switch_target
-        for a in AGENTS:  # the gripper, then rule 1: grasps, the switch and releases act before the move
-            g0 = grip[a]
-            g1 = torch.clamp(g0 + lay.gripper_rate * act[a][:, 6], 0.0, 1.0)
-            grip[a] = g1
-            closing = (g0 < 0.5) & (g1 >= 0.5)
-            opening = (g1 < 0.5) & (g0 >= 0.5)
-            if bool(closing.any()):
-                held[a], attached[a], target = self._close(a, s, closing, held, attached, target)
-            if bool(opening.any()):  # the held object (and what its plate carries) comes to rest
-                obj_pos = self._settle(obj_pos, attached, a, opening)
-                keep = ~opening
+        # the environments where some hand closes, and the old state there (both grasps read it)
+        cand = torch.nonzero(closing.any(dim=0)).flatten()
+        before = s.map(lambda v: v.index_select(0, cand)) if len(cand) else None
+        for i, a in enumerate(AGENTS):
+            carry = attached[a].any(dim=1)
+            if len(cand):
+                held[a], attached[a], target = self._close(
+                    a, before, cand, closing[i].index_select(0, cand), held, attached, target
+                )
+                carry = carry.index_copy(0, cand, attached[a].index_select(0, cand).any(dim=1))
+            if any_opening[i]:  # the held object (and what its plate carries) comes to rest
+                rows = torch.nonzero(opening[i] & carry).flatten()
+                if len(rows):
+                    self._settle(obj_pos, attached, a, rows)
+                keep = ~opening[i]
                 held[a] = torch.where(keep, held[a], torch.full_like(held[a], -1))
                 attached[a] = attached[a] * keep[:, None]
-        # the linear end-effector model (exactly `KitchenState.predict`); attached objects follow
-        eef_pos, eef_vel, eef_quat = dict(s.eef_pos), dict(s.eef_vel), dict(s.eef_quat)
-        for a in AGENTS:
-            d = self.dynamics[a]
-            delta = d.damping * d.dt * s.eef_vel[a] + d.gain * act[a][:, :3]
-            eef_pos[a] = s.eef_pos[a] + delta
-            eef_vel[a] = delta / d.dt
-            obj_pos = obj_pos + attached[a][..., None] * delta[:, None, :]
-            dtheta = d.damping * d.dt * self._ang_vel[a] + ROT_SCALE * d.gain * act[a][:, 3:6]
-            self._ang_vel[a] = dtheta / d.dt
-            rot = _rotation_quat(dtheta)
-            eef_quat[a] = torch.nn.functional.normalize(_quat_mul(rot, s.eef_quat[a]), dim=-1)
-            turned = torch.nn.functional.normalize(_quat_mul(rot[:, None, :], obj_quat), dim=-1)
-            obj_quat = torch.where(attached[a][..., None] > 0, turned, obj_quat)
+                carry = carry & keep
+            carrying[a] = carry
+        # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
+        carry_over, gain, rot_gain, dt = self._dynamics_constants()
+        delta = carry_over * torch.stack([s.eef_vel[a] for a in AGENTS]) + gain * act[..., :3]
+        eef_pos = torch.stack([s.eef_pos[a] for a in AGENTS]) + delta
+        eef_vel = delta / dt
+        dtheta = carry_over * torch.stack([self._ang_vel[a] for a in AGENTS]) + rot_gain * act[..., 3:6]
+        ang_vel = dtheta / dt
+        rot = _rotation_quat(dtheta)
+        eef_quat = torch.nn.functional.normalize(
+            _quat_mul(rot, torch.stack([s.eef_quat[a] for a in AGENTS])), dim=-1
+        )
+        self._ang_vel = dict(zip(AGENTS, ang_vel))
+        for i, a in enumerate(AGENTS):  # attached objects follow, in the environments where there are some
+            rows = torch.nonzero(carrying[a]).flatten()
+            if len(rows):
+                att = attached[a].index_select(0, rows)
+                pos = (
+                    obj_pos.index_select(0, rows)
+                    + att[..., None] * delta[i].index_select(0, rows)[:, None, :]
+                )
+                obj_pos.index_copy_(0, rows, pos)
+                quat = obj_quat.index_select(0, rows)
+                turned = torch.nn.functional.normalize(
+                    _quat_mul(rot[i].index_select(0, rows)[:, None, :], quat), dim=-1
+                )
+                obj_quat.index_copy_(0, rows, torch.where(att[..., None] > 0, turned, quat))
         # the switch: the dial turns towards its target, π/6 per step
         angle = s.switch_angle + (target - s.switch_angle).clamp(-SWITCH_RATE, SWITCH_RATE)
         t = s.t + 1
-        arrived = t == s.customer_time  # rule 8: the customer puts the green plate down
-        green = torch.cat([self._customer_spot, torch.full((n, 1), lay.plate_z)], dim=1)
-        obj_pos = obj_pos.clone()
-        obj_pos[:, _GREEN] = torch.where(arrived[:, None], green, obj_pos[:, _GREEN])
+        rows = torch.nonzero(t == s.customer_time).flatten()  # rule 8: the customer puts the green plate down
+        if len(rows):
+            spot = self._customer_spot.index_select(0, rows)
+            green = torch.cat([spot, torch.full((len(rows), 1), lay.plate_z)], dim=1)
+            obj_pos[rows, _GREEN] = green
         new = KitchenState(
-            eef_pos=eef_pos,
-            eef_quat=eef_quat,
-            eef_vel=eef_vel,
+            eef_pos=dict(zip(AGENTS, eef_pos)),
+            eef_quat=dict(zip(AGENTS, eef_quat)),
+            eef_vel=dict(zip(AGENTS, eef_vel)),
             gripper=grip,
             attached=attached,
             held=held,
@@ -375,24 +419,64 @@ class PathKitchenWorld(BatchedWorld):
             customer_time=s.customer_time,
             t=t,
         )
-        rules = self._rules(new, "jaco")
-        on_grill, on_bun, over = rules[:, 0] > 0, rules[:, 1] > 0, rules[:, 2] > 0
+        # rules 5-7 on the state after the move: the sausage cooks, the ketchup flows, the hot dog is done
         free_sausage = (attached["jaco"][:, _SAUSAGE] == 0) & (attached["baxter"][:, _SAUSAGE] == 0)
-        cook = s.cook_time + (free_sausage & on_grill & (angle > lay.switch_threshold)).float()
+        heating = free_sausage & (angle > lay.switch_threshold)
         ketchup_held = held["jaco"] == _KETCHUP
-        squeeze = ketchup_held & over & (self._tilt(obj_quat) >= self.ketchup_tilt)
-        ketchup = s.ketchup_time + squeeze.float()
+        on_grill, on_bun, flowing = self._rule_predicates(new, heating, ketchup_held, held["jaco"])
+        cook = s.cook_time + (heating & on_grill).float()
+        ketchup = s.ketchup_time + (ketchup_held & flowing).float()
         done = (cook >= lay.cook_steps) & (ketchup >= lay.ketchup_steps) & on_bun & (held["jaco"] != _SAUSAGE)
         ready = torch.maximum(s.hotdog_ready, done.float())
         self._switch_target = target
-        self._state = KitchenState(
-            **{
-                **{f: getattr(new, f) for f in new.__dataclass_fields__ if f != "origin"},
-                "cook_time": cook,
-                "ketchup_time": ketchup,
-                "hotdog_ready": ready,
-            }
+        self._state = replace(new, cook_time=cook, ketchup_time=ketchup, hotdog_ready=ready)
+
+    def _dynamics_constants(self) -> tuple[torch.Tensor, ...]:
+        """(2, 1, 1) per agent: damping·dt, gain, ROT_SCALE·gain and dt, for the two agents' model as one
+        pass. float32, as the scalars of the per-agent formulas become in the multiply, so the results
+        are those formulas' to the bit; remade if `dynamics` changes."""
+        ds = [self.dynamics[a] for a in AGENTS]
+        key = tuple((d.damping, d.dt, d.gain) for d in ds)
+        if self._constants_key != key:
+            col = lambda v: torch.tensor(v, dtype=torch.float32).view(-1, 1, 1)  # noqa: E731
+            self._constants = (
+                col([d.damping * d.dt for d in ds]),
+                col([d.gain for d in ds]),
+                col([ROT_SCALE * d.gain for d in ds]),
+                col([d.dt for d in ds]),
+            )
+            self._constants_key = key
+        return self._constants
+
+    def _rule_predicates(self, new, heating, ketchup_held, held_jaco):
+        """(N,) booleans On(sausage, grill), On(sausage, bun) and "ketchup flows" (Over(ketchup, bun) with
+        the bottle tilted enough), each evaluated where it can matter and False elsewhere.
+
+        The cooking count needs the first where the grill heats a free sausage, the ketchup count the
+        third where Jaco holds the bottle, and the hot dog the second where both counts can reach their
+        totals this step (and it is not done yet, nor the sausage in hand). That is usually a small part
+        of the batch, and the predicate plan on a few rows costs a fraction of the plan on all N.
+        """
+        lay, n = self.layout, self.num_envs
+        finishing = (
+            (new.cook_time + 1 >= lay.cook_steps)
+            & (new.ketchup_time + 1 >= lay.ketchup_steps)
+            & (held_jaco != _SAUSAGE)
+            & (new.hotdog_ready < 1)
         )
+        rows = torch.nonzero(heating | ketchup_held | finishing).flatten()
+        if len(rows) > n // 2:  # most of the batch: the plan on all rows is cheaper than indexing
+            rules = self._rules(new, "jaco")
+            tilted = self._tilt(new.obj_quat) >= self.ketchup_tilt
+            return rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted
+        none = torch.zeros(n, dtype=torch.bool)
+        if len(rows) == 0:
+            return none, none, none
+        sub = new.map(lambda v: v.index_select(0, rows))
+        rules = self._rules(sub, "jaco")
+        tilted = self._tilt(sub.obj_quat) >= self.ketchup_tilt
+        values = (rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted)
+        return tuple(none.index_copy(0, rows, v) for v in values)
 
     @staticmethod
     def _tilt(obj_quat: torch.Tensor) -> torch.Tensor:
@@ -400,74 +484,88 @@ class PathKitchenWorld(BatchedWorld):
         cos = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)
         return torch.acos(cos.clamp(-1.0, 1.0))
 
-    def _close(self, agent, s, closing, held, attached, target):
-        """Rule 1, 3 and 4: the gripper closed; grasp the nearest available object within reach, or toggle
-        the switch. Returns the agent's new held index, attached mask and the switch target."""
+    def _close(self, agent, before, rows, closing, held, attached, target):
+        """Rule 1, 3 and 4 in the environments `rows` (`before`: the old state there); where `agent`'s
+        empty hand closes (`closing`, on those rows), grasp the nearest available object within reach or
+        toggle the switch. Returns the agent's new held index, attached mask and the switch target, all
+        (N, ...): only `rows` are computed, the others are copied."""
         lay = self.layout
-        n = self.num_envs
         other = AGENTS[1 - AGENTS.index(agent)]
-        dist = lay.reach_radius - self._reach[agent](s, agent)  # (N, M) distances to the grasp points
-        objs = self._reach_obj[agent]  # (M,) object index, −1 for the switch
-        taken = attached[other][:, objs.clamp(min=0)] > 0  # held by the other agent (or on its plate)
+        att, att_other = attached[agent].index_select(0, rows), attached[other].index_select(0, rows)
+        dist = lay.reach_radius - self._reach[agent](before, agent)  # (M, R) distances to the grasp points
+        objs = self._reach_obj[agent]  # (R,) object index, −1 for the switch
+        taken = att_other[:, objs.clamp(min=0)] > 0  # held by the other agent (or on its plate)
         taken = taken & (objs >= 0)[None]
         ok = (dist <= lay.grasp_radius) & ~taken
         best = torch.where(ok, dist, torch.full_like(dist, math.inf)).argmin(dim=1)
-        act = closing & (held[agent] < 0) & ok.gather(1, best[:, None])[:, 0]
-        choice = objs[best]  # (N,)
+        act = closing & ok.gather(1, best[:, None])[:, 0]
+        choice = objs[best]  # (M,)
         toggle = act & (choice < 0)
         on = lay.switch_on_angle
-        target = torch.where(toggle, torch.where(target > 0, 0.0, on), target)
+        tgt = target.index_select(0, rows)
+        tgt = torch.where(toggle, torch.where(tgt > 0, 0.0, on), tgt)
         grasp = act & (choice >= 0)
         k = choice.clamp(min=0)
-        new_held = torch.where(grasp, k, held[agent])
-        new_att = attached[agent].clone()
-        new_att[torch.arange(n), k] = torch.where(grasp, 1.0, new_att[torch.arange(n), k])
-        # rule 3: a grasped red plate carries the bun (if on it) and the sausage (if on the bun or plate)
-        plate = s.obj_pos[:, _RED]
-        for obj in (_BUN, _SAUSAGE):
-            q = s.obj_pos[:, obj]
-            on_plate = (torch.linalg.vector_norm(q[:, :2] - plate[:, :2], dim=1) < lay.plate_radius) & (
-                (q[:, 2] - plate[:, 2] > 0.0) & (q[:, 2] - plate[:, 2] < 0.08)
-            )
-            free = (attached[other][:, obj] == 0) & (attached[agent][:, obj] == 0)
-            carry = grasp & (k == _RED) & on_plate & free
-            new_att[:, obj] = torch.where(carry, 1.0, new_att[:, obj])
-        return new_held, new_att, target
+        new_held = torch.where(grasp, k, held[agent].index_select(0, rows))
+        # the grasped object, and (rule 3) what a grasped red plate carries: the bun (if on it) and the
+        # sausage (if on the bun or the plate), both tested at once
+        take = grasp[:, None] & (torch.arange(len(OBJECTS)) == k[:, None])
+        carried = torch.tensor([_BUN, _SAUSAGE])
+        plate = before.obj_pos[:, _RED, None]  # (M, 1, 3)
+        q = before.obj_pos.index_select(1, carried)  # (M, 2, 3)
+        dz = q[..., 2] - plate[..., 2]
+        on_plate = (torch.linalg.vector_norm(q[..., :2] - plate[..., :2], dim=-1) < lay.plate_radius) & (
+            (dz > 0.0) & (dz < 0.08)
+        )
+        free = (att_other.index_select(1, carried) == 0) & (att.index_select(1, carried) == 0)
+        take[:, carried] |= (grasp & (k == _RED))[:, None] & on_plate & free
+        new_att = torch.where(take, 1.0, att)
+        return (
+            held[agent].index_copy(0, rows, new_held),
+            attached[agent].index_copy(0, rows, new_att),
+            target.index_copy(0, rows, tgt),
+        )
 
-    def _settle(self, obj_pos, attached, agent, opening):
-        """The object `agent` releases, and what moves with it, comes to rest on the surface below it."""
+    def _settle(self, obj_pos, attached, agent, rows):
+        """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
+        on the surface below it (computed on those rows only; writes those rows of `obj_pos`). The
+        candidate supports (the grill's hot plate, the three plates, the bun for the sausage only) are
+        tested at once: the highest usable top wins, as in a sequence of maxima."""
         lay = self.layout
-        att = attached[agent]
+        other = AGENTS[1 - AGENTS.index(agent)]
+        pos = obj_pos.index_select(0, rows)
+        att = attached[agent].index_select(0, rows)
         # the held object: the red plate if attached (it carries the others), else the one attached
         held = att.argmax(dim=1)
         held = torch.where(att[:, _RED] > 0, torch.full_like(held, _RED), held)
-        n = obj_pos.shape[0]
-        rows = torch.arange(n)
-        p = obj_pos[rows, held]  # (N, 3)
+        m = len(rows)
+        p = pos[torch.arange(m), held]  # (M, 3)
         bottom = p[:, 2] - self._half_z[held]
-        other = AGENTS[1 - AGENTS.index(agent)]
-        busy = (att + attached[other]) > 0  # moving objects support nothing
-        support = torch.full((n,), lay.table_top)
+        busy = (att + attached[other].index_select(0, rows)) > 0  # moving objects support nothing
+        support = torch.full((m,), lay.table_top)
         # the grill's hot plate
         in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
         support = torch.where(in_grill, torch.maximum(support, torch.tensor(lay.grill_top)), support)
         # the plates, and the bun (for the sausage only)
         tol = 0.02
-        for k in (*_PLATES, _BUN):
-            q = obj_pos[:, k]
-            top = q[:, 2] + self._half_z[k]
-            if k == _BUN:
-                inside = ((p[:, :2] - q[:, :2]).abs() <= torch.tensor(lay.bun_half[:2])).all(dim=1)
-                inside = inside & (held == _SAUSAGE)
-            else:
-                inside = torch.linalg.vector_norm(p[:, :2] - q[:, :2], dim=1) <= lay.plate_radius
-            usable = inside & ~busy[:, k] & (held != k) & (top <= bottom + tol)
-            support = torch.where(usable, torch.maximum(support, top), support)
+        surfaces = torch.tensor([*_PLATES, _BUN])
+        q = pos.index_select(1, surfaces)  # (M, 4, 3)
+        top = q[..., 2] + self._half_z[surfaces]
+        d = p[:, None, :2] - q[..., :2]
+        on_plate = torch.linalg.vector_norm(d[:, :3], dim=-1) <= lay.plate_radius
+        on_bun = (d[:, 3].abs() <= torch.tensor(lay.bun_half[:2])).all(dim=1) & (held == _SAUSAGE)
+        inside = torch.cat([on_plate, on_bun[:, None]], dim=1)
+        usable = (
+            inside
+            & ~busy.index_select(1, surfaces)
+            & (held[:, None] != surfaces)
+            & (top <= (bottom + tol)[:, None])
+        )
+        highest = torch.where(usable, top, -math.inf).amax(dim=1)
+        support = torch.maximum(support, highest)
         dz = support + self._half_z[held] - p[:, 2]
-        dz = torch.where(opening, dz, torch.zeros_like(dz))
-        out = obj_pos.clone()
-        out[..., 2] = out[..., 2] + att * dz[:, None]
-        return out
+        pos[..., 2] = pos[..., 2] + att * dz[:, None]
+        obj_pos.index_copy_(0, rows, pos)
 
     # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
     def snapshot(self) -> dict[str, torch.Tensor]:

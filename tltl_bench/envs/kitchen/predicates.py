@@ -353,7 +353,9 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
                 jz[:, k] = g if whole else g.index_select(0, ix)
             if not bool(at_exact.all()):
                 k = torch.nonzero(~at_exact).flatten()
-                jz[:, k] = _central_differences(plan.subplan(cols.index_select(0, k)), base, agent, z, ix, whole)
+                jz[:, k] = _central_differences(
+                    plan.subplan(cols.index_select(0, k)), base, agent, z, ix, whole
+                )
             slope = grip_slope if whole else grip_slope.index_select(0, ix)
             jac[..., :3] = pred.gain * jz[..., :3]
             jac[..., 6] = slope[:, None] * jz[..., 3]
