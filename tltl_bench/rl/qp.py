@@ -22,6 +22,7 @@ so it can be used without the simulators.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,16 +79,25 @@ class QPResult:
         feasible: ``(N,)`` bool, ``True`` where the solver converged (primal and dual residuals
             and the complementarity of every row below ``tol``) to a point that satisfies the
             constraints to within ``10 tol`` (relative to the scale of ``h`` and the box).
-        iterations: number of interior-point iterations run for the batch (the slowest problem's
-            count; 0 when no problem needed the iterative solver).
+        iterations: number of iterations run for the batch (the slowest problem's count, of both
+            methods where both ran; 0 when no problem needed an iterative solver).
         max_violation: ``(N,)`` ``max(Gx - h, lb - x, x - ub, 0)`` over real rows at the returned
-            ``x`` (``inf`` for problems whose data contain NaN).
+            ``x`` (``inf`` for problems whose data contain NaN); computed when first read.
     """
 
     x: torch.Tensor
     feasible: torch.Tensor
     iterations: int
-    max_violation: torch.Tensor
+    max_violation: torch.Tensor | Callable[[], torch.Tensor]
+
+    def __getattribute__(self, name: str):
+        # `max_violation` may be given as a function: a caller that does not read it (the shield)
+        # does not pay for it.
+        value = object.__getattribute__(self, name)
+        if name == "max_violation" and callable(value):
+            value = value()
+            object.__setattr__(self, name, value)
+        return value
 
 
 def max_violation(
@@ -260,8 +270,11 @@ def solve_batch(
     if not G_finite:
         invalid |= (mask_b.unsqueeze(-1) & ~torch.isfinite(G_w)).any(2).any(1)
         G_w = torch.nan_to_num(G_w, nan=0.0, posinf=0.0, neginf=0.0)  # those problems are out anyway
+    # Batch-last (m, n, B), as the active-set method works: products over the short n axis are then
+    # elementwise passes over contiguous length-B vectors (one transposing copy here).
+    G_t = G_w.permute(1, 2, 0).contiguous()
     # Data that are contradictory on their own: an empty box, h = -inf, or a zero row with h < 0.
-    row_norm = torch.linalg.vector_norm(G_w, dim=2)
+    row_norm = _rows_dot(G_t * G_t, torch.ones(n, N, dtype=_WORK_DTYPE, device=device)).sqrt().t()
     zero_row = mask_b & (row_norm == 0)
     data_infeasible = (
         (lb_w > ub_w).any(1)
@@ -289,15 +302,13 @@ def solve_batch(
     if bool(need_ipm.any()):
         idx = need_ipm.nonzero().squeeze(1)
         if idx.numel() == N:  # the usual case: no copies
-            G_i, h_i, real_i, lb_i, ub_i, norm_i = G_w, h_w, real, lb_w, ub_w, row_norm
+            G_i, h_i, real_i, lb_i, ub_i, norm_i = G_t, h_w, real, lb_w, ub_w, row_norm
         else:
-            G_i, h_i, real_i, lb_i, ub_i, norm_i = (t[idx] for t in (G_w, h_w, real, lb_w, ub_w, row_norm))
-        # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here). Batch-last
-        # (m, n, B), as the active-set method works: products over the short n axis are then
-        # elementwise passes over contiguous length-B vectors.
+            G_i = G_t.index_select(2, idx)
+            h_i, real_i, lb_i, ub_i, norm_i = (t[idx] for t in (h_w, real, lb_w, ub_w, row_norm))
+        # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here).
         inv = torch.where(real_i, 1.0 / torch.where(real_i, norm_i, 1.0), 0.0)
-        G_t = torch.empty(m, n, G_i.shape[0], dtype=_WORK_DTYPE, device=device)
-        torch.mul(G_i.permute(1, 2, 0), inv.t().unsqueeze(1), out=G_t)
+        G_n = G_i * inv.t().unsqueeze(1)
         h_n = torch.where(real_i, h_i * inv, 0.0)
         B = idx.numel()
         x_i = torch.zeros(B, n, dtype=_WORK_DTYPE, device=device)
@@ -305,7 +316,7 @@ def solve_batch(
         certified = torch.zeros(B, dtype=torch.bool, device=device)
         rest = torch.arange(B, device=device)
         if method in ("auto", "active_set"):
-            x_a, status, steps = _active_set(G_t, h_n, real_i, lb_i, ub_i, Pd[idx], q_w[idx], tol, max_iter)
+            x_a, status, steps = _active_set(G_n, h_n, real_i, lb_i, ub_i, Pd[idx], q_w[idx], tol, max_iter)
             iterations = int(steps.max())
             x_i, converged, certified = x_a, status == _OPTIMAL, status == _INFEASIBLE
             # What the active-set method could not settle (near-dependent rows, the iteration limit,
@@ -321,16 +332,19 @@ def solve_batch(
         # within the solver tolerance for a converged problem.
         x_i = x_i.clamp(min=lb_i).clamp(max=ub_i)
         # Accept only points that really satisfy the (row-normalised) constraints.
-        excess = _rows_dot(G_t, x_i.t()).t() - h_n - _FEAS_SLACK * tol * (1.0 + h_n.abs())
+        excess = _rows_dot(G_n, x_i.t()).t() - h_n - _FEAS_SLACK * tol * (1.0 + h_n.abs())
         excess = torch.where(real_i, excess, -torch.inf)
         ok = converged & ~certified & ~(excess.amax(1) > 0) & torch.isfinite(x_i).all(1)
         x_sol[idx] = torch.where(ok.unsqueeze(1), x_i, 0.0)
         feasible[idx] = ok
 
     x_out = torch.where(feasible.unsqueeze(1), x_sol, fb).to(out_dtype)
-    viol_out = max_violation(x_out.to(_WORK_DTYPE), G_w, h_w, lb_w, ub_w, mask=mask_b)
-    viol_out = torch.where(invalid, float("inf"), viol_out).to(out_dtype)
-    return QPResult(x=x_out, feasible=feasible, iterations=iterations, max_violation=viol_out)
+
+    def violation() -> torch.Tensor:
+        viol = max_violation(x_out.to(_WORK_DTYPE), G_w, h_w, lb_w, ub_w, mask=mask_b)
+        return torch.where(invalid, float("inf"), viol).to(out_dtype)
+
+    return QPResult(x=x_out, feasible=feasible, iterations=iterations, max_violation=violation)
 
 
 def solve_piqp(
