@@ -1,7 +1,8 @@
 """cook_serve-v0, path backend: env steps per second at N = 1, 256, 4096, beside the robosuite backend.
 
-Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]``;
-prints markdown tables.
+Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]
+[--baseline DIR]``; prints markdown tables. ``--baseline`` times another checkout (``git worktree add
+/tmp/prev <rev>``) with the same loop, size by size, in the same run.
 
 Every figure is the whole `SpecCore.step` of both agents with the FSPA reward and the CBF shield on
 (random actions in [−1, 1]), in env steps per second (N environments × steps / seconds), timed after
@@ -24,7 +25,9 @@ prints just that table.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,10 +35,17 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+make = None  # `tltl_bench.envs.make` of the checkout being timed (see `_load`)
 
-from tltl_bench.envs import make  # noqa: E402
-from tltl_bench.rl.shield import correct_jointly  # noqa: E402
+
+def _load(root: Path) -> None:
+    """Import the library from the checkout at `root` (this one, or a `--baseline`)."""
+    global make
+    sys.path.insert(0, str(root))
+    from tltl_bench.envs import make as make_env
+
+    make = make_env
+
 
 SIZES = (1, 256, 4096)
 WARMUP = 100
@@ -83,6 +93,8 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
     """CPU seconds per step of each part of `SpecCore.step` (both agents): the median over `steps`
     random steps. The machine is shared: CPU time (of this thread) and the median keep most of a
     neighbour's load out, which wall-clock totals cannot."""
+    from tltl_bench.rl.shield import correct_jointly
+
     n, world = core.num_envs, core.world
     acts = _actions(n, 9, seed=1)
     warm_up(core, warm, acts)
@@ -141,18 +153,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robosuite-steps", type=int, default=30)
     parser.add_argument("--breakdown-steps", type=int, default=5, help="steps of the N = 4096 breakdown")
     parser.add_argument("--breakdown-only", action="store_true", help="print only the breakdown table")
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="another checkout (e.g. `git worktree add /tmp/prev <rev>`) timed by the same loop, size by "
+        "size in the same run",
+    )
+    parser.add_argument(
+        "--worker", nargs=3, type=int, metavar=("N", "STEPS", "WARMUP"), help=argparse.SUPPRESS
+    )
+    parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     args = parser.parse_args(argv if argv is not None else [])
     torch.set_num_threads(1)
+    _load(args.root)
+    if args.worker:  # one timing in this process, for a --baseline run: print it as JSON
+        n, steps, warm = args.worker
+        core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
+        print(json.dumps(time_core(core, steps, warm)))
+        return 0
     big = SIZES[-1]
     if args.breakdown_only:
         core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
         print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
         return 0
-    rows = []
+    rows, baseline = [], {}
     for n in SIZES:
         steps = args.steps or {1: 100, 256: 20, 4096: 10}[n]
         core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
         rows.append((f"path, N = {n}", steps, *time_core(core, steps, args.warmup)))
+        del core
+        if args.baseline is not None:
+            cmd = [sys.executable, __file__, "--root", str(args.baseline.resolve()), "--worker", str(n), str(steps),
+                   str(args.warmup)]  # fmt: skip
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            baseline[n] = json.loads(out.strip().splitlines()[-1])[0]
     core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
     try:
         rows.append(("robosuite, N = 1", args.robosuite_steps, *time_core(core, args.robosuite_steps, 1)))
@@ -167,6 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, steps, full, world, corrected in rows:
         print(f"| {name} | {steps} | {full:,.0f} | {full / base:.1f} | {world:,.0f} | {corrected:.0%} |")
+    if baseline:
+        print(f"\nThe same loop on {args.baseline}, in the same run:\n")
+        print("| backend | env steps/s, this checkout | env steps/s, baseline | ratio |")
+        print("| --- | ---: | ---: | ---: |")
+        for (name, _, full, _, _), n in zip(rows, SIZES):
+            print(f"| {name} | {full:,.0f} | {baseline[n]:,.0f} | {full / baseline[n]:.1f} |")
     core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
     print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
     return 0
