@@ -69,8 +69,22 @@ _PIQP_TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "eps_duality_gap_abs": 1e-14,
 _FEAS_SLACK = 10.0
 
 
+class DeferredFields:
+    """A dataclass mixin: the fields named in `_deferred` may be given as functions of no argument,
+    called when the field is first read (so that a caller who never reads one does not pay for it)."""
+
+    _deferred: tuple[str, ...] = ()
+
+    def __getattribute__(self, name: str):
+        value = object.__getattribute__(self, name)
+        if name in type(self)._deferred and callable(value):
+            value = value()
+            object.__setattr__(self, name, value)
+        return value
+
+
 @dataclass
-class QPResult:
+class QPResult(DeferredFields):
     """Solutions of a batch of QPs.
 
     Attributes:
@@ -90,14 +104,7 @@ class QPResult:
     iterations: int
     max_violation: torch.Tensor | Callable[[], torch.Tensor]
 
-    def __getattribute__(self, name: str):
-        # `max_violation` may be given as a function: a caller that does not read it (the shield)
-        # does not pay for it.
-        value = object.__getattribute__(self, name)
-        if name == "max_violation" and callable(value):
-            value = value()
-            object.__setattr__(self, name, value)
-        return value
+    _deferred = ("max_violation",)  # the shield never reads it
 
 
 def max_violation(

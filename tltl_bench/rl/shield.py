@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import torch
 
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.qp import solve_batch, solve_piqp
+from tltl_bench.rl.qp import DeferredFields, solve_batch, solve_piqp
 
 
 @dataclass
@@ -83,7 +83,7 @@ class ShieldConfig:
 
 
 @dataclass
-class ShieldResult:
+class ShieldResult(DeferredFields):
     """What the shield did for a batch of steps.
 
     Attributes:
@@ -104,14 +104,9 @@ class ShieldResult:
     intervened: torch.Tensor
     fallback: torch.Tensor
 
-    def __getattribute__(self, name: str):
-        # `cbf_values` may be given as a function: the (N, K) layout is made only if it is read (a core
-        # reports the barriers at s_{t+1} instead).
-        value = object.__getattribute__(self, name)
-        if name == "cbf_values" and callable(value):
-            value = value()
-            object.__setattr__(self, name, value)
-        return value
+    # The (N, K) layout of `cbf_values` is made only if it is read (a core reports the barriers at
+    # s_{t+1} instead).
+    _deferred = ("cbf_values",)
 
 
 class CBFShield:
