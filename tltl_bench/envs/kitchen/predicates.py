@@ -196,13 +196,14 @@ class PredicatePlan:
         """Every family of the plan has exact derivatives (`PredicateFamily.grad`)."""
         return all(fam.grad is not None for fam, _ in self.groups)
 
-    def gradient(self, state: KitchenState, agent: str) -> torch.Tensor:
+    def gradient(self, state: KitchenState, agent: str, values: torch.Tensor | None = None) -> torch.Tensor:
         """(N, P, 4) the exact derivatives of the (clamped) values by z = (Δp, g'); needs
-        `exact_gradient`. Where a value is clamped at ±`BOUND` its derivative is 0."""
+        `exact_gradient`. Where a value is clamped at ±`BOUND` its derivative is 0 (`values`: the plan's
+        values at `state`, if known)."""
         parts = [fam.grad(self.library, state, agent, args) for fam, args in self.groups]
         grads = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
         grads = grads.index_select(1, self.columns)
-        inside = self(state, agent).abs() < BOUND
+        inside = (self(state, agent) if values is None else values).abs() < BOUND
         return grads if bool(inside.all()) else grads * inside.unsqueeze(-1)
 
 
@@ -326,9 +327,16 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
     grip_slope = pred.grip_slope.detach()
     dtype = plan.library.dtype
 
+    known: dict[tuple[int, ...], torch.Tensor] = {}  # values computed by column set (the shield's barriers)
+
     def compute_columns(cols: torch.Tensor | None) -> torch.Tensor:
         with torch.no_grad():
-            return plan(moved_state, agent) if cols is None else plan.subplan(cols)(moved_state, agent)
+            if cols is None:
+                return plan(moved_state, agent)
+            key = tuple(cols.tolist())
+            if key not in known:
+                known[key] = plan.subplan(cols)(moved_state, agent)
+            return known[key]
 
     # Which of the plan's columns have exact derivatives (the rest are taken by central differences).
     exact = torch.tensor([FAMILIES[parse_key(k)[0]].grad is not None for k in plan.keys], dtype=torch.bool)
@@ -345,7 +353,7 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
         at_exact = exact.index_select(0, cols)
         with torch.no_grad():
             if bool(at_exact.all()):  # a few operations on every row beat 8 evaluations on b of them
-                g = plan.subplan(cols).gradient(moved_state, agent)
+                g = plan.subplan(cols).gradient(moved_state, agent, known.get(tuple(cols.tolist())))
                 jz = g if whole else g.index_select(0, ix)
             elif bool(at_exact.any()):
                 k = torch.nonzero(at_exact).flatten()
