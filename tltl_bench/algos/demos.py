@@ -22,6 +22,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from tltl_bench.envs.core import act_until_done
+
 DEMO_FORMAT = 1
 """Version of the demonstration dataset's format (`tltl_bench.bench.demos`)."""
 
@@ -135,10 +137,7 @@ def record_demos(
             length = {a: torch.full((batch,), core.horizon, dtype=torch.long) for a in agents}
             for t in range(core.horizon):
                 with torch.no_grad():
-                    acts = {}
-                    for a in agents:
-                        act = expert.act(a)
-                        acts[a] = torch.where(done[a][:, None], torch.zeros_like(act), act)
+                    acts = act_until_done(expert.act, agents, done)
                     nxt, rew, term, trunc, info = core.step(acts)
                 for a in agents:
                     live = ~done[a]

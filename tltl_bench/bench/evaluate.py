@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from tltl_bench.envs.core import act_until_done
+
 Policy = Callable[[str, torch.Tensor], torch.Tensor]  # (agent, obs (N, D)) -> action (N, A)
 
 
@@ -159,10 +161,7 @@ def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = N
              for a in agents}  # fmt: skip
     for t in range(steps):
         with torch.no_grad():
-            actions = {}
-            for a in agents:
-                act = policy(a, obs[a])
-                actions[a] = torch.where(done[a][:, None], torch.zeros_like(act), act)
+            actions = act_until_done(lambda a, obs=obs: policy(a, obs[a]), agents, done)
         obs, _rew, term, trunc, info = core.step(actions)
         for a in agents:
             live = ~done[a] & live_rows

@@ -95,6 +95,16 @@ class BatchedWorld:
     # `restore(mask, rows)` (set the environments in `mask`, in order, to those rows).
 
 
+def act_until_done(act, agents, done: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Each agent's action `act(agent)` (N, A), zero in the environments where its episode is over
+    (`done`: agent → (N,) bool), as the rollout loops of evaluation, demonstrations and the expert need."""
+    out = {}
+    for a in agents:
+        action = act(a)
+        out[a] = torch.where(done[a][:, None], torch.zeros_like(action), action)
+    return out
+
+
 @dataclass
 class AgentStepInfo:
     """Per-agent diagnostics of one batched step (tensors with leading dimension N).

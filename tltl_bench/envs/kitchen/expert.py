@@ -56,6 +56,7 @@ from collections.abc import Mapping
 
 import torch
 
+from tltl_bench.envs.core import act_until_done
 from tltl_bench.envs.kitchen.layout import OBJECTS
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, _point, _rest, parse_key
 
@@ -349,11 +350,7 @@ def run_expert(
                 if film and t % video_every == 0:
                     frames.append(core.world.render())
                 with torch.no_grad():
-                    acts = {}
-                    for a in agents:
-                        act = expert.act(a)
-                        acts[a] = torch.where(done[a][:, None], torch.zeros_like(act), act)
-                    _obs, _r, term, trunc, _info = core.step(acts)
+                    _obs, _r, term, trunc, _info = core.step(act_until_done(expert.act, agents, done))
                 for a in agents:
                     live = ~done[a]
                     traces[a].append(core.values[a].clone())
