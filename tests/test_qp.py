@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import tltl_bench.rl.qp as qp_module
+from tltl_bench.rl import qp_kernels
 from tltl_bench.rl.qp import QPResult, max_violation, solve_batch, solve_piqp
 
 XTOL = 1e-5  # agreement with PIQP required by the shield
@@ -347,11 +348,10 @@ def test_max_iter_zero_never_claims_convergence() -> None:
 
 def _active_set_status(p: dict[str, np.ndarray]) -> torch.Tensor:
     t = {k: torch.as_tensor(v) for k, v in p.items()}
-    norm = torch.linalg.vector_norm(t["G"], dim=2, keepdim=True)
     real = torch.ones(t["h"].shape, dtype=torch.bool)
-    G = (t["G"] / norm).permute(1, 2, 0)  # batch-last
-    _, status, _ = qp_module._active_set(
-        G, t["h"] / norm[..., 0], real, t["lb"], t["ub"], t["P_diag"], t["q"], 1e-7, 50
+    idx = torch.arange(t["G"].shape[0])
+    _, status, _ = qp_kernels.active_set(
+        t["G"], t["h"], real, t["lb"], t["ub"], t["P_diag"], t["q"], idx, 1e-7, 50
     )
     return status
 
@@ -366,8 +366,8 @@ def test_active_set_settles_shield_sized_problems_and_proves_infeasibility() -> 
     p["G"][bad, 1] = -p["G"][bad, 0]
     p["h"][bad, 1] = -p["h"][bad, 0] - rng.uniform(0.1, 1.0, size=bad.sum())
     status = _active_set_status(p)
-    assert (status[torch.as_tensor(~bad)] == qp_module._OPTIMAL).all()
-    assert (status[torch.as_tensor(bad)] == qp_module._INFEASIBLE).all()
+    assert (status[torch.as_tensor(~bad)] == qp_kernels.OPTIMAL).all()
+    assert (status[torch.as_tensor(bad)] == qp_kernels.INFEASIBLE).all()
     res = batch(p, method="active_set")
     assert res.iterations <= 2 * n + 2
     for i in range(N):
@@ -382,7 +382,7 @@ def test_auto_hands_what_the_active_set_cannot_prove_to_the_interior_point_metho
     inf = torch.full((1, 2), float("inf"), dtype=torch.float64)
     p = {"G": G.numpy(), "h": h.numpy(), "lb": (-inf).numpy(), "ub": inf.numpy(),
          "P_diag": np.ones((1, 2)), "q": np.zeros((1, 2))}  # fmt: skip
-    assert int(_active_set_status(p)[0]) == qp_module._UNSETTLED
+    assert int(_active_set_status(p)[0]) == qp_kernels.UNSETTLED
     assert not solve_batch(G, h, -inf, inf, method="active_set").feasible.any()
     res = solve_batch(G, h, -inf, inf)  # auto: the interior-point method certifies it
     assert not res.feasible.any() and res.iterations > 0

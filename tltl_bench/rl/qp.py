@@ -9,15 +9,16 @@ agent and environment::
 
 With thousands of vectorised environments, calling a general-purpose solver once per problem
 costs far more than the problems themselves, so :func:`solve_batch` solves the whole batch at
-once, in plain torch: first with the dual active-set method of Goldfarb and Idnani (a shield's
-QP has a handful of variables and few active rows, so it ends in a few exact steps), then, for the
-rare problems that method cannot settle, with a primal-dual interior-point method (Mehrotra
-predictor-corrector). Every problem keeps its own iterate, step and termination test; only the
-loop over iterations is in Python. :func:`solve_piqp` solves one problem with PIQP through ``qpsolvers``
-and is the reference the batched solver is tested and benchmarked against.
+once: first with the dual active-set method of Goldfarb and Idnani (a shield's QP has a handful of
+variables and few active rows, so it ends in a few exact steps; a loop over problems compiled with
+numba, in `tltl_bench.rl.qp_kernels`), then, for the rare problems that method cannot settle, with a
+primal-dual interior-point method (Mehrotra predictor-corrector) in batched torch, where every problem
+keeps its own iterate, step and termination test and only the loop over iterations is in Python.
+:func:`solve_piqp` solves one problem with PIQP through ``qpsolvers`` and is the reference the
+batched solver is tested and benchmarked against.
 
-This module depends on torch and numpy only (``qpsolvers`` is imported lazily by the reference),
-so it can be used without the simulators.
+This module depends on torch, numpy and numba only (``qpsolvers`` is imported lazily by the
+reference), so it can be used without the simulators.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from tltl_bench.rl import qp_kernels
 
 __all__ = ["QPResult", "max_violation", "solve_batch", "solve_piqp"]
 
@@ -277,11 +280,9 @@ def solve_batch(
     if not G_finite:
         invalid |= (mask_b.unsqueeze(-1) & ~torch.isfinite(G_w)).any(2).any(1)
         G_w = torch.nan_to_num(G_w, nan=0.0, posinf=0.0, neginf=0.0)  # those problems are out anyway
-    # Batch-last (m, n, B), as the active-set method works: products over the short n axis are then
-    # elementwise passes over contiguous length-B vectors (one transposing copy here).
-    G_t = G_w.permute(1, 2, 0).contiguous()
     # Data that are contradictory on their own: an empty box, h = -inf, or a zero row with h < 0.
-    row_norm = _rows_dot(G_t * G_t, torch.ones(n, N, dtype=_WORK_DTYPE, device=device)).sqrt().t()
+    G_w = G_w.contiguous()
+    row_norm = qp_kernels.row_norms(G_w)
     zero_row = mask_b & (row_norm == 0)
     data_infeasible = (
         (lb_w > ub_w).any(1)
@@ -290,8 +291,8 @@ def solve_batch(
         | (mask_b & (h_w == -float("inf"))).any(1)
         | (zero_row & (h_w < 0)).any(1)
     ) & ~invalid
-    # Rows the interior-point method sees: zero rows are constants (handled above) and h = +inf
-    # rows are vacuous; dropping both keeps the normal equations well posed.
+    # Rows the iterative methods see: zero rows are constants (handled above) and h = +inf rows are
+    # vacuous; dropping both keeps the normal equations well posed.
     real = mask_b & ~zero_row & (h_w < float("inf")) & ~torch.isnan(h_w)
     trivial = ~invalid & ~data_infeasible & ~real.any(1)
     need_ipm = ~invalid & ~data_infeasible & real.any(1)
@@ -308,40 +309,33 @@ def solve_batch(
     iterations = 0
     if bool(need_ipm.any()):
         idx = need_ipm.nonzero().squeeze(1)
-        if idx.numel() == N:  # the usual case: no copies
-            G_i, h_i, real_i, lb_i, ub_i, norm_i = G_t, h_w, real, lb_w, ub_w, row_norm
-        else:
-            G_i = G_t.index_select(2, idx)
-            h_i, real_i, lb_i, ub_i, norm_i = (t[idx] for t in (h_w, real, lb_w, ub_w, row_norm))
-        # Rows of unit norm: the same constraints, scale-free tolerances (G is finite here).
-        inv = torch.where(real_i, 1.0 / torch.where(real_i, norm_i, 1.0), 0.0)
-        G_n = G_i * inv.t().unsqueeze(1)
-        h_n = torch.where(real_i, h_i * inv, 0.0)
         B = idx.numel()
         x_i = torch.zeros(B, n, dtype=_WORK_DTYPE, device=device)
         converged = torch.zeros(B, dtype=torch.bool, device=device)
         certified = torch.zeros(B, dtype=torch.bool, device=device)
         rest = torch.arange(B, device=device)
         if method in ("auto", "active_set"):
-            x_a, status, steps = _active_set(G_n, h_n, real_i, lb_i, ub_i, Pd[idx], q_w[idx], tol, max_iter)
+            x_i, status, steps = qp_kernels.active_set(
+                G_w, h_w, real, lb_w, ub_w, Pd, q_w, idx, tol, max_iter
+            )
             iterations = int(steps.max())
-            x_i, converged, certified = x_a, status == _OPTIMAL, status == _INFEASIBLE
+            converged, certified = status == qp_kernels.OPTIMAL, status == qp_kernels.INFEASIBLE
             # What the active-set method could not settle (near-dependent rows, the iteration limit,
             # infeasibility without a bounded box to prove it) goes to the interior-point method.
-            rest = (status == _UNSETTLED).nonzero().squeeze(1) if method == "auto" else rest[:0]
+            unsettled = status == qp_kernels.UNSETTLED
+            rest = unsettled.nonzero().squeeze(1) if method == "auto" and bool(unsettled.any()) else rest[:0]
         if rest.numel():
             j = idx[rest]
             A, b, w = _stack_constraints(G_w[j], h_w[j], lb_w[j], ub_w[j], real[j], row_norm[j])
             x_r, conv_r, cert_r, steps_r = _ipm(A, b, w, m, lb_w[j], ub_w[j], Pd[j], q_w[j], tol, max_iter)
             x_i[rest], converged[rest], certified[rest] = x_r, conv_r, cert_r
             iterations += int(steps_r.max())
-        # Clamp to the box: the shield's actuator limits then hold exactly, and the change is
-        # within the solver tolerance for a converged problem.
-        x_i = x_i.clamp(min=lb_i).clamp(max=ub_i)
-        # Accept only points that really satisfy the (row-normalised) constraints.
-        excess = _rows_dot(G_n, x_i.t()).t() - h_n - _FEAS_SLACK * tol * (1.0 + h_n.abs())
-        excess = torch.where(real_i, excess, -torch.inf)
-        ok = converged & ~certified & ~(excess.amax(1) > 0) & torch.isfinite(x_i).all(1)
+        # Clamp to the box (the shield's actuator limits then hold exactly; the change is within the
+        # solver tolerance for a converged problem), and accept only points that really satisfy the
+        # constraints (rows of unit norm).
+        x_i, ok = qp_kernels.accept(
+            G_w, h_w, real, lb_w, ub_w, idx, x_i, converged & ~certified, _FEAS_SLACK * tol
+        )
         x_sol[idx] = torch.where(ok.unsqueeze(1), x_i, 0.0)
         feasible[idx] = ok
 
@@ -600,260 +594,6 @@ def _ipm(
         z = z + alpha * dz
 
     return x_out.t(), conv_out, cert_out, steps_out
-
-
-# Outcomes of `_active_set`, per problem.
-_RUNNING, _OPTIMAL, _INFEASIBLE, _UNSETTLED = 0, 1, 2, 3
-
-# A row joins the active set only if it is this far (squared, rows of unit norm) from the span of
-# the active rows, so that the active rows stay linearly independent with room to spare.
-_ADD_MIN = 1e-12
-
-# A multiplier limits the dual step only where its rate exceeds this (a rate of rounding size is 0).
-_RATE_MIN = 1e-12
-
-
-def _active_set(
-    G: torch.Tensor,
-    h: torch.Tensor,
-    real: torch.Tensor,
-    lb: torch.Tensor,
-    ub: torch.Tensor,
-    Pd: torch.Tensor,
-    q: torch.Tensor,
-    tol: float,
-    max_iter: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The dual active-set method of Goldfarb and Idnani (1983), batched.
-
-    With ``y = √P x + q/√P`` the problem is the projection of the origin onto ``G̃ y ≤ h̃`` and a box
-    (the box stays a box). The method starts at the unconstrained minimiser with no active row and
-    keeps the KKT conditions of the active rows (equalities, multipliers ≥ 0) while it repairs the
-    most violated row p (a row of G̃ or a face of the box): it moves along ``-z``, ``z`` the part of
-    ``ã_p`` orthogonal to the active rows, while the multipliers change at the rates
-    ``r = (N Nᵀ)⁻¹ N ã_p`` (N the active rows), until either p is satisfied (it joins the active
-    set) or an active multiplier reaches 0 (that row leaves). With no direction and no multiplier to
-    drop, ``(−r, 1)`` is a Farkas certificate: checked against the box, it proves the problem
-    infeasible. When no row is violated the point is optimal.
-
-    Every problem makes one such step per iteration. The active rows, at most n and linearly
-    independent, are kept in n slots with their Gram matrix (updated as rows come and go; a free
-    slot holds an identity row), solved by Cholesky written out entry by entry. As in `_ipm`,
-    arrays are batch-last, so that every operation is an elementwise pass over contiguous length-B
-    vectors, and problems leave the working set as they finish.
-
-    ``G`` is batch-last, (m, n, B), with rows of unit norm (zero where ``real`` is False).
-
-    Returns:
-        ``(x, status, steps)``: ``status`` is ``_OPTIMAL``, ``_INFEASIBLE`` (certified) or
-        ``_UNSETTLED`` (the caller's interior-point method takes over), ``steps`` the iterations.
-    """
-    m, n, B = G.shape
-    M = m + 2 * n  # the rows of G, then the upper faces x_k ≤ ub_k, then the lower ones −x_k ≤ −lb_k
-    dev, dt = G.device, G.dtype
-    Gt = G
-    ht = h.t()
-    live = real.t()
-    plain = bool((Pd == 1).all()) and not bool(q.any())
-    if plain:  # the default objective ½‖x‖²: y = x
-        D = c = None
-        lo, hi = lb.t(), ub.t()
-    else:
-        D, c = Pd.sqrt().t(), (q / Pd.sqrt()).t()
-        Gt = Gt / D
-        ht = ht + _rows_dot(Gt, c)
-        norm = _rows_dot(Gt * Gt, torch.ones_like(c)).sqrt()
-        live = live & (norm > 0)
-        scale = torch.where(live, norm, 1.0)
-        Gt, ht = Gt / scale.unsqueeze(1), ht / scale
-        lo, hi = D * lb.t() + c, D * ub.t() + c
-    bt = torch.cat([ht, hi, -lo])  # (M, B)
-    live = torch.cat([live, torch.isfinite(hi), torch.isfinite(lo)])
-    bt = torch.where(live, bt, 0.0)
-    bt_tol = bt + tol * (1.0 + bt.abs())  # a row is violated where ã·y exceeds this
-    # |y_i| is at most y_max on the box (inf if unbounded): the scale of the Farkas test.
-    y_max = torch.maximum(lo.abs(), hi.abs())
-    bounded = torch.isfinite(y_max).all(0)
-    y_max = torch.where(torch.isfinite(y_max), y_max, 0.0)
-
-    # Results, filled in as problems finish; `wid` maps working columns to problems.
-    y_out = torch.zeros(n, B, dtype=dt, device=dev)
-    status_out = torch.full((B,), _UNSETTLED, dtype=torch.long, device=dev)
-    steps_out = torch.zeros(B, dtype=torch.long, device=dev)
-    wid = torch.arange(B, device=dev)
-
-    y = torch.zeros(n, B, dtype=dt, device=dev)
-    N = torch.zeros(n, n, B, dtype=dt, device=dev)  # the active rows, one per slot (0: free slot)
-    eye = torch.eye(n, dtype=dt, device=dev).unsqueeze(-1)
-    gram = eye.expand(n, n, B).clone()  # N Nᵀ, with an identity row for each free slot
-    used = torch.zeros(n, B, dtype=torch.bool, device=dev)
-    slot = torch.zeros(n, B, dtype=torch.long, device=dev)  # their row indices
-    lam = torch.zeros(n, B, dtype=dt, device=dev)  # their multipliers
-    b_act = torch.zeros(n, B, dtype=dt, device=dev)
-    # 0 for rows that may be picked, −inf for the active and absent ones (row M: a dummy target).
-    pen = torch.cat([torch.where(live, 0.0, -torch.inf), torch.zeros(1, B, dtype=dt, device=dev)])
-    p = torch.full((B,), -1, dtype=torch.long, device=dev)  # the row being added (−1: none)
-    a_p = torch.zeros(n, B, dtype=dt, device=dev)
-    b_p = torch.zeros(B, dtype=dt, device=dev)
-    lam_p = torch.zeros(B, dtype=dt, device=dev)
-    status = torch.full((B,), _RUNNING, dtype=torch.long, device=dev)
-    steps = torch.zeros(B, dtype=torch.long, device=dev)
-    axes = torch.arange(n, device=dev).unsqueeze(1)
-    it = 0
-    first = True
-    while True:
-        run = status == _RUNNING
-        # The most violated row, where none is being added; none violated: optimal.
-        pick = run & (p < 0)
-        if bool(pick.any()):
-            viol = torch.cat([_rows_dot(Gt, y), y, -y]) - bt_tol + pen[:M]
-            worst, arg = viol.max(0)
-            optimal = pick & ~(worst > 0)
-            status = torch.where(optimal, _OPTIMAL, status)
-            new = pick & ~optimal
-            p = torch.where(new, arg, p)
-            # The row itself: one of G̃, or ±e_k for a face of the box.
-            face = torch.where(arg < m + n, 1.0, -1.0).to(dt) * (axes == (arg - m) % n)
-            if m:
-                face = torch.where(arg < m, Gt.gather(0, arg.clamp(max=m - 1).expand(1, n, -1))[0], face)
-            a_p = torch.where(new, face, a_p)
-            b_p = torch.where(new, bt.gather(0, arg.unsqueeze(0))[0], b_p)
-            run = status == _RUNNING
-            if first and max_iter > 0:
-                # The first step in closed form: with no active row, p joins slot 0 at y = −s_p ã_p
-                # (ã_p of unit norm), its multiplier s_p > 0.
-                first = False
-                it += 1
-                s_p = torch.where(run, (a_p * y).sum(0) - b_p, 0.0)
-                y = y - s_p * a_p
-                N[0] = torch.where(run, a_p, 0.0)
-                used[0], slot[0], lam[0], b_act[0] = run, p.clamp(min=0), s_p, torch.where(run, b_p, 0.0)
-                pen.scatter_(0, torch.where(run, p, M).unsqueeze(0), -torch.inf)
-                pen[M] = 0.0
-                p = torch.where(run, -1, p)
-                steps = steps + run.long()
-                continue
-        n_run = int(run.sum())
-        if n_run == 0 or it >= max_iter:
-            break
-        if n_run <= wid.numel() // 2:  # retire the finished problems from the working set
-            done = (~run).nonzero().squeeze(1)
-            ids = wid[done]
-            y_out[:, ids], status_out[ids], steps_out[ids] = y[:, done], status[done], steps[done]
-            keep = run.nonzero().squeeze(1)
-            wid = wid[keep]
-            Gt, bt, bt_tol, y_max, bounded, y, N, gram, used, slot, lam, b_act, pen, p, a_p, b_p, lam_p, status, steps = (
-                t.index_select(-1, keep)
-                for t in (Gt, bt, bt_tol, y_max, bounded, y, N, gram, used, slot, lam, b_act, pen, p, a_p,
-                          b_p, lam_p, status, steps)
-            )  # fmt: skip
-            run = torch.ones(wid.numel(), dtype=torch.bool, device=dev)
-        it += 1
-        steps = steps + run.long()
-        free = ~used
-        na = _rows_dot(N, a_p)  # (slots, B): each active row · ã_p
-        r, ok = _spd_solve(gram, na)
-        z = a_p - (r.unsqueeze(1) * N).sum(0)
-        zz = (z * z).sum(0)
-        s_p = (a_p * y).sum(0) - b_p  # > 0: p is violated
-        t_add = torch.where(zz > _ADD_MIN, s_p / zz, torch.inf)
-        ratio = torch.where(used & (r > _RATE_MIN), lam / r, torch.inf)
-        t_drop, j = ratio[0], torch.zeros_like(p)
-        for k in range(1, n):  # the smallest ratio and its slot (unrolled: n is small)
-            less = ratio[k] < t_drop
-            t_drop, j = torch.where(less, ratio[k], t_drop), torch.where(less, k, j)
-        t = torch.minimum(t_add, t_drop)
-        full = t_add <= t_drop
-        stuck = torch.isinf(t)
-        fail = ~ok | ~torch.isfinite(s_p) | (full & ~stuck & ~free.any(0))
-        if bool((run & stuck).any()):
-            # No step: μ = (−r, 1) ≥ 0 combines the rows into Ãᵀμ ≈ 0 with b̃ᵀμ < 0. For feasible
-            # y, μᵀÃy ≤ μᵀb̃ and μᵀÃy ≥ −Σ|Ãᵀμ|·y_max, so this proves infeasibility on the box.
-            mu = (-r).clamp(min=0.0) * used
-            resid = a_p + (mu.unsqueeze(1) * N).sum(0)
-            btmu = b_p + (mu * b_act).sum(0)
-            margin = _CERT_MARGIN * (b_p.abs() + (mu * b_act).abs().sum(0) + 1.0)
-            proof = bounded & (btmu + (resid.abs() * y_max).sum(0) < -margin)
-            status = torch.where(run & stuck & proof & ~fail, _INFEASIBLE, status)
-            fail = fail | (stuck & ~proof)
-        status = torch.where(run & fail, _UNSETTLED, status)
-        go = run & ~stuck & ~fail
-        tg = torch.where(go, t, 0.0)
-        y = y - tg * z
-        lam = ((lam - tg * r) * used).clamp(min=0.0)
-        lam_p = lam_p + tg
-        # A full step: p joins the first free slot. A partial one: the row in slot j leaves.
-        add = go & full
-        seen = torch.zeros_like(add)
-        into = []
-        for k in range(n):
-            into.append(add & free[k] & ~seen)
-            seen = seen | free[k]
-        into = torch.stack(into)
-        out = (go & ~full) & (axes == j)
-        N = torch.where(into.unsqueeze(1), a_p, torch.where(out.unsqueeze(1), 0.0, N))
-        # The Gram matrix: the new row's products with the others (na), 1 on its diagonal; a freed
-        # slot becomes an identity row.
-        gram = torch.where(into.unsqueeze(1), na.unsqueeze(0), gram)
-        gram = torch.where(into.unsqueeze(0), na.unsqueeze(1), gram)
-        gram = torch.where(into.unsqueeze(1) & into.unsqueeze(0), 1.0, gram)
-        gram = torch.where(out.unsqueeze(1) | out.unsqueeze(0), eye, gram)
-        lam = torch.where(into, lam_p, torch.where(out, 0.0, lam))
-        b_act = torch.where(into, b_p, b_act)
-        leaving = slot.gather(0, j.unsqueeze(0))
-        pen.scatter_(0, torch.where(go & ~full, leaving[0], M).unsqueeze(0), 0.0)
-        slot = torch.where(into, p, slot)
-        used = (used | into) & ~out
-        pen.scatter_(0, torch.where(add, p, M).unsqueeze(0), -torch.inf)
-        pen[M] = 0.0
-        p = torch.where(add, -1, p)
-        lam_p = torch.where(add, 0.0, lam_p)
-    y_out[:, wid], status_out[wid], steps_out[wid] = y, status, steps
-    status_out = torch.where(status_out == _RUNNING, _UNSETTLED, status_out)
-    x = y_out if plain else (y_out - c) / D
-    return x.t().contiguous(), status_out, steps_out
-
-
-def _rows_dot(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """(k, B) the products of batch-last rows R (k, n, B) with vectors v (n, B): a sum of n
-    elementwise products (a reduction over a short middle axis is several times slower on CPU)."""
-    out = R[:, 0] * v[0]
-    for i in range(1, R.shape[1]):
-        out = out + R[:, i] * v[i]
-    return out
-
-
-def _spd_solve(M: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve batch-last (k, k, B) symmetric positive definite systems for (k, B) right sides by a
-    Cholesky factorisation written out entry by entry (k ≤ 8, each step over the batch); ``ok`` is
-    False where a pivot is not positive."""
-    k = M.shape[0]
-    L: list[list[torch.Tensor]] = [[None] * k for _ in range(k)]  # type: ignore[list-item]
-    ok = torch.ones(M.shape[-1], dtype=torch.bool, device=M.device)
-    for j in range(k):
-        d = M[j, j]
-        for i in range(j):
-            d = d - L[j][i] * L[j][i]
-        ok = ok & (d > 0)
-        L[j][j] = d.clamp_min(torch.finfo(M.dtype).tiny).sqrt()
-        for i in range(j + 1, k):
-            v = M[i, j]
-            for c in range(j):
-                v = v - L[i][c] * L[j][c]
-            L[i][j] = v / L[j][j]
-    u: list[torch.Tensor] = []
-    for i in range(k):
-        v = rhs[i]
-        for c in range(i):
-            v = v - L[i][c] * u[c]
-        u.append(v / L[i][i])
-    x: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
-    for i in reversed(range(k)):
-        v = u[i]
-        for c in range(i + 1, k):
-            v = v - L[c][i] * x[c]
-        x[i] = v / L[i][i]
-    return torch.stack(x), ok
 
 
 # Batch-last helpers of `_ipm`: vectors are (rows, B), G is (m, n, B), triangular factors (n, n, B).
