@@ -1,7 +1,9 @@
 """The FSPA-augmented MDP: automaton transitions and the Eq. 11 reward, batched over N environments.
 
-An FSPA is compiled once into tensors (one row per DNF clause of every edge), so that a step for N
-environments is a handful of tensor operations whatever the automaton's size:
+An FSPA is compiled once into tables (one row per DNF clause of every edge; per state, the clauses out of
+it), so that a step for N environments is one pass over the literals of the clauses out of each
+environment's current state, whatever the automaton's size (a loop over environments compiled with
+numba: on CPU, a sequence of batched gathers and minima costs many passes over memory):
 
 - clause robustness: min over the clause's literals of ±f(s) (a negated literal has robustness −f(s));
   a guard's robustness is the max over its clauses;
@@ -32,9 +34,14 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 
 from tltl_bench.logic.robustness import RHO_MAX
+
+# Batches of at least this many environments are split across numba's threads.
+_PARALLEL_MIN = 1024
 
 Actionable = Mapping[str, bool] | Iterable[str] | Callable[[str], bool]
 
@@ -162,133 +169,54 @@ class CompiledFSPA:
         self._compile_out_tables()
 
     def _compile_out_tables(self) -> None:
-        """Per-state gather tables of the literals of the clauses out of each state (see `advance`).
-
-        A step needs, per environment and out clause of its state, the min of the clause's actionable
-        literals (the reward), the min of its non-actionable ones (the clause is open when it is > 0) and
-        the min of all (the transition: the smaller of the two, and RHO_MAX where `literal_values` pads).
-        Both kinds of literal come from one gather of the columns of ``[values, −values, +inf]`` by a
-        per-state table, so signs and masks cost no pass of their own. Each kind has its own layout: the
-        clauses with several literals of that kind, padded to the longest and stored literal-major (their
-        min is then a chain of elementwise minima: a short inner reduction is far slower on CPU), then a
-        slot for each clause with one literal of the kind (most: a trap guard's clauses, the environment
-        part of a clause), then one +inf slot shared by the clauses with none. A step thus reads about the
-        real literals rather than (K, L) padded rows. `_out_perm` puts the clause values back in
-        `out_clause` order, so that ties go to the same clause as with `literal_values`.
-        """
-        P, Q, K = len(self.predicates), self.num_states, self.out_clause.shape[1]
-        inf_col = 2 * P
-        width = self.lit_index.shape[1]
-        idx, sign, act = self.lit_index.tolist(), self.lit_sign.tolist(), self.lit_actionable.tolist()
-        out, valid = self.out_clause.tolist(), self.out_valid.tolist()
-
-        def literals(c: int, actionable: bool) -> list[tuple[int, int]]:
-            """(column of ±values, position in the clause) of the literals of one kind of clause c."""
-            return [(idx[c][j] + (P if sign[c][j] < 0 else 0), j)
-                    for j in range(width) if sign[c][j] != 0 and act[c][j] == actionable]  # fmt: skip
-
-        tables, perms, layouts = [], [], []
-        for actionable in (True, False):
-            lits = [
-                [literals(out[q][k], actionable) if valid[q][k] else [] for k in range(K)] for q in range(Q)
-            ]
-            multi = [[k for k in range(K) if len(lits[q][k]) > 1] for q in range(Q)]
-            km = max(len(m) for m in multi)
-            lm = max((len(lits[q][k]) for q in range(Q) for k in multi[q]), default=0)
-            # Clauses with one literal of the kind get a slot each; those with none share the last slot
-            # (a +inf column).
-            one = [[k for k in range(K) if len(lits[q][k]) == 1] for q in range(Q)]
-            ks = max(len(o) for o in one) + 1
-            table = torch.full((Q, km * lm + ks), inf_col, dtype=torch.long)
-            perm = torch.full((Q, K), km + ks - 1, dtype=torch.long)
-            where = torch.zeros(Q, km + ks, max(lm, 1), dtype=torch.long)  # layout slot → clause position
-            for q in range(Q):
-                singles = one[q]
-                for slot, k in enumerate(multi[q]):
-                    perm[q, k] = slot
-                    for i, (col, j) in enumerate(lits[q][k]):
-                        table[q, i * km + slot] = col  # literal-major: literal i of every clause
-                        where[q, slot, i] = j
-                for slot, k in enumerate(singles):
-                    perm[q, k] = km + slot
-                    for col, j in lits[q][k]:
-                        table[q, km * lm + slot] = col
-                        where[q, km + slot, 0] = j
-            tables.append(table)
-            perms.append(perm)
-            layouts.append((km, lm, km * lm + ks))
-            if actionable:
-                self._act_where = where.reshape(-1).to(self.device)
-        n_lit = (self.lit_sign != 0).sum(dim=1)
-        dev = self.device
-        self._out_layouts = layouts
-        self._out_table = torch.cat(tables, dim=1).to(dev)
+        """Per state and out clause (`out_clause` order), the tables `_advance_kernel` reads: the
+        clause's edge and whether it belongs to D(q) (gives reward); plus the literal tables as arrays."""
         clause = self.out_clause
         if self.clauses:
             edge = self.clause_edge[clause]
             progress = self.progress_mask.gather(1, clause) & self.out_valid
-            # `literal_values` pads a clause shorter than the widest with RHO_MAX, which its min sees.
-            pad = torch.where(n_lit[clause] < width, RHO_MAX, torch.inf)
         else:
             edge = torch.zeros_like(clause)
-            progress = self.out_valid.clone()
-            pad = torch.full(clause.shape, RHO_MAX)
-        # Per state, the clause slots of the actionable and the environment literals in the concatenated
-        # layouts, and one float row: what the min of all literals is
-        # floored by (−inf for absent clauses, so the transition skips them) and what the environment
-        # part is (−inf outside D(q): a clause that cannot give reward counts as closed).
-        slots = layouts[0][2] - layouts[0][0] * layouts[0][1] + layouts[0][0]
-        self._out_perm = torch.cat([perms[0], perms[1] + slots], dim=1).to(dev)
-        # Read only at the chosen clause, by flat index q·K + k.
-        self._out_edge = edge.reshape(-1).to(dev)
-        self._out_clause = clause.reshape(-1).to(dev)
-        self._out_slot = perms[0].reshape(-1).to(dev)
-        floor = torch.where(self.out_valid, pad, -torch.inf)
-        gate = torch.where(progress, torch.inf, -torch.inf)
-        self._out_float = torch.cat([floor, gate], dim=1).to(self.dtype).to(dev)
+            progress = torch.zeros_like(self.out_valid)
+        # The literals of every clause, flattened (clause c's are lit_start[c]:lit_start[c + 1], in order).
+        n_lit = (self.lit_sign != 0).sum(dim=1).tolist() if self.clauses else []
+        width = self.lit_index.shape[1]
+        cols = [int(i) for c, m in enumerate(n_lit) for i in self.lit_index[c, :m].tolist()]
+        neg = [s < 0 for c, m in enumerate(n_lit) for s in self.lit_sign[c, :m].tolist()]
+        act = [bool(a) for c, m in enumerate(n_lit) for a in self.lit_actionable[c, :m].tolist()]
+        host = lambda t: np.ascontiguousarray(t.cpu().numpy())  # noqa: E731
+        self._kernel_tables = (
+            host(clause),
+            host(edge),
+            host(self.out_valid),
+            host(progress),
+            np.cumsum([0, *n_lit], dtype=np.int64),
+            np.array(cols, dtype=np.int64),
+            np.array(neg, dtype=np.bool_),
+            np.array(act, dtype=np.bool_),
+            # `literal_values` pads a clause shorter than the widest with RHO_MAX, which its min sees.
+            np.array([m < width for m in n_lit], dtype=np.bool_),
+            host(self.edge_dst if self.num_edges else torch.zeros(1, dtype=torch.long)),
+        )
 
-    def _out_clause_values(self, q: torch.Tensor, values: torch.Tensor):
-        """Per out clause of q (N, K, in `out_clause` order): the min of all its literals as
-        `literal_values` pads them (−inf for absent clauses), the min of its actionable ones (+inf for
-        none), the min of its non-actionable ones (+inf for none; −inf outside D(q)); then q·K (the
-        offset of each environment's clauses in the flattened per-state tables) and the actionable
-        multi-literal block (for `_literal_position`)."""
-        n, k = q.shape[0], self.out_clause.shape[1]
-        ext = torch.cat([values, -values, torch.full((n, 1), torch.inf, dtype=values.dtype)], dim=1)
-        lit = ext.gather(1, self._out_table.index_select(0, q))
-        parts, start, act_block = [], 0, None
-        for kind, (km, lm, w) in enumerate(self._out_layouts):
-            block = lit[:, start : start + w]
-            start += w
-            if km:
-                # Literal-major (lm, km): the min is a chain of elementwise minima over lm column blocks.
-                multi = block[:, : km * lm].view(n, lm, km)
-                mins = multi[:, 0]
-                for i in range(1, lm):
-                    mins = torch.minimum(mins, multi[:, i])
-                parts.append(mins)
-                act_block = multi if kind == 0 else act_block
-            parts.append(block[:, km * lm :])
-        vals = torch.cat(parts, dim=1).gather(1, self._out_perm.index_select(0, q))
-        act_min, env_min = vals[:, :k], vals[:, k:]
-        bound = self._out_float.index_select(0, q).to(values.dtype)
-        all_min = torch.minimum(torch.minimum(act_min, env_min), bound[:, :k])
-        return all_min, act_min, torch.minimum(env_min, bound[:, k:]), q * k, act_block
-
-    def _literal_position(self, flat: torch.Tensor, act_block, best: torch.Tensor) -> torch.Tensor:
-        """(N,) the position within its clause of the actionable min of out clause `best` (N,), the
-        clauses of environment i being entries flat[i] + k of the flattened per-state tables."""
-        km, lm, w = self._out_layouts[0]
-        slots = w - km * lm + km
-        slot = self._out_slot[flat + best]  # the clause's slot in the actionable layout
-        if act_block is None:
-            j = torch.zeros_like(slot)
+    def _advance(self, q: torch.Tensor, values: torch.Tensor):
+        """One pass over the literals of the clauses out of q: (next states, edges, the best open
+        clause's actionable min (−inf: none is open), that clause, its deciding literal)."""
+        vals = np.ascontiguousarray(values.detach().cpu().numpy())
+        n = vals.shape[0]
+        q_next, edge = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        best = np.empty(n, dtype=vals.dtype)
+        clause, literal = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        rho_max = float(np.asarray(RHO_MAX, dtype=vals.dtype))  # the pad as the values' dtype has it
+        q_np = np.ascontiguousarray(q.detach().cpu().numpy(), dtype=np.int64)
+        out = (q_next, edge, best, clause, literal)
+        threads = numba.get_num_threads()
+        if n >= _PARALLEL_MIN and threads > 1:
+            _advance_parallel(vals, q_np, self._kernel_tables, rho_max, *out, threads)
         else:
-            # The first actionable literal of the clause at its min (single-literal slots: position 0).
-            row = act_block.gather(2, slot.clamp(max=km - 1)[:, None, None].expand(-1, lm, 1)).squeeze(2)
-            j = row.min(dim=1).indices * (slot < km)
-        k = self.out_clause.shape[1]
-        return self._act_where[((flat // k) * slots + slot) * max(lm, 1) + j]
+            _advance_range(vals, q_np, self._kernel_tables, rho_max, *out, 0, n)
+        dev = values.device
+        return tuple(torch.from_numpy(a).to(dev) for a in (q_next, edge, best, clause, literal))
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
     def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
@@ -317,7 +245,8 @@ class CompiledFSPA:
         return torch.full((n,), self.fspa.initial, dtype=torch.long, device=self.device)
 
     def step(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Take one FSPA edge per environment.
+        """Take one FSPA edge per environment: the edge of the out clause of q of largest robustness
+        (the clause's min over its literals; ties go to the first clause in `out_clause` order).
 
         Args:
             q: (N,) current states.
@@ -326,13 +255,8 @@ class CompiledFSPA:
         Returns:
             (N,) next states and (N,) the index of the edge taken.
         """
-        all_min, _, _, flat, _ = self._out_clause_values(q, values)
-        return self._transition(all_min, flat)
-
-    def _transition(self, all_min: torch.Tensor, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # The clause of largest robustness belongs to the edge of largest guard robustness (max of maxes).
-        edge = self._out_edge[flat + all_min.max(dim=1).indices]
-        return self.edge_dst[edge], edge
+        q_next, edge, *_ = self._advance(q, values)
+        return q_next, edge
 
     def reward(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> RewardInfo:
         """The Eq. 11 reward for (s_t, q_t) → s_{t+1}.
@@ -342,34 +266,24 @@ class CompiledFSPA:
             values_next: (N, P) predicate values at s_{t+1}.
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
-        _, act_min, env_min, flat, act_block = self._out_clause_values(q, values_next)
-        return self._reward(act_min, env_min, flat, act_block, action, values_next.dtype)
+        _, _, best, clause, literal = self._advance(q, values_next)
+        return self._reward(best, clause, literal, action)
 
     def advance(
         self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor
     ) -> tuple[RewardInfo, torch.Tensor, torch.Tensor]:
         """`reward` and `step` together, reading the literals once: (info, next states, edges)."""
-        all_min, act_min, env_min, flat, act_block = self._out_clause_values(q, values_next)
-        q_next, edge = self._transition(all_min, flat)
-        return self._reward(act_min, env_min, flat, act_block, action, values_next.dtype), q_next, edge
+        q_next, edge, best, clause, literal = self._advance(q, values_next)
+        return self._reward(best, clause, literal, action), q_next, edge
 
-    def _reward(self, act_min, env_min, flat, act_block, action, dtype) -> RewardInfo:
-        # Only the clauses of D(q_t) count (env_min is −inf elsewhere), and only the open ones: those
-        # whose environment literals hold (env_min > 0). The gate is +inf on open clauses and −inf on
-        # the others, from float operations only (`where` and comparisons on (N, K) cost far more).
-        gate = (torch.sign(env_min) - 0.5) * torch.inf
-        best, best_k = torch.minimum(act_min, gate).max(dim=1)
-        # An open clause of D(q) has an actionable literal, so a finite value: −inf means none is open.
+    def _reward(self, best, clause, literal, action) -> RewardInfo:
+        # Only the clauses of D(q_t) count, and only the open ones: those whose environment literals
+        # hold. An open clause of D(q) has an actionable literal, so a finite value: −inf means none
+        # is open, and the agent waits.
         waiting = best == -torch.inf
-        effort = -torch.linalg.vector_norm(action.to(dtype), dim=-1)
-        reward = torch.where(waiting, effort, best)
-        literal = self._literal_position(flat, act_block, best_k)
-        best_clause = self._out_clause[flat + best_k]
+        effort = -torch.linalg.vector_norm(action.to(best.dtype), dim=-1)
         return RewardInfo(
-            reward=reward,
-            waiting=waiting,
-            clause=torch.where(waiting, -1, best_clause),
-            literal=torch.where(waiting, -1, literal),
+            reward=torch.where(waiting, effort, best), waiting=waiting, clause=clause, literal=literal
         )
 
     # -- explanations ------------------------------------------------------------------------------------
@@ -400,3 +314,65 @@ class CompiledFSPA:
         """What state q is waiting for, in words (its outgoing non-trap guards)."""
         outs = [e for e in self.fspa.out_edges(q) if e.dst != q and e.dst not in self.fspa.trap]
         return " | ".join(self.fspa.guard_text(e) for e in outs) or "—"
+
+
+@numba.njit(cache=True, nogil=True)
+def _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, literal, start, stop):
+    """Environments start:stop. Per environment i, over the out clauses k of q[i]: the transition (the
+    edge of the clause of largest robustness: its min over literals, floored by RHO_MAX where
+    `literal_values` pads it) and the reward's best open clause of D(q) (largest min over actionable
+    literals among the clauses whose environment literals hold) with the position of its least
+    satisfied actionable literal. Ties go to the first clause and literal, as ``max``/``min`` indices
+    do."""
+    out_clause, out_edge, out_valid, out_progress, lit_start, lit_col, lit_neg, lit_act, padded, edge_dst = (
+        tables
+    )
+    K = out_clause.shape[1]
+    for i in range(start, stop):
+        qi = q[i]
+        top, k_top = -np.inf, 0
+        win, k_win, j_win = -np.inf, 0, 0
+        for k in range(K):
+            if not out_valid[qi, k]:
+                continue
+            c = out_clause[qi, k]
+            act_min, env_min = np.inf, np.inf
+            all_min = rho_max if padded[c] else np.inf
+            j_min, j_first = -1, -1
+            first = lit_start[c]
+            for j in range(lit_start[c + 1] - first):
+                v = values[i, lit_col[first + j]]
+                if lit_neg[first + j]:
+                    v = -v
+                if lit_act[first + j]:
+                    if j_first < 0:
+                        j_first = j
+                    if v < act_min:
+                        act_min, j_min = v, j
+                elif v < env_min:
+                    env_min = v
+            all_min = min(all_min, act_min, env_min)
+            if all_min > top:
+                top, k_top = all_min, k
+            if out_progress[qi, k] and env_min > 0 and act_min > win:
+                win, k_win = act_min, k
+                j_win = j_min if j_min >= 0 else max(j_first, 0)
+        e = out_edge[qi, k_top]
+        edge[i] = e
+        q_next[i] = edge_dst[e]
+        best[i] = win
+        if win == -np.inf:
+            clause[i], literal[i] = -1, -1
+        else:
+            clause[i], literal[i] = out_clause[qi, k_win], j_win
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _advance_parallel(values, q, tables, rho_max, q_next, edge, best, clause, literal, chunks):
+    n = values.shape[0]
+    per = (n + chunks - 1) // chunks
+    for ch in numba.prange(chunks):
+        start = ch * per
+        stop = min(n, start + per)
+        if start < stop:
+            _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, literal, start, stop)

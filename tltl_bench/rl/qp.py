@@ -254,7 +254,7 @@ def solve_batch(
         if mask_b.shape != (N, m):
             raise ValueError(f"mask must have shape {(N, m)}, got {tuple(mask_b.shape)}")
     Pd = _batched_vector(P_diag, 1.0, N, n, device, "P_diag")
-    if not bool(torch.all(torch.isfinite(Pd) & (Pd > 0))):
+    if P_diag is not None and not bool(torch.all(torch.isfinite(Pd) & (Pd > 0))):
         # A modelling error rather than a property of one problem: the method needs strict convexity.
         raise ValueError("P_diag must be finite and positive")
     q_w = _batched_vector(q, 0.0, N, n, device, "q")
@@ -266,36 +266,16 @@ def solve_batch(
         fb = _batched_vector(fallback, 0.0, N, n, device, "fallback")
 
     # --- Per-problem classification of the data -------------------------------------------------
-    # NaN anywhere (or ±inf in a real row of G) makes the problem meaningless: flag it, don't raise,
-    # since one corrupted environment must not take down a whole vectorised rollout.
-    # G is the one big array: it is checked entry by entry only when it has a non-finite entry.
-    # (A sum is finite iff every entry is, unless it overflows: then the entry by entry check runs.)
-    G_finite = bool(torch.isfinite(G_w.sum()))
-    invalid = (
-        torch.isnan(lb_w).any(1)
-        | torch.isnan(ub_w).any(1)
-        | ~torch.isfinite(q_w).all(1)
-        | (mask_b & torch.isnan(h_w)).any(1)
-    )
-    if not G_finite:
-        invalid |= (mask_b.unsqueeze(-1) & ~torch.isfinite(G_w)).any(2).any(1)
-        G_w = torch.nan_to_num(G_w, nan=0.0, posinf=0.0, neginf=0.0)  # those problems are out anyway
-    # Data that are contradictory on their own: an empty box, h = -inf, or a zero row with h < 0.
+    # NaN anywhere (or ±inf in a real row of G) makes the problem meaningless: it is flagged, not
+    # raised, since one corrupted environment must not take down a whole vectorised rollout. Data that
+    # are contradictory on their own (an empty box, h = -inf, a zero row with h < 0) are infeasible.
+    # The iterative methods see only the real rows: zero rows are constants (handled here) and
+    # h = +inf rows are vacuous; dropping both keeps the normal equations well posed.
     G_w = G_w.contiguous()
-    row_norm = qp_kernels.row_norms(G_w)
-    zero_row = mask_b & (row_norm == 0)
-    data_infeasible = (
-        (lb_w > ub_w).any(1)
-        | (lb_w == float("inf")).any(1)
-        | (ub_w == -float("inf")).any(1)
-        | (mask_b & (h_w == -float("inf"))).any(1)
-        | (zero_row & (h_w < 0)).any(1)
-    ) & ~invalid
-    # Rows the iterative methods see: zero rows are constants (handled above) and h = +inf rows are
-    # vacuous; dropping both keeps the normal equations well posed.
-    real = mask_b & ~zero_row & (h_w < float("inf")) & ~torch.isnan(h_w)
-    trivial = ~invalid & ~data_infeasible & ~real.any(1)
-    need_ipm = ~invalid & ~data_infeasible & real.any(1)
+    kind, real, row_norm = qp_kernels.classify(G_w, h_w, mask_b, lb_w, ub_w, q_w)
+    invalid = kind == qp_kernels.INVALID
+    trivial = kind == qp_kernels.TRIVIAL
+    need_ipm = kind == qp_kernels.SOLVE
 
     x_sol = torch.zeros(N, n, dtype=_WORK_DTYPE, device=device)
     feasible = torch.zeros(N, dtype=torch.bool, device=device)
@@ -307,8 +287,8 @@ def solve_batch(
         feasible = feasible | trivial
 
     iterations = 0
-    if bool(need_ipm.any()):
-        idx = need_ipm.nonzero().squeeze(1)
+    idx = need_ipm.nonzero().squeeze(1)
+    if idx.numel():
         B = idx.numel()
         x_i = torch.zeros(B, n, dtype=_WORK_DTYPE, device=device)
         converged = torch.zeros(B, dtype=torch.bool, device=device)

@@ -1,5 +1,5 @@
-"""The compiled loops of `tltl_bench.rl.qp.solve_batch`: row norms, the dual active-set method of
-Goldfarb and Idnani (1983), and the acceptance test of a solution.
+"""The compiled loops of `tltl_bench.rl.qp.solve_batch`: the classification of the problems' data, the
+dual active-set method of Goldfarb and Idnani (1983), and the acceptance test of a solution.
 
 Each problem is::
 
@@ -325,22 +325,63 @@ def active_set(
     return _back(x, G), _back(status, G), _back(steps, G)
 
 
+# What `classify` finds a problem to be.
+INVALID, CONTRADICTORY, TRIVIAL, SOLVE = 0, 1, 2, 3
+
+
 @numba.njit(cache=True, nogil=True)
-def _row_norms(G, out):
+def _classify(G, h, mask, lb, ub, q, kind, real, row_norm):
     N, m, n = G.shape
     for i in range(N):
+        invalid, contradictory, any_real = False, False, False
+        for k in range(n):
+            lo, hi = lb[i, k], ub[i, k]
+            if np.isnan(lo) or np.isnan(hi) or not np.isfinite(q[i, k]):
+                invalid = True
+            if lo > hi or lo == np.inf or hi == -np.inf:
+                contradictory = True
         for j in range(m):
             v = 0.0
             for k in range(n):
-                v += G[i, j, k] * G[i, j, k]
-            out[i, j] = np.sqrt(v)
+                g = G[i, j, k]
+                if mask[i, j] and not np.isfinite(g):
+                    invalid = True
+                v += g * g
+            row_norm[i, j] = np.sqrt(v)
+            hj = h[i, j]
+            live = mask[i, j]
+            if live and np.isnan(hj):
+                invalid = True
+            if live and (hj == -np.inf or (row_norm[i, j] == 0 and hj < 0)):
+                contradictory = True
+            real[i, j] = live and row_norm[i, j] != 0 and hj < np.inf  # (NaN h: the comparison is False)
+            any_real = any_real or real[i, j]
+        if invalid:
+            kind[i] = INVALID
+        elif contradictory:
+            kind[i] = CONTRADICTORY
+        else:
+            kind[i] = SOLVE if any_real else TRIVIAL
 
 
-def row_norms(G: torch.Tensor) -> torch.Tensor:
-    """``(N, m)`` the Euclidean norms of the rows of ``G`` ``(N, m, n)``, float64."""
-    out = np.zeros(G.shape[:2])
-    _row_norms(_f64(G), out)
-    return _back(out, G)
+def classify(
+    G: torch.Tensor, h: torch.Tensor, mask: torch.Tensor, lb: torch.Tensor, ub: torch.Tensor, q: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What each problem of a batch is, from its data alone, in one pass.
+
+    Returns:
+        ``kind`` ``(N,)``: `INVALID` (NaN in the bounds, h or a real row of G, an infinite entry in a
+        real row of G, or a non-finite q), else `CONTRADICTORY` (an empty box, an infinite bound on
+        the wrong side, h = −inf, or a zero row with h < 0), else `SOLVE` if it has a row that takes
+        part, else `TRIVIAL`; ``real`` ``(N, m)`` the rows that take part (real, nonzero, h < +inf,
+        not NaN); ``row_norm`` ``(N, m)`` the rows' Euclidean norms (float64).
+    """
+    N, m = h.shape
+    kind = np.zeros(N, dtype=np.int8)
+    real = np.zeros((N, m), dtype=np.bool_)
+    row_norm = np.zeros((N, m))
+    _classify(_f64(G), _f64(h), _bool(mask), _f64(lb), _f64(ub), _f64(q), kind, real, row_norm)
+    return _back(kind, G), _back(real, G), _back(row_norm, G)
 
 
 @numba.njit(cache=True, nogil=True)
