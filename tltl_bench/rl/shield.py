@@ -40,6 +40,8 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 
 from tltl_bench.rl.product import CompiledFSPA
@@ -196,6 +198,7 @@ class CBFShield:
         self._width = b
         self._slots = slots
         self._static = True
+        self._host_tables = None  # numpy views of _long and _float, made on first use
 
     def _barriers(self, q: torch.Tensor, values_t: torch.Tensor):
         """(cols, sign, sel, pos) of the barriers at q_t; pos is None in the `_select` layout."""
@@ -259,6 +262,27 @@ class CBFShield:
         cbf_min = torch.where(sel, h, torch.inf).amin(dim=1)
         return self._layout(h, sel, pos, torch.nan, with_mask=False)[0], cbf_min
 
+    def _test(self, q, values_t, sub, lb, ub):
+        """The static layout's barrier test, in one compiled pass: (N, B) h(s_t) and the linearised
+        condition's right side rhs (jac·ā ≥ −rhs; 0 in unused slots), and (N,) whether a row needs
+        the QP (a condition broken, or the action out of its own bounds) and its smallest barrier."""
+        cfg, b = self.config, self._width
+        host = lambda t: np.ascontiguousarray(t.detach().cpu().numpy())  # noqa: E731
+        vt, vp = host(values_t), host(sub.to(values_t.dtype))
+        n = vt.shape[0]
+        h_t, rhs = np.empty((n, b), dtype=vt.dtype), np.empty((n, b), dtype=vt.dtype)
+        need, cbf_min = np.empty(n, dtype=np.bool_), np.empty(n, dtype=vt.dtype)
+        tables = self._host_tables
+        if tables is None:
+            tables = self._host_tables = (host(self._long), host(self._float))
+        one = vt.dtype.type  # the constants in the values' dtype, as the tensor formulas have them
+        _barrier_test(
+            host(q).astype(np.int64), *tables, b, vt, vp, host(lb), host(ub),
+            one(cfg.margin), one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
+        )  # fmt: skip
+        dev = values_t.device
+        return tuple(torch.from_numpy(a).to(dev) for a in (h_t, rhs, need, cbf_min))
+
     def _scatter(self, h: torch.Tensor, long: torch.Tensor, flt: torch.Tensor) -> torch.Tensor:
         """(N, T·L) the `_select` layout of per-state barrier values h (NaN in unused slots)."""
         b = self._width
@@ -307,22 +331,13 @@ class CBFShield:
         ub = high - a_sub
         delta = cfg.margin
         if self._static:
-            long, flt = self._long.index_select(0, q), self._float.index_select(0, q)
             b = self._width
-            cols, sign = long[:, :b], flt[:, :b]
-            h_t = values_t.gather(1, cols) * sign
             # Only the barriers' columns of the predicted values are read; lazy values (an
             # environment's, e.g. the kitchen's) compute just those.
             sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
             sub = values_pred.index_select(1, self._used) if sub is None else sub
-            h_pred = sub.gather(1, long[:, b : 2 * b]) * sign
-            rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
-            # Row tests by float reductions (unused slots add +inf to a min), then on (N,) only.
-            need = (rhs + flt[:, b : 2 * b]).amin(dim=1) < 0
-            need |= (lb.amax(dim=1) > 0) | (ub.amin(dim=1) < 0)  # out of their own bounds: clipped
-            cbf_min = (h_t + flt[:, b : 2 * b]).amin(dim=1)
-            h_show = lambda: self._scatter(h_t, long, flt)  # noqa: E731
-            sel_rows = lambda ix: self._ok.index_select(0, q.index_select(0, ix))  # noqa: E731
+            h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub)  # need: jac·ā ≥ −rhs
+            h_show = lambda: self._scatter(h_t, self._long.index_select(0, q), self._float.index_select(0, q))  # noqa: E731
         else:
             cols, sign, sel, pos = self._barriers(q, values_t)
             h_t = values_t.gather(1, cols) * sign
@@ -333,25 +348,27 @@ class CBFShield:
             need |= ((lb > 0) | (ub < 0)).any(dim=1)
             cbf_min = torch.where(sel, h_t, torch.inf).amin(dim=1)
             h_show, _ = self._layout(h_t, sel, pos, torch.nan, with_mask=False)
-            sel_rows = lambda ix: sel.index_select(0, ix)  # noqa: E731
         posed = _Posed(self, action, dims, h_show, cbf_min, torch.nonzero(need).flatten())
         ix = posed.ix
         if len(ix):
             # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
             # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows, and in
             # the static layout just the barriers' columns.
-            if self._static and hasattr(jac_pred, "rows"):
-                rows, sub = jac_pred.rows(ix, self._used), long.index_select(0, ix)[:, b : 2 * b]
-            elif hasattr(jac_pred, "rows"):
-                rows, sub = jac_pred.rows(ix), cols.index_select(0, ix)
+            if self._static:  # columns among the barriers' (`_used`), signs and slots from q's tables
+                q_ix = q.index_select(0, ix)
+                rows = jac_pred.rows(ix, self._used) if hasattr(jac_pred, "rows") else None
+                rows = jac_pred.index_select(0, ix).index_select(1, self._used) if rows is None else rows
+                sub = self._long.index_select(0, q_ix)[:, b : 2 * b]
+                sign_ix, sel_ix = self._float.index_select(0, q_ix)[:, :b], self._ok.index_select(0, q_ix)
             else:
-                rows, sub = jac_pred.index_select(0, ix), cols.index_select(0, ix)
+                rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
+                sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
             # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
             # product broadcast over the short last axis is very slow on CPU).
             jac = rows.index_select(2, dims)
-            flip = (sign.index_select(0, ix) < 0).long() * jac.shape[1]
+            flip = (sign_ix < 0).long() * jac.shape[1]
             jac = torch.cat([jac, -jac], dim=1).gather(1, (sub + flip)[..., None].expand(-1, -1, len(dims)))
-            posed.lb, posed.ub, posed.sel = lb.index_select(0, ix), ub.index_select(0, ix), sel_rows(ix)
+            posed.lb, posed.ub, posed.sel = lb.index_select(0, ix), ub.index_select(0, ix), sel_ix
             posed.hold = (-a_sub.index_select(0, ix)).clamp(posed.lb, posed.ub)
             posed.G, posed.h = -jac, torch.nan_to_num(rhs.index_select(0, ix), nan=0.0)
         return posed
@@ -494,3 +511,30 @@ def linearize(
             )
             grads.append(torch.zeros_like(a) if g is None else g)
     return values.detach(), torch.stack(grads, dim=1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs, need, cbf_min):
+    """Per row i at state q[i]: barrier k (slot k of q's row of `long`/`flt`: its column of the values,
+    its column of `sub`, the predicted values' barrier columns; its sign; +inf after it when unused)
+    has h = sign·value at s_t and at the prediction; rhs = (h_pred − δ) − (1 − α)(h_t − δ). Row i
+    needs the QP if some rhs < 0 or its action is out of its own bounds (lb > 0 or ub < 0)."""
+    for i in range(values_t.shape[0]):
+        qi = q[i]
+        broken = False
+        low = np.inf
+        for k in range(b):
+            if flt[qi, b + k] != 0:  # an unused slot
+                h_t[i, k], rhs[i, k] = 0, 0
+                continue
+            s = flt[qi, k]
+            ht = values_t[i, long[qi, k]] * s
+            r = (sub[i, long[qi, b + k]] * s - delta) - keep * (ht - delta)
+            h_t[i, k], rhs[i, k] = ht, r
+            broken = broken or r < 0
+            if ht < low or np.isnan(ht):  # NaN stays, as in a tensor min
+                low = ht if not np.isnan(low) else low
+        for d in range(lb.shape[1]):
+            broken = broken or lb[i, d] > 0 or ub[i, d] < 0
+        need[i] = broken
+        cbf_min[i] = low
