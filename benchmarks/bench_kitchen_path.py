@@ -10,15 +10,18 @@ Every figure is the whole `SpecCore.step` of both agents with the FSPA reward an
 boxes and the shield corrects a share of the actions (printed beside each figure) close to what it does
 over an episode. The world's own step (the rules and the linear model, no reward, no shield) is timed
 beside it. The robosuite backend (N = 1, one MuJoCo simulation) is measured in the same run, a few dozen
-steps. Torch runs on one thread (the machine is shared).
+steps. Torch runs on one thread (the machine is shared); the compiled loops of the FSPA step, the
+shield's barrier test and the QP solver (numba) split large batches across numba's threads (all cores
+unless ``NUMBA_NUM_THREADS`` says otherwise).
 
 A second table splits a step at N = 4096 into its parts (the same calls `SpecCore.step` makes, timed one
 by one, both agents summed): the world's step, the predicates at s_{t+1}, the reward and FSPA step, the
 shield's linearisation (`world.linearize`: the kitchen defers the values at the predicted state and
 their Jacobian, so their cost shows in the QP part, which reads only the barriers' columns and the
 corrected rows) and the shield's QP (selecting barriers, the feasibility test of a_rl, one solve for
-both agents' rows that need it). Each part is the median over the steps of this thread's CPU time;
-"other" is the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only``
+both agents' rows that need it). Each part is the median over the steps of its wall-clock time (CPU
+time would miss the numba threads' share); "other" is the rest of the median `SpecCore.step`
+(observations, bookkeeping). ``--breakdown-only``
 prints just that table.
 """
 
@@ -90,9 +93,9 @@ PARTS = ("world step", "predicates", "reward + FSPA step", "shield linearisation
 
 
 def breakdown(core, steps: int, warm: int) -> dict[str, float]:
-    """CPU seconds per step of each part of `SpecCore.step` (both agents): the median over `steps`
-    random steps. The machine is shared: CPU time (of this thread) and the median keep most of a
-    neighbour's load out, which wall-clock totals cannot."""
+    """Seconds per step of each part of `SpecCore.step` (both agents): the median over `steps` random
+    steps of each part's wall-clock time. The machine is shared: the median keeps most of a
+    neighbour's load out, which totals cannot."""
     from tltl_bench.rl.shield import correct_jointly
 
     n, world = core.num_envs, core.world
@@ -100,15 +103,15 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
     warm_up(core, warm, acts)
     whole = []
     for i in range(steps):
-        start = time.thread_time()
+        start = time.perf_counter()
         core.step(acts[i % (len(acts) - 1)])
-        whole.append(time.thread_time() - start)
+        whole.append(time.perf_counter() - start)
     times = {k: [0.0] * steps for k in PARTS}
 
     def timed(i, part, fn, *args):
-        start = time.thread_time()
+        start = time.perf_counter()
         out = fn(*args)
-        times[part][i] += time.thread_time() - start
+        times[part][i] += time.perf_counter() - start
         return out
 
     for i in range(steps):
@@ -139,7 +142,7 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
 def print_breakdown(n: int, parts: dict[str, float]) -> None:
     whole = parts["whole step"]
     print(f"\nParts of one step at N = {n} (both agents):\n")
-    print("| part | CPU ms per step | share | env steps/s if it were all |")
+    print("| part | ms per step | share | env steps/s if it were all |")
     print("| --- | ---: | ---: | ---: |")
     for name, sec in parts.items():
         rate = f"{n / sec:,.0f}" if sec > 0 else "—"

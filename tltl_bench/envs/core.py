@@ -17,12 +17,13 @@ Step of one agent (all N environments at once):
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import torch
 
 from tltl_bench.logic.spec import Spec
+from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
 
@@ -106,16 +107,16 @@ def act_until_done(act, agents, done: Mapping[str, torch.Tensor]) -> dict[str, t
 
 
 @dataclass
-class AgentStepInfo:
+class AgentStepInfo(DeferredFields):
     """Per-agent diagnostics of one batched step (tensors with leading dimension N).
 
     ``cbf_values`` are the barriers of the trap guard of q_t evaluated at the state reached, s_{t+1}
-    (at reset: those of q_0 at s_0): the step was safe iff all of them are > 0. ``shield_correction``
-    is ‖ā‖.
+    (at reset: those of q_0 at s_0), made when first read: the step was safe iff all of them are > 0.
+    ``shield_correction`` is ‖ā‖.
     """
 
     fspa_state: torch.Tensor
-    cbf_values: torch.Tensor
+    cbf_values: torch.Tensor | Callable[[], torch.Tensor]
     cbf_min: torch.Tensor
     shield_correction: torch.Tensor
     shield_intervened: torch.Tensor
@@ -126,6 +127,8 @@ class AgentStepInfo:
     reward_literal: torch.Tensor
     waiting: torch.Tensor
     extra: dict = field(default_factory=dict)
+
+    _deferred = ("cbf_values",)  # the TorchRL wrapper reports cbf_min only
 
 
 class SpecCore:
@@ -347,7 +350,7 @@ class SpecCore:
             n = self.num_envs
             infos[a] = AgentStepInfo(
                 fspa_state=res.q_next.clone(),
-                cbf_values=res.cbf_values,
+                cbf_values=lambda res=res: res.cbf_values,
                 cbf_min=res.cbf_min,
                 shield_correction=sh.correction_norm if sh is not None else torch.zeros(n),
                 shield_intervened=sh.intervened if sh is not None else torch.zeros(n, dtype=torch.bool),

@@ -6,6 +6,7 @@ passes predicate values (and, for the shield, their gradients with respect to th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -13,11 +14,12 @@ import torch
 from tltl_bench.automata import build_fspa
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.product import Actionable, CompiledFSPA, RewardInfo
+from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
 
 
 @dataclass
-class StepResult:
+class StepResult(DeferredFields):
     """One batched step of an agent's product MDP.
 
     Attributes:
@@ -28,7 +30,7 @@ class StepResult:
         accepted: (N,) q_next is accepting.
         violated: (N,) q_next is the trap (a specification-violating transition happened).
         cbf_values: (N, K) the barriers of q_t's trap guard at s_{t+1} (NaN in unused slots): all > 0
-            iff no trap edge fired.
+            iff no trap edge fired; made when first read.
         cbf_min: (N,) their minimum (+inf where q_t has no trap edge).
     """
 
@@ -38,8 +40,10 @@ class StepResult:
     info: RewardInfo
     accepted: torch.Tensor
     violated: torch.Tensor
-    cbf_values: torch.Tensor
+    cbf_values: torch.Tensor | Callable[[], torch.Tensor]
     cbf_min: torch.Tensor
+
+    _deferred = ("cbf_values",)  # a batched trainer reads cbf_min only
 
 
 class AgentRuntime:
@@ -91,7 +95,7 @@ class AgentRuntime:
         c = self.compiled
         info, q_next, edge = c.advance(q, values_next, action)
         violated = c.is_trap.index_select(0, q_next) & ~c.is_trap.index_select(0, q)
-        h, cbf_min = self.shield.barriers_at(q, values_next)
+        h, cbf_min = self.shield.barriers_at(q, values_next, lazy=True)
         reward = info.reward
         # A violation ends the episode with the most negative barrier value as its reward.
         penalty = torch.where(torch.isfinite(cbf_min), cbf_min, -1.0).clamp(max=0.0)

@@ -250,17 +250,21 @@ class CBFShield:
         cols, sign, sel, pos = self._barriers(q, values if values_t is None else values_t)
         return self._layout(values.gather(1, cols) * sign, sel, pos, torch.nan)
 
-    def barriers_at(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`barrier_values` (NaN in unused slots) and `cbf_min` at once, each barrier read once."""
+    def barriers_at(self, q: torch.Tensor, values: torch.Tensor, lazy: bool = False):
+        """`barrier_values` (NaN in unused slots) and `cbf_min` at once, each barrier read once; with
+        ``lazy``, the first is a function of no argument that makes the (N, T·L) layout."""
         if self._static:
             long, flt = self._long.index_select(0, q), self._float.index_select(0, q)
             b = self._width
             h = values.gather(1, long[:, :b]) * flt[:, :b]
-            return self._scatter(h, long, flt), (h + flt[:, b : 2 * b]).amin(dim=1)
-        cols, sign, sel, pos = self._barriers(q, values)
-        h = values.gather(1, cols) * sign
-        cbf_min = torch.where(sel, h, torch.inf).amin(dim=1)
-        return self._layout(h, sel, pos, torch.nan, with_mask=False)[0], cbf_min
+            layout = lambda: self._scatter(h, long, flt)  # noqa: E731
+            cbf_min = (h + flt[:, b : 2 * b]).amin(dim=1)
+        else:
+            cols, sign, sel, pos = self._barriers(q, values)
+            h = values.gather(1, cols) * sign
+            cbf_min = torch.where(sel, h, torch.inf).amin(dim=1)
+            layout = lambda: self._layout(h, sel, pos, torch.nan, with_mask=False)[0]  # noqa: E731
+        return (layout if lazy else layout()), cbf_min
 
     def _test(self, q, values_t, sub, lb, ub):
         """The static layout's barrier test, in one compiled pass: (N, B) h(s_t) and the linearised
