@@ -39,8 +39,9 @@ import numpy as np
 import torch
 
 from tltl_bench.logic.robustness import RHO_MAX
+from tltl_bench.rl import compiled
 
-# Batches of at least this many environments are split across numba's threads.
+# Batches of at least this many environments are split across threads (`tltl_bench.rl.compiled`).
 _PARALLEL_MIN = 1024
 
 Actionable = Mapping[str, bool] | Iterable[str] | Callable[[str], bool]
@@ -210,8 +211,8 @@ class CompiledFSPA:
         rho_max = float(np.asarray(RHO_MAX, dtype=vals.dtype))  # the pad as the values' dtype has it
         q_np = np.ascontiguousarray(q.detach().cpu().numpy(), dtype=np.int64)
         out = (q_next, edge, best, clause, literal)
-        threads = numba.get_num_threads()
-        if n >= _PARALLEL_MIN and threads > 1:
+        threads = compiled.chunks(n, _PARALLEL_MIN)
+        if threads > 1:
             _advance_parallel(vals, q_np, self._kernel_tables, rho_max, *out, threads)
         else:
             _advance_range(vals, q_np, self._kernel_tables, rho_max, *out, 0, n)

@@ -17,9 +17,10 @@ the point is optimal. A shield's QP has a handful of variables and few active ro
 problems end after 1-3 exact steps.
 
 A problem is a few hundred floating-point operations, so the batch is a loop over problems compiled
-with numba (across numba's threads for large batches: all cores unless ``NUMBA_NUM_THREADS`` says
-otherwise), not a sequence of batched tensor passes: on CPU those are bound by the number of passes
-over memory, not by arithmetic. The compiled code is cached beside this file after the first call.
+with numba (split across as many threads as torch uses for large batches, `tltl_bench.rl.compiled`),
+not a sequence of batched tensor passes: on CPU those are bound by the number of passes over memory,
+not by arithmetic. The compiled code is cached beside this file after the first call. Divisions follow
+IEEE (``error_model="numpy"``: x/0 is ±inf or NaN, never an exception); every one is guarded.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 import torch
+
+from tltl_bench.rl import compiled
 
 # Outcomes, per problem.
 _RUNNING, OPTIMAL, INFEASIBLE, UNSETTLED = 0, 1, 2, 3
@@ -41,11 +44,11 @@ _RATE_MIN = 1e-12
 # Relative rounding margin of the infeasibility certificate.
 _CERT_MARGIN = 1e-9
 
-# Batches at least this large are split across numba's threads.
+# Batches at least this large are split across threads (`tltl_bench.rl.compiled`).
 _PARALLEL_MIN = 256
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(G, h, real, lb, ub, Pd, q, idx, tol, max_iter, x, status, steps, start, stop):
     """Problems ``idx[start:stop]`` of the batch; their results go to ``x``, ``status`` and ``steps``
     at ``start:stop``. Every array is C-contiguous float64 (``real`` bool, ``idx`` int64)."""
@@ -273,7 +276,7 @@ def _solve_range(G, h, real, lb, ub, Pd, q, idx, tol, max_iter, x, status, steps
             x[t_out, k] = (y[k] - c[k]) / D[k]
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
 def _solve_parallel(G, h, real, lb, ub, Pd, q, idx, tol, max_iter, x, status, steps, chunks):
     per = (len(idx) + chunks - 1) // chunks
     for ch in numba.prange(chunks):
@@ -317,8 +320,8 @@ def active_set(
     x = np.zeros((B, n))
     status = np.zeros(B, dtype=np.int8)
     steps = np.zeros(B, dtype=np.int64)
-    threads = numba.get_num_threads()
-    if B >= _PARALLEL_MIN and threads > 1:
+    threads = compiled.chunks(B, _PARALLEL_MIN)
+    if threads > 1:
         _solve_parallel(*data, tol, max_iter, x, status, steps, threads)
     else:
         _solve_range(*data, tol, max_iter, x, status, steps, 0, B)
@@ -329,7 +332,7 @@ def active_set(
 INVALID, CONTRADICTORY, TRIVIAL, SOLVE = 0, 1, 2, 3
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _classify(G, h, mask, lb, ub, q, kind, real, row_norm):
     N, m, n = G.shape
     for i in range(N):
@@ -384,7 +387,7 @@ def classify(
     return _back(kind, G), _back(real, G), _back(row_norm, G)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _accept(G, h, real, lb, ub, idx, x, settled, slack, ok):
     _, m, n = G.shape
     for t in range(len(idx)):
