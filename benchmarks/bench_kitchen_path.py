@@ -1,7 +1,7 @@
 """cook_serve-v0, path backend: env steps per second at N = 1, 256, 4096, beside the robosuite backend.
 
 Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]
-[--baseline DIR]``; prints markdown tables. ``--baseline`` times another checkout (``git worktree add
+[--baseline DIR] [--threads T]``; prints markdown tables. ``--baseline`` times another checkout (``git worktree add
 /tmp/prev <rev>``) with the same loop, size by size, in the same run.
 
 Every figure is the whole `SpecCore.step` of both agents with the FSPA reward and the CBF shield on
@@ -10,18 +10,16 @@ Every figure is the whole `SpecCore.step` of both agents with the FSPA reward an
 boxes and the shield corrects a share of the actions (printed beside each figure) close to what it does
 over an episode. The world's own step (the rules and the linear model, no reward, no shield) is timed
 beside it. The robosuite backend (N = 1, one MuJoCo simulation) is measured in the same run, a few dozen
-steps. Torch runs on one thread (the machine is shared); the compiled loops of the FSPA step, the
-shield's barrier test and the QP solver (numba) split large batches across numba's threads (all cores
-unless ``NUMBA_NUM_THREADS`` says otherwise).
+steps. Torch runs on one thread (the machine is shared; ``--threads T`` for more), and so do the
+compiled loops of the FSPA step and the QP solver, which take as many threads as torch.
 
 A second table splits a step at N = 4096 into its parts (the same calls `SpecCore.step` makes, timed one
 by one, both agents summed): the world's step, the predicates at s_{t+1}, the reward and FSPA step, the
 shield's linearisation (`world.linearize`: the kitchen defers the values at the predicted state and
 their Jacobian, so their cost shows in the QP part, which reads only the barriers' columns and the
 corrected rows) and the shield's QP (selecting barriers, the feasibility test of a_rl, one solve for
-both agents' rows that need it). Each part is the median over the steps of its wall-clock time (CPU
-time would miss the numba threads' share); "other" is the rest of the median `SpecCore.step`
-(observations, bookkeeping). ``--breakdown-only``
+both agents' rows that need it). Each part is the median over the steps of its wall-clock time;
+"other" is the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only``
 prints just that table.
 """
 
@@ -94,8 +92,9 @@ PARTS = ("world step", "predicates", "reward + FSPA step", "shield linearisation
 
 def breakdown(core, steps: int, warm: int) -> dict[str, float]:
     """Seconds per step of each part of `SpecCore.step` (both agents): the median over `steps` random
-    steps of each part's wall-clock time. The machine is shared: the median keeps most of a
-    neighbour's load out, which totals cannot."""
+    steps of each part's wall-clock time (with more than one thread, CPU time would miss the other
+    threads' share). The machine is shared: the median keeps most of a neighbour's load out, which
+    totals cannot."""
     from tltl_bench.rl.shield import correct_jointly
 
     n, world = core.num_envs, core.world
@@ -166,9 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--worker", nargs=3, type=int, metavar=("N", "STEPS", "WARMUP"), help=argparse.SUPPRESS
     )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads, which the compiled loops follow (default 1: the machine is shared)",
+    )
     parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     args = parser.parse_args(argv if argv is not None else [])
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     _load(args.root)
     if args.worker:  # one timing in this process, for a --baseline run: print it as JSON
         n, steps, warm = args.worker
@@ -187,8 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((f"path, N = {n}", steps, *time_core(core, steps, args.warmup)))
         del core
         if args.baseline is not None:
-            cmd = [sys.executable, __file__, "--root", str(args.baseline.resolve()), "--worker", str(n), str(steps),
-                   str(args.warmup)]  # fmt: skip
+            cmd = [sys.executable, __file__, "--root", str(args.baseline.resolve()), "--threads", str(args.threads),
+                   "--worker", str(n), str(steps), str(args.warmup)]  # fmt: skip
             out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
             baseline[n] = json.loads(out.strip().splitlines()[-1])[0]
     core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
@@ -197,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         core.world.close()
     base = rows[-1][2]
-    print(f"After {args.warmup} random steps (the robosuite backend: 1):\n")
+    print(f"After {args.warmup} random steps (the robosuite backend: 1), {args.threads} torch thread(s):\n")
     print(
         "| backend | steps | env steps/s (reward + shield) | ratio to robosuite | world step only, env steps/s "
         "| agent steps corrected by the shield |"
