@@ -134,6 +134,7 @@ class PredicateLibrary:
         self.red_rim = t([layout.plate_radius - 0.01, 0.0, 0.036])
         self.on_bun = t([0.0, 0.0, layout.bun_half[2] + layout.sausage_radius])
         self._constants: dict[object, torch.Tensor] = {}
+        self._tiles: dict[object, torch.Tensor] = {}
 
     def constant(self, key, values: Callable[[], list], dtype: torch.dtype | None = None) -> torch.Tensor:
         """A small constant tensor of a family (radii, indices), made once per `key`."""
@@ -141,6 +142,18 @@ class PredicateLibrary:
         if t is None:
             t = self._constants.setdefault(key, torch.tensor(values(), dtype=dtype or self.dtype))
         return t
+
+    def tiled(self, key, value: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, *value.shape) the constant `value` repeated down n rows, contiguous (kept per `key`).
+
+        An elementwise op of a contiguous (N, 3) tensor with a (3,) constant runs as N loops of 3 on
+        the CPU; with the constant repeated to (N, 3) it runs as one loop of 3N, several times faster.
+        The same numbers either way. The rows are kept for the largest n asked, and a smaller n is a view of them.
+        """
+        rows = self._tiles.get(key)
+        if rows is None or rows.shape[0] < n:
+            rows = self._tiles[key] = value.expand(n, *value.shape).contiguous()
+        return rows[:n]
 
     def plan(self, keys: Sequence[str]) -> PredicatePlan:
         """An evaluator of `keys`, in that order (raises KeyError naming an unknown instance)."""
@@ -175,6 +188,10 @@ class PredicatePlan:
             start[fam.name] = offset
             offset += len(args)
         self.columns = torch.tensor([start[n] + i for n, i in where], dtype=torch.long)
+        # Keys listed family by family (sorted keys are) need no gather after the families' columns.
+        self._permuted = self.columns.tolist() != list(range(offset))
+        # (P,) which columns have exact derivatives (`PredicateFamily.grad`)
+        self.exact = torch.tensor([FAMILIES[n].grad is not None for n, _ in where], dtype=torch.bool)
         self.actionable = tuple(FAMILIES[parse_key(k)[0]].actionable for k in self.keys)
         self._subplans: dict[tuple[int, ...], PredicatePlan] = {}
 
@@ -187,9 +204,20 @@ class PredicatePlan:
         return sub
 
     def __call__(self, state: KitchenState, agent: str) -> torch.Tensor:
+        # The families' columns are joined as rows of a (P, N) tensor, then clamped into the (N, P)
+        # result in one pass. Joining (N, k) pieces side by side copies k numbers per environment and
+        # piece; joining them as rows copies each piece's rows whole (the families with several
+        # columns compute them as rows, see `reached`).
         parts = [fam.fn(self.library, state, agent, args) for fam, args in self.groups]
-        values = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
-        return values.index_select(1, self.columns).clamp(-BOUND, BOUND)
+        if torch.is_grad_enabled() and any(part.requires_grad for part in parts):
+            # `out=` does not differentiate; this graph is the one autograd has always walked
+            values = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+            return values.index_select(1, self.columns).clamp(-BOUND, BOUND)
+        rows = torch.cat([part.t() for part in parts]) if len(parts) > 1 else parts[0].t()
+        if self._permuted:
+            rows = rows.index_select(0, self.columns)
+        out = torch.empty(rows.shape[1], rows.shape[0], dtype=rows.dtype, device=rows.device)
+        return torch.clamp(rows.t(), -BOUND, BOUND, out=out)
 
     @property
     def exact_gradient(self) -> bool:
@@ -201,10 +229,19 @@ class PredicatePlan:
         `exact_gradient`. Where a value is clamped at ±`BOUND` its derivative is 0 (`values`: the plan's
         values at `state`, if known)."""
         parts = [fam.grad(self.library, state, agent, args) for fam, args in self.groups]
-        grads = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
-        grads = grads.index_select(1, self.columns)
-        inside = (self(state, agent) if values is None else values).abs() < BOUND
-        return grads if bool(inside.all()) else grads * inside.unsqueeze(-1)
+        if len(parts) > 1:
+            grads = torch.cat(parts, dim=1)
+            if self._permuted:
+                grads = grads.index_select(1, self.columns)
+        else:  # a copy: a family may return a view (of a constant, of the state)
+            grads = parts[0].index_select(1, self.columns)
+        values = self(state, agent) if values is None else values
+        if values.numel() == 0:
+            return grads
+        low, high = torch.aminmax(values)  # one pass: usually no value is clamped
+        if low.item() > -BOUND and high.item() < BOUND:
+            return grads
+        return grads * (values.abs() < BOUND).unsqueeze(-1)
 
 
 class _WithJacobian(torch.autograd.Function):
@@ -322,8 +359,10 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
     base, n, p = pred.base, state.num_envs, len(plan.keys)
     a_dim = pred.action.shape[1]
     with torch.no_grad():
-        z = torch.cat([state.eef_pos[agent] - base.eef_pos[agent], state.gripper[agent][:, None]], dim=1)
-    moved_state = _moved(base, agent, z)
+        dp = state.eef_pos[agent] - base.eef_pos[agent]
+        grip = state.gripper[agent].detach()
+    # The shield's barriers read only the end effectors: what the agent carries is moved when read.
+    moved_state = _moved(base, agent, dp, grip, defer_objects=True)
     grip_slope = pred.grip_slope.detach()
     dtype = plan.library.dtype
 
@@ -338,35 +377,34 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
                 known[key] = plan.subplan(cols)(moved_state, agent)
             return known[key]
 
-    # Which of the plan's columns have exact derivatives (the rest are taken by central differences).
-    exact = torch.tensor([FAMILIES[parse_key(k)[0]].grad is not None for k in plan.keys], dtype=torch.bool)
-
     def compute_rows(ix: torch.Tensor | None, cols: torch.Tensor | None = None) -> torch.Tensor:
         ix = torch.arange(n) if ix is None else ix
         cols = torch.arange(p) if cols is None else cols
         b = ix.shape[0]
-        jz = torch.zeros(b, len(cols), 4, dtype=dtype)
-        jac = torch.zeros(b, len(cols), a_dim, dtype=dtype)
         if b == 0:
-            return jac
+            return torch.zeros(b, len(cols), a_dim, dtype=dtype)
         whole = b == n
-        at_exact = exact.index_select(0, cols)
+        part = plan.subplan(cols)
         with torch.no_grad():
-            if bool(at_exact.all()):  # a few operations on every row beat 8 evaluations on b of them
-                g = plan.subplan(cols).gradient(moved_state, agent, known.get(tuple(cols.tolist())))
+            if part.exact_gradient:  # a few operations on every row beat 8 evaluations on b of them
+                g = part.gradient(moved_state, agent, known.get(tuple(cols.tolist())))
                 jz = g if whole else g.index_select(0, ix)
-            elif bool(at_exact.any()):
-                k = torch.nonzero(at_exact).flatten()
-                g = plan.subplan(cols.index_select(0, k)).gradient(moved_state, agent)
-                jz[:, k] = g if whole else g.index_select(0, ix)
-            if not bool(at_exact.all()):
+            else:
+                jz = torch.zeros(b, len(cols), 4, dtype=dtype)
+                at_exact = plan.exact.index_select(0, cols)
+                if bool(at_exact.any()):
+                    k = torch.nonzero(at_exact).flatten()
+                    g = plan.subplan(cols.index_select(0, k)).gradient(moved_state, agent)
+                    jz[:, k] = g if whole else g.index_select(0, ix)
                 k = torch.nonzero(~at_exact).flatten()
+                z = torch.cat([dp, grip[:, None]], dim=1)
                 jz[:, k] = _central_differences(
                     plan.subplan(cols.index_select(0, k)), base, agent, z, ix, whole
                 )
             slope = grip_slope if whole else grip_slope.index_select(0, ix)
-            jac[..., :3] = pred.gain * jz[..., :3]
-            jac[..., 6] = slope[:, None] * jz[..., 3]
+            jac = torch.zeros(b, len(cols), a_dim, dtype=dtype)
+            torch.mul(jz[..., :3], pred.gain, out=jac[..., :3])  # written in place: no temporaries
+            torch.mul(jz[..., 3], slope[:, None], out=jac[..., 6])
         return jac
 
     return LazyValues((n, p), dtype, compute_columns), LazyJacobian((n, p, a_dim), dtype, compute_rows)
@@ -387,17 +425,25 @@ def _central_differences(
         rep = sub.map(lambda x: x.expand(8, *x.shape[1:]))
     else:
         rep = sub.map(lambda x: x.repeat(8, *([1] * (x.dim() - 1))))
-    moved = part(_moved(rep, agent, zs), agent).reshape(8, b, p)
+    moved = part(_moved(rep, agent, zs[:, :3], zs[:, 3]), agent).reshape(8, b, p)
     return ((moved[:4] - moved[4:]) / (2 * FD_STEP)).permute(1, 2, 0)
 
 
-def _moved(base: KitchenState, agent: str, z: torch.Tensor) -> KitchenState:
-    """`base` with the agent's end effector displaced by z[:, :3] (attached objects too), gripper z[:, 3]."""
+def _moved(
+    base: KitchenState, agent: str, dp: torch.Tensor, grip: torch.Tensor, defer_objects: bool = False
+) -> KitchenState:
+    """`base` with the agent's end effector displaced by dp (attached objects too) and its gripper at
+    `grip`; with `defer_objects`, the objects are moved only when a family reads them."""
+
+    def obj_pos(_=None):
+        return base.obj_pos + base.attached[agent][..., None] * dp[:, None, :]
+
+    objects = _Deferred(base.obj_pos.shape, base.obj_pos.dtype, obj_pos) if defer_objects else obj_pos()
     return replace(
         base,
-        eef_pos={**base.eef_pos, agent: base.eef_pos[agent] + z[:, :3]},
-        gripper={**base.gripper, agent: z[:, 3]},
-        obj_pos=base.obj_pos + base.attached[agent][..., None] * z[:, None, :3],
+        eef_pos={**base.eef_pos, agent: base.eef_pos[agent] + dp},
+        gripper={**base.gripper, agent: grip},
+        obj_pos=objects,
     )
 
 
@@ -441,13 +487,15 @@ def _point(lib: PredicateLibrary, state: KitchenState, agent: str, target: str) 
 # -- the families -------------------------------------------------------------------------------------
 @family("Reached", ("target",), domain=[("sausage",), ("ketchup",), ("switch",), ("red",), ("home",)])
 def reached(lib, state, agent, args):
+    # Target by target (M, N, 3), not environment by environment (N, M, 3): the end effector then
+    # broadcasts over the leading axis and the stack copies whole (N, 3) blocks, both fast on the CPU.
     p = state.eef_pos[agent]
-    targets = torch.stack([_point(lib, state, agent, a[0]) for a in args], dim=1)  # (N, M, 3)
+    targets = torch.stack([_point(lib, state, agent, a[0]) for a in args])  # (M, N, 3)
     radius = lib.constant(
-        ("reach", args),
-        lambda: [lib.layout.home_radius if a[0] == "home" else lib.layout.reach_radius for a in args],
+        ("reach-rows", args),
+        lambda: [[lib.layout.home_radius if a[0] == "home" else lib.layout.reach_radius] for a in args],
     )
-    return radius - torch.linalg.vector_norm(targets - p[:, None, :], dim=-1)
+    return (radius - torch.linalg.vector_norm(targets - p, dim=-1)).t()
 
 
 @family("GripperOpen")
@@ -462,8 +510,8 @@ def gripper_closed(lib, state, agent, args):
 
 @family("Holding", ("object",), domain=[("sausage",), ("ketchup",), ("red",)], actionable=False)
 def holding(lib, state, agent, args):
-    idx = lib.constant(("held", args), lambda: [lib.obj_index[a[0]] for a in args], torch.long)
-    return torch.where(state.held[agent][:, None] == idx[None], 0.5, -0.5).to(lib.dtype)
+    idx = lib.constant(("held-rows", args), lambda: [[lib.obj_index[a[0]]] for a in args], torch.long)
+    return torch.where(idx == state.held[agent], 0.5, -0.5).to(lib.dtype).t()  # as rows: (M, N)
 
 
 _ON_RADIUS = {"grill": 0.06, "bun": 0.03, "stand": 0.04, "serve": 0.05}
@@ -486,13 +534,13 @@ def _rest(lib: PredicateLibrary, state: KitchenState, obj: str, place: str) -> t
 
 @family("On", ("object", "place"), domain=[("sausage", "grill"), ("sausage", "bun"), ("ketchup", "stand"), ("red", "serve")])  # fmt: skip
 def on(lib, state, agent, args):
-    obj = torch.stack([state.obj(o) for o, _ in args], dim=1)
-    rest = torch.stack([_rest(lib, state, o, p) for o, p in args], dim=1)
+    obj = torch.stack([state.obj(o) for o, _ in args])  # (M, N, 3), as in `reached`
+    rest = torch.stack([_rest(lib, state, o, p) for o, p in args])
     d = obj - rest
-    r = lib.constant(("on", args), lambda: [_ON_RADIUS[p] for _, p in args])
+    r = lib.constant(("on-rows", args), lambda: [[_ON_RADIUS[p]] for _, p in args])
     xy = r - torch.linalg.vector_norm(d[..., :2], dim=-1)
     z = _ON_TOL_Z - d[..., 2].abs()
-    return torch.minimum(xy, z)
+    return torch.minimum(xy, z).t()
 
 
 @family("Over", ("object", "place"), domain=[("ketchup", "bun")])
@@ -537,15 +585,28 @@ def customer_present(lib, state, agent, args):
 
 @family("SafeBox", ("face",), domain=[(f,) for f in FACES])
 def safe_box(lib, state, agent, args):
+    # Face f of axis i: p_i − lo_i (a min face) or hi_i − p_i (a max face), written sign·p_i + offset
+    # with sign = ±1 and offset = −lo_i or hi_i: the product is exact, so the sum is the difference
+    # to the bit, and the faces are computed as rows (M, N) in two operations.
     p = state.eef_pos[agent]
-    inner = torch.cat([p - lib.box_lo[agent], lib.box_hi[agent] - p], dim=1)  # xmin ymin zmin xmax ymax zmax
-    order = {"xmin": 0, "ymin": 1, "zmin": 2, "xmax": 3, "ymax": 4, "zmax": 5}
-    return inner.index_select(1, lib.constant(("box", args), lambda: [order[a[0]] for a in args], torch.long))
+    lo, hi = lib.box_lo[agent], lib.box_hi[agent]
+    faces = [("xyz".index(f[0]), f.endswith("min")) for (f,) in args]  # (axis, a min face)
+    offsets = lambda: [[-float(lo[i]) if low else float(hi[i])] for i, low in faces]  # noqa: E731
+    rows = lib.constant(("box-rows", args), lambda: [i for i, _ in faces], torch.long)
+    sign = lib.constant(("box-sign", args), lambda: [[1.0 if low else -1.0] for _, low in faces])
+    offset = lib.constant(("box-offset", agent, args), offsets)
+    return torch.addcmul(offset, p.t().index_select(0, rows), sign).t()
+
+
+def _grill_frame(lib: PredicateLibrary, p: torch.Tensor) -> torch.Tensor:
+    """(N, 3) (p − c)/a: p in the frame of the grill's ellipsoid (centre c, semi-axes a)."""
+    n = p.shape[0]
+    return (p - lib.tiled("grill-c", lib.grill_c, n)) / lib.tiled("grill-axes", lib.grill_axes, n)
 
 
 @family("AwayFromGrill")
 def away_from_grill(lib, state, agent, args):
-    e = (state.eef_pos[agent] - lib.grill_c) / lib.grill_axes
+    e = _grill_frame(lib, state.eef_pos[agent])
     return (lib.grill_scale * (torch.linalg.vector_norm(e, dim=1) - 1.0))[:, None]
 
 
@@ -563,7 +624,10 @@ def _zeros_grad(state: KitchenState, k: int, dtype: torch.dtype) -> torch.Tensor
 def _unit(v: torch.Tensor) -> torch.Tensor:
     """v / ‖v‖ along the last axis (0 where v = 0)."""
     norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    return torch.where(norm > 0, v / norm.clamp_min(1e-12), 0.0)
+    unit = v / norm.clamp_min(1e-12)
+    if norm.numel() and norm.amin().item() > 0:  # the usual case: one reduction, not a broadcast select
+        return unit
+    return torch.where(norm > 0, unit, 0.0)
 
 
 @gradient("Reached")
@@ -602,9 +666,9 @@ def _safe_box_grad(lib, state, agent, args):
 
 @gradient("AwayFromGrill")
 def _away_from_grill_grad(lib, state, agent, args):
-    e = (state.eef_pos[agent] - lib.grill_c) / lib.grill_axes
+    e = _grill_frame(lib, state.eef_pos[agent])
     g = _zeros_grad(state, 1, lib.dtype)
-    g[:, 0, :3] = lib.grill_scale * _unit(e) / lib.grill_axes
+    g[:, 0, :3] = lib.grill_scale * _unit(e) / lib.tiled("grill-axes", lib.grill_axes, len(e))
     return g
 
 
