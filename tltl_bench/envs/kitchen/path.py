@@ -103,33 +103,44 @@ _SAUSAGE, _BUN, _KETCHUP, _RED, _BLUE, _GREEN = range(len(OBJECTS))
 _PLATES = (_RED, _BLUE, _GREEN)
 
 
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of (..., 4) quaternions (w, x, y, z).
+def _quat_mul(a: Sequence[torch.Tensor], b: Sequence[torch.Tensor]) -> torch.Tensor:
+    """(4, ...) the Hamilton product of quaternions given by their components (w, x, y, z), each a
+    tensor (broadcastable), as rows: the (4, ...) of a contiguous ``movedim(-1, 0)`` of quaternions.
 
-    The components are first made contiguous rows (the ``unbind`` of a (..., 4) tensor gives stride-4
-    columns, on which torch's CPU kernels run several times slower): the same written-out formula, so
-    the same result to the bit, at a fraction of the cost for large batches.
+    Components as contiguous rows, not the (..., 4) tensors: their ``unbind`` gives stride-4 columns,
+    on which torch's CPU kernels run several times slower, and stacking along a short last dimension
+    costs as much as several products. The written-out formula, so each component is the same to the
+    bit however the quaternions are laid out.
     """
-    a, b = torch.broadcast_tensors(a, b)
-    aw, ax, ay, az = a.movedim(-1, 0).contiguous()
-    bw, bx, by, bz = b.movedim(-1, 0).contiguous()
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
     return torch.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx,
             aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        dim=-1,
+        ]
     )
 
 
+def _components(q: torch.Tensor) -> torch.Tensor:
+    """(4, ...) the components of (..., 4) quaternions as contiguous rows (one copy)."""
+    return q.movedim(-1, 0).contiguous()
+
+
+def _unit_quats(parts: torch.Tensor) -> torch.Tensor:
+    """(..., 4) the quaternions with components `parts` (4, ...), normalised as
+    ``torch.nn.functional.normalize(·, dim=-1)`` of the contiguous (..., 4) tensor (as ever)."""
+    return torch.nn.functional.normalize(parts.movedim(0, -1).contiguous(), dim=-1)
+
+
 def _rotation_quat(theta: torch.Tensor) -> torch.Tensor:
-    """(..., 4) the unit quaternion of rotation vectors (..., 3)."""
-    angle = torch.linalg.vector_norm(theta, dim=-1, keepdim=True)
+    """(4, ...) the components of the unit quaternions of rotation vectors (..., 3)."""
+    angle = torch.linalg.vector_norm(theta, dim=-1)
     half = 0.5 * angle
-    scale = torch.where(angle > 1e-9, torch.sin(half) / angle.clamp(min=1e-9), torch.full_like(angle, 0.5))
-    return torch.cat([torch.cos(half), theta * scale], dim=-1)
+    scale = torch.where(angle > 1e-9, torch.sin(half) / angle.clamp(min=1e-9), 0.5)
+    return torch.cat([torch.cos(half)[None], _components(theta) * scale])
 
 
 class PathKitchenWorld(BatchedWorld):
@@ -171,6 +182,11 @@ class PathKitchenWorld(BatchedWorld):
         self._reach_obj = {
             a: torch.tensor([OBJECTS.index(t) if t != "switch" else -1 for t in GRASP[a]]) for a in AGENTS
         }
+        self._reach_slot = {a: o.clamp(min=0) for a, o in self._reach_obj.items()}  # the switch: a dummy
+        self._reach_is_obj = {a: o >= 0 for a, o in self._reach_obj.items()}
+        self._object_ids = torch.arange(len(OBJECTS))
+        self._plate_load = torch.tensor([_BUN, _SAUSAGE])  # what a lifted red plate can carry
+        self._surfaces = torch.tensor([*_PLATES, _BUN])  # what a released object can come to rest on
         self.action_dim = dict.fromkeys(AGENTS, ACTION_DIM)
         self.action_low = dict.fromkeys(AGENTS, -1.0)
         self.action_high = dict.fromkeys(AGENTS, 1.0)
@@ -193,6 +209,9 @@ class PathKitchenWorld(BatchedWorld):
         )
         self._grill_xy = f32(lay.grill_pos[:2])
         self._grill_half = f32([0.095, 0.115])  # the hot plate (assets/grill.xml)
+        self._grill_top = f32(lay.grill_top)
+        self._bun_half_xy = f32(lay.bun_half[:2])
+        self._stacks = {}  # see `_stacked`
         self._customer_spot = torch.zeros(n, 2, dtype=torch.float32)
         self._switch_target = torch.zeros(n)
         self._ang_vel = {a: torch.zeros(n, 3) for a in AGENTS}
@@ -325,74 +344,62 @@ class PathKitchenWorld(BatchedWorld):
 
         Why it is written the way it is: at N in the thousands a step costs per tensor op more than per
         element, and most rules concern a few rows per step (a gripper crosses ½ in ~1 % of the
-        environments, objects are attached in a few, the customer arrives once per episode). So the two
-        agents' end-effector models run as one (2, N, ...) pass, and the rules run on the rows they
-        concern (`torch.nonzero`, compute, `index_copy` back) or are skipped. Every row still computes
-        exactly what the dense formulas give it (the rows a rule leaves out would get ``x + 0`` or
-        ``where(False, ·, x)``), so the results are the same to the bit. Tensors of the old state are
-        never written in place (callers keep states): the object poses, which some rule changes in a few
-        rows nearly every step, are copied once and then written in place.
+        environments and is rarely within reach of anything then, objects are attached in a few, the
+        customer arrives once per episode). So the two agents' end-effector models run as one
+        (2, N, ...) pass (on the (2, N, ...) tensors of the last step where the state still holds their
+        views, see `_stacked`), and the rules run on the rows they concern (`torch.nonzero`, compute,
+        `index_copy` back) or are skipped. Every row still computes exactly what the dense formulas give
+        it (the rows a rule leaves out would get ``x + 0`` or ``where(False, ·, x)``), so the results
+        are the same to the bit. Tensors of the old state are never written in place (callers keep
+        states): the rules that change the object poses write new tensors, and a pose no rule changes
+        is shared with the old state.
         """
         lay, s, n = self.layout, self._state, self.num_envs
         act = torch.stack(
             [torch.as_tensor(actions[a], dtype=torch.float32).reshape(n, -1)[:, :ACTION_DIM] for a in AGENTS]
         ).clamp(-1.0, 1.0)  # (2, N, A)
         # the gripper, then rule 1: grasps, the switch and releases act before the move (Jaco's first)
-        g0 = torch.stack([s.gripper[a] for a in AGENTS])
+        g0 = self._stacked("gripper", s.gripper)
         g1 = torch.clamp(g0 + lay.gripper_rate * act[..., 6], 0.0, 1.0)
         # closing with a full hand does nothing: only empty hands grasp or toggle
         closing = (g0 < 0.5) & (g1 >= 0.5) & (torch.stack([s.held[a] for a in AGENTS]) < 0)
         opening = (g1 < 0.5) & (g0 >= 0.5)
         any_opening = opening.any(dim=1).tolist()
-        grip, held, attached = dict(zip(AGENTS, g1)), dict(s.held), dict(s.attached)
+        grip, held, attached = self._split("gripper", g1), dict(s.held), dict(s.attached)
         carrying = {}  # per agent, (N,) where its hand moves objects (its attached row is nonzero)
-        obj_pos, obj_quat = s.obj_pos.clone(), s.obj_quat.clone()
+        obj_pos, obj_quat = s.obj_pos, s.obj_quat
         target = self._switch_target
         # the environments where some hand closes, and the old state there (both grasps read it)
         cand = torch.nonzero(closing.any(dim=0)).flatten()
-        before = s.map(lambda v: v.index_select(0, cand)) if len(cand) else None
+        before = s.rows(cand) if len(cand) else None
         for i, a in enumerate(AGENTS):
             carry = attached[a].any(dim=1)
             if len(cand):
-                held[a], attached[a], target = self._close(
+                closed = self._close(
                     a, before, cand, closing[i].index_select(0, cand), held, attached, target
                 )
-                carry = carry.index_copy(0, cand, attached[a].index_select(0, cand).any(dim=1))
+                if closed is not None:
+                    held[a], attached[a], target = closed
+                    carry = carry.index_copy(0, cand, attached[a].index_select(0, cand).any(dim=1))
             if any_opening[i]:  # the held object (and what its plate carries) comes to rest
                 rows = torch.nonzero(opening[i] & carry).flatten()
-                if len(rows):
-                    self._settle(obj_pos, attached, a, rows)
-                keep = ~opening[i]
-                held[a] = torch.where(keep, held[a], torch.full_like(held[a], -1))
-                attached[a] = attached[a] * keep[:, None]
-                carry = carry & keep
+                if len(rows):  # the other opening hands hold nothing: their attached rows are 0 already
+                    obj_pos = self._settle(obj_pos, attached, a, rows)
+                    attached[a] = attached[a].index_fill(0, rows, 0.0)
+                    carry = carry.index_fill(0, rows, False)
+                held[a] = held[a].masked_fill(opening[i], -1)
             carrying[a] = carry
         # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
         carry_over, gain, rot_gain, dt = self._dynamics_constants()
-        delta = carry_over * torch.stack([s.eef_vel[a] for a in AGENTS]) + gain * act[..., :3]
-        eef_pos = torch.stack([s.eef_pos[a] for a in AGENTS]) + delta
+        delta = carry_over * self._stacked("eef_vel", s.eef_vel) + gain * act[..., :3]
+        eef_pos = self._stacked("eef_pos", s.eef_pos) + delta
         eef_vel = delta / dt
-        dtheta = carry_over * torch.stack([self._ang_vel[a] for a in AGENTS]) + rot_gain * act[..., 3:6]
+        dtheta = carry_over * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
         ang_vel = dtheta / dt
-        rot = _rotation_quat(dtheta)
-        eef_quat = torch.nn.functional.normalize(
-            _quat_mul(rot, torch.stack([s.eef_quat[a] for a in AGENTS])), dim=-1
-        )
-        self._ang_vel = dict(zip(AGENTS, ang_vel))
-        for i, a in enumerate(AGENTS):  # attached objects follow, in the environments where there are some
-            rows = torch.nonzero(carrying[a]).flatten()
-            if len(rows):
-                att = attached[a].index_select(0, rows)
-                pos = (
-                    obj_pos.index_select(0, rows)
-                    + att[..., None] * delta[i].index_select(0, rows)[:, None, :]
-                )
-                obj_pos.index_copy_(0, rows, pos)
-                quat = obj_quat.index_select(0, rows)
-                turned = torch.nn.functional.normalize(
-                    _quat_mul(rot[i].index_select(0, rows)[:, None, :], quat), dim=-1
-                )
-                obj_quat.index_copy_(0, rows, torch.where(att[..., None] > 0, turned, quat))
+        rot = _rotation_quat(dtheta)  # (4, 2, N) components
+        eef_quat = _unit_quats(_quat_mul(rot, _components(self._stacked("eef_quat", s.eef_quat))))
+        self._ang_vel = self._split("ang_vel", ang_vel)
+        obj_pos, obj_quat = self._follow(obj_pos, obj_quat, attached, carrying, delta, rot)
         # the switch: the dial turns towards its target, π/6 per step
         angle = s.switch_angle + (target - s.switch_angle).clamp(-SWITCH_RATE, SWITCH_RATE)
         t = s.t + 1
@@ -400,11 +407,11 @@ class PathKitchenWorld(BatchedWorld):
         if len(rows):
             spot = self._customer_spot.index_select(0, rows)
             green = torch.cat([spot, torch.full((len(rows), 1), lay.plate_z)], dim=1)
-            obj_pos[rows, _GREEN] = green
+            obj_pos = obj_pos.index_put((rows, torch.full_like(rows, _GREEN)), green)
         new = KitchenState(
-            eef_pos=dict(zip(AGENTS, eef_pos)),
-            eef_quat=dict(zip(AGENTS, eef_quat)),
-            eef_vel=dict(zip(AGENTS, eef_vel)),
+            eef_pos=self._split("eef_pos", eef_pos),
+            eef_quat=self._split("eef_quat", eef_quat),
+            eef_vel=self._split("eef_vel", eef_vel),
             gripper=grip,
             attached=attached,
             held=held,
@@ -448,6 +455,51 @@ class PathKitchenWorld(BatchedWorld):
             self._constants_key = key
         return self._constants
 
+    def _stacked(self, name: str, per_agent: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """(2, N, ...) the two agents' tensors `per_agent` stacked, for one pass over both.
+
+        The step leaves each per-agent field of the state as the two views of one (2, N, ...) tensor
+        (`_split`); while the state still holds those very views, that tensor is what a stack would
+        copy (the views share its memory, so even in-place writes to them show), and it is reused."""
+        stacked, views = self._stacks.get(name, (None, ()))
+        if len(views) == len(AGENTS) and all(per_agent[a] is v for a, v in zip(AGENTS, views)):
+            return stacked
+        return torch.stack([per_agent[a] for a in AGENTS])
+
+    def _split(self, name: str, stacked: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The per-agent views of a (2, N, ...) tensor, remembered for `_stacked`."""
+        views = tuple(stacked)
+        self._stacks[name] = (stacked, views)
+        return dict(zip(AGENTS, views))
+
+    def _follow(self, obj_pos, obj_quat, attached, carrying, delta, rot):
+        """Attached objects translate with their gripper (`delta`, (2, N, 3)) and turn with its rotation
+        increment (`rot`, (4, 2, N) components), in the environments where some hand carries; returns
+        the new object positions and orientations (the old ones where no hand carries anything).
+
+        Both hands in one pass over the rows either concerns, with the arithmetic of one pass per hand,
+        Jaco's first: a position gets ``(p + a_j·δ_j) + a_b·δ_b`` (the term of the hand that does not
+        hold the object is ``0·δ``, which leaves it unchanged), an orientation is turned by the hand
+        that holds it; only an object attached to both hands (no rule makes one) is turned twice."""
+        rows = torch.nonzero(carrying["jaco"] | carrying["baxter"]).flatten()
+        if len(rows) == 0:
+            return obj_pos, obj_quat
+        att = torch.stack([attached[a].index_select(0, rows) for a in AGENTS])  # (2, M, K)
+        d = delta.index_select(1, rows)[:, :, None, :]  # (2, M, 1, 3)
+        pos = obj_pos.index_select(0, rows) + att[0, ..., None] * d[0] + att[1, ..., None] * d[1]
+        on = att > 0
+        quat = obj_quat.index_select(0, rows)  # (M, K, 4)
+        r = rot.index_select(2, rows)[..., None]  # (4, 2, M, 1)
+        if bool((on[0] & on[1]).any()):
+            for i in range(len(AGENTS)):
+                turned = _unit_quats(_quat_mul(r[:, i], _components(quat)))
+                quat = torch.where(on[i][..., None], turned, quat)
+        else:
+            r = torch.where(on[0], r[:, 0], r[:, 1])  # (4, M, K) the rotation of each object's hand
+            turned = _unit_quats(_quat_mul(r, _components(quat)))
+            quat = torch.where((on[0] | on[1])[..., None], turned, quat)
+        return obj_pos.index_copy(0, rows, pos), obj_quat.index_copy(0, rows, quat)
+
     def _rule_predicates(self, new, heating, ketchup_held, held_jaco):
         """(N,) booleans On(sausage, grill), On(sausage, bun) and "ketchup flows" (Over(ketchup, bun) with
         the bottle tilted enough), each evaluated where it can matter and False elsewhere.
@@ -472,7 +524,7 @@ class PathKitchenWorld(BatchedWorld):
         none = torch.zeros(n, dtype=torch.bool)
         if len(rows) == 0:
             return none, none, none
-        sub = new.map(lambda v: v.index_select(0, rows))
+        sub = new.rows(rows)
         rules = self._rules(sub, "jaco")
         tilted = self._tilt(sub.obj_quat) >= self.ketchup_tilt
         values = (rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted)
@@ -488,49 +540,57 @@ class PathKitchenWorld(BatchedWorld):
         """Rule 1, 3 and 4 in the environments `rows` (`before`: the old state there); where `agent`'s
         empty hand closes (`closing`, on those rows), grasp the nearest available object within reach or
         toggle the switch. Returns the agent's new held index, attached mask and the switch target, all
-        (N, ...): only `rows` are computed, the others are copied."""
+        (N, ...): only `rows` are computed, the others are copied. Returns None where no closing hand
+        is within reach of anything (most steps: then all three stay as they are), and skips the rules
+        the agent cannot trigger (only Jaco reaches the switch, only Baxter lifts the red plate)."""
         lay = self.layout
         other = AGENTS[1 - AGENTS.index(agent)]
-        att, att_other = attached[agent].index_select(0, rows), attached[other].index_select(0, rows)
+        att_other = attached[other].index_select(0, rows)
         dist = lay.reach_radius - self._reach[agent](before, agent)  # (M, R) distances to the grasp points
-        objs = self._reach_obj[agent]  # (R,) object index, −1 for the switch
-        taken = att_other[:, objs.clamp(min=0)] > 0  # held by the other agent (or on its plate)
-        taken = taken & (objs >= 0)[None]
+        objs, slots, is_obj = self._reach_obj[agent], self._reach_slot[agent], self._reach_is_obj[agent]
+        taken = (att_other.index_select(1, slots) > 0) & is_obj  # held by the other agent (or on its plate)
         ok = (dist <= lay.grasp_radius) & ~taken
-        best = torch.where(ok, dist, torch.full_like(dist, math.inf)).argmin(dim=1)
-        act = closing & ok.gather(1, best[:, None])[:, 0]
+        act = closing & ok.any(dim=1)  # the nearest available point is within reach
+        if not bool(act.any()):
+            return None
+        best = torch.where(ok, dist, math.inf).argmin(dim=1)
         choice = objs[best]  # (M,)
-        toggle = act & (choice < 0)
-        on = lay.switch_on_angle
-        tgt = target.index_select(0, rows)
-        tgt = torch.where(toggle, torch.where(tgt > 0, 0.0, on), tgt)
+        if "switch" in GRASP[agent]:
+            toggle = act & (choice < 0)
+            on = lay.switch_on_angle
+            tgt = target.index_select(0, rows)
+            tgt = torch.where(toggle, torch.where(tgt > 0, 0.0, on), tgt)
+            target = target.index_copy(0, rows, tgt)
         grasp = act & (choice >= 0)
         k = choice.clamp(min=0)
         new_held = torch.where(grasp, k, held[agent].index_select(0, rows))
-        # the grasped object, and (rule 3) what a grasped red plate carries: the bun (if on it) and the
-        # sausage (if on the bun or the plate), both tested at once
-        take = grasp[:, None] & (torch.arange(len(OBJECTS)) == k[:, None])
-        carried = torch.tensor([_BUN, _SAUSAGE])
-        plate = before.obj_pos[:, _RED, None]  # (M, 1, 3)
-        q = before.obj_pos.index_select(1, carried)  # (M, 2, 3)
-        dz = q[..., 2] - plate[..., 2]
-        on_plate = (torch.linalg.vector_norm(q[..., :2] - plate[..., :2], dim=-1) < lay.plate_radius) & (
-            (dz > 0.0) & (dz < 0.08)
-        )
-        free = (att_other.index_select(1, carried) == 0) & (att.index_select(1, carried) == 0)
-        take[:, carried] |= (grasp & (k == _RED))[:, None] & on_plate & free
+        att = attached[agent].index_select(0, rows)
+        take = grasp[:, None] & (self._object_ids == k[:, None])  # the grasped object
+        if "red" in GRASP[agent]:
+            # rule 3: what a grasped red plate carries, the bun (if on it) and the sausage (if on the bun
+            # or the plate), both tested at once
+            carried = self._plate_load
+            plate = before.obj_pos[:, _RED, None]  # (M, 1, 3)
+            q = before.obj_pos.index_select(1, carried)  # (M, 2, 3)
+            dz = q[..., 2] - plate[..., 2]
+            on_plate = (torch.linalg.vector_norm(q[..., :2] - plate[..., :2], dim=-1) < lay.plate_radius) & (
+                (dz > 0.0) & (dz < 0.08)
+            )
+            free = (att_other.index_select(1, carried) == 0) & (att.index_select(1, carried) == 0)
+            take[:, carried] |= (grasp & (k == _RED))[:, None] & on_plate & free
         new_att = torch.where(take, 1.0, att)
         return (
             held[agent].index_copy(0, rows, new_held),
             attached[agent].index_copy(0, rows, new_att),
-            target.index_copy(0, rows, tgt),
+            target,
         )
 
     def _settle(self, obj_pos, attached, agent, rows):
         """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
-        on the surface below it (computed on those rows only; writes those rows of `obj_pos`). The
-        candidate supports (the grill's hot plate, the three plates, the bun for the sausage only) are
-        tested at once: the highest usable top wins, as in a sequence of maxima."""
+        on the surface below it (computed on those rows only; returns `obj_pos` with those rows
+        changed, a new tensor). The candidate supports (the grill's hot plate, the three plates, the bun
+        for the sausage only) are tested at once: the highest usable top wins, as in a sequence of
+        maxima."""
         lay = self.layout
         other = AGENTS[1 - AGENTS.index(agent)]
         pos = obj_pos.index_select(0, rows)
@@ -545,15 +605,15 @@ class PathKitchenWorld(BatchedWorld):
         support = torch.full((m,), lay.table_top)
         # the grill's hot plate
         in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
-        support = torch.where(in_grill, torch.maximum(support, torch.tensor(lay.grill_top)), support)
+        support = torch.where(in_grill, torch.maximum(support, self._grill_top), support)
         # the plates, and the bun (for the sausage only)
         tol = 0.02
-        surfaces = torch.tensor([*_PLATES, _BUN])
+        surfaces = self._surfaces
         q = pos.index_select(1, surfaces)  # (M, 4, 3)
         top = q[..., 2] + self._half_z[surfaces]
         d = p[:, None, :2] - q[..., :2]
         on_plate = torch.linalg.vector_norm(d[:, :3], dim=-1) <= lay.plate_radius
-        on_bun = (d[:, 3].abs() <= torch.tensor(lay.bun_half[:2])).all(dim=1) & (held == _SAUSAGE)
+        on_bun = (d[:, 3].abs() <= self._bun_half_xy).all(dim=1) & (held == _SAUSAGE)
         inside = torch.cat([on_plate, on_bun[:, None]], dim=1)
         usable = (
             inside
@@ -565,7 +625,7 @@ class PathKitchenWorld(BatchedWorld):
         support = torch.maximum(support, highest)
         dz = support + self._half_z[held] - p[:, 2]
         pos[..., 2] = pos[..., 2] + att * dz[:, None]
-        obj_pos.index_copy_(0, rows, pos)
+        return obj_pos.index_copy(0, rows, pos)
 
     # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
     def snapshot(self) -> dict[str, torch.Tensor]:

@@ -82,6 +82,16 @@ class KitchenState:
             values[name] = {k: fn(x) for k, x in v.items()} if isinstance(v, Mapping) else fn(v)
         return KitchenState(**values)
 
+    def rows(self, index: torch.Tensor) -> KitchenState:
+        """The environments `index` ((M,) long), as ``map(lambda v: v.index_select(0, index))``, each
+        field indexed when it is first read.
+
+        Why: a predicate plan on a few rows (the world's rules evaluate two a step) reads a handful of
+        the 22 tensors, and at N in the thousands each indexing costs a torch op's overhead whatever M
+        is. The values are those of this state when read: it must not be written in place meanwhile
+        (no state is; the world writes new tensors)."""
+        return _Rows(self, index)
+
     def predict(
         self, agent: str, action: torch.Tensor, gain: float, damping: float, dt: float, gripper_rate: float
     ) -> KitchenState:
@@ -95,15 +105,64 @@ class KitchenState:
         delta = damping * dt * self.eef_vel[agent] + gain * action[:, :3]
         raw = self.gripper[agent] + gripper_rate * action[:, 6]
         grip = torch.clamp(raw, 0.0, 1.0)
-        obj_pos = self.obj_pos + self.attached[agent][..., None] * delta[:, None, :]
         free = ((raw > 0.0) & (raw < 1.0)).to(action.dtype)
         return replace(
             self,
             eef_pos={**self.eef_pos, agent: self.eef_pos[agent] + delta},
             gripper={**self.gripper, agent: grip},
-            obj_pos=obj_pos,
+            obj_pos=self._carried(self.attached[agent], delta),
             origin=Prediction(agent, self, action, gain, gripper_rate * free),
         )
+
+    def _carried(self, attached: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """(N, K, 3) the object centres with the `attached` ones (N, K) moved by `delta` (N, 3).
+
+        The dense ``obj_pos + attached[..., None] * delta[:, None, :]`` broadcasts over two short inner
+        dimensions (K and 3), which torch's CPU kernels run element by element: at N = 4096 it costs
+        more than the rest of `predict`. Usually only a few environments have anything attached, so
+        the formula runs on those rows and the others are shared or copied: they would get
+        ``x + 0·δ = x``, so the result is the dense one to the bit. Under autograd (an action that
+        requires grad) the dense formula keeps the graph exactly as it was.
+        """
+        dense = delta.requires_grad and torch.is_grad_enabled()
+        rows = None if dense else torch.nonzero(attached.any(dim=1)).flatten()
+        if rows is None or 2 * len(rows) > len(attached):  # most rows: the dense formula beats indexing
+            return self.obj_pos + attached[..., None] * delta[:, None, :]
+        if len(rows) == 0:
+            return self.obj_pos  # unchanged, as the other fields `predict` holds constant
+        moved = self.obj_pos.index_select(0, rows) + (
+            attached.index_select(0, rows)[..., None] * delta.index_select(0, rows)[:, None, :]
+        )
+        return self.obj_pos.index_copy(0, rows, moved)
+
+
+class _Rows(KitchenState):
+    """`KitchenState.rows`: each field is `_index` of `_source`'s, computed on first read and kept.
+
+    Built with fields (as `dataclasses.replace` does), it is an ordinary, eager state."""
+
+    def __init__(self, *args, **fields) -> None:
+        if fields or len(args) != 2:
+            super().__init__(*args, **fields)
+            return
+        source, index = args
+        object.__setattr__(self, "_source", source)
+        object.__setattr__(self, "_index", index)
+
+    def __getattr__(self, name: str):  # only called for attributes not set yet: the fields not read
+        if name == "origin":  # some rows of a state are not a prediction
+            object.__setattr__(self, name, None)
+            return None
+        if name not in KitchenState.__dataclass_fields__:
+            raise AttributeError(name)
+        v, ix = getattr(self._source, name), self._index
+        value = (
+            {k: x.index_select(0, ix) for k, x in v.items()}
+            if isinstance(v, Mapping)
+            else v.index_select(0, ix)
+        )
+        object.__setattr__(self, name, value)
+        return value
 
 
 @dataclass(frozen=True)
