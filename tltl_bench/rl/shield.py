@@ -254,11 +254,8 @@ class CBFShield:
         """`barrier_values` (NaN in unused slots) and `cbf_min` at once, each barrier read once; with
         ``lazy``, the first is a function of no argument that makes the (N, T·L) layout."""
         if self._static:
-            long, flt = self._long.index_select(0, q), self._float.index_select(0, q)
-            b = self._width
-            h = values.gather(1, long[:, :b]) * flt[:, :b]
-            layout = lambda: self._scatter(h, long, flt)  # noqa: E731
-            cbf_min = (h + flt[:, b : 2 * b]).amin(dim=1)
+            h, cbf_min = self._values(q, values)
+            layout = lambda: self._scatter(h, self._long.index_select(0, q), self._float.index_select(0, q))  # noqa: E731
         else:
             cols, sign, sel, pos = self._barriers(q, values)
             h = values.gather(1, cols) * sign
@@ -266,22 +263,55 @@ class CBFShield:
             layout = lambda: self._layout(h, sel, pos, torch.nan, with_mask=False)[0]  # noqa: E731
         return (layout if lazy else layout()), cbf_min
 
+    def _tables(self):
+        """The static layout's per-state tables as numpy arrays, for the compiled loops."""
+        if self._host_tables is None:
+            self._host_tables = (_host(self._long), _host(self._float))
+        return self._host_tables
+
+    def _values(self, q, values):
+        """The static layout's (N, B) barrier values (0 in unused slots) and (N,) least, in one
+        compiled pass."""
+        v = _host(values)
+        n, b = v.shape[0], self._width
+        h, cbf_min = np.empty((n, b), dtype=v.dtype), np.empty(n, dtype=v.dtype)
+        _barrier_values(_host(q).astype(np.int64), *self._tables(), b, v, h, cbf_min)
+        return torch.from_numpy(h).to(values.device), torch.from_numpy(cbf_min).to(values.device)
+
+    def _assemble(self, ix, q, rows, dims, rhs, lb, ub, a_sub):
+        """The static layout's QPs of rows `ix`, in one compiled pass: G (B, K, D) = −sign·(the
+        barriers' Jacobian rows, `rows` (B, U, A) over the barriers' columns `_used`, on the shielded
+        dimensions `dims`), h (B, K) = rhs (NaN as 0), the real barriers (B, K), the bounds and the
+        fallback hold = −a_rl clipped to them (B, D)."""
+        r = _host(rows)
+        B, b, nd = len(ix), self._width, len(dims)
+        out = (
+            np.empty((B, b, nd), dtype=r.dtype),
+            np.empty((B, b), dtype=r.dtype),
+            np.empty((B, b), dtype=np.bool_),
+            np.empty((B, nd), dtype=r.dtype),
+            np.empty((B, nd), dtype=r.dtype),
+            np.empty((B, nd), dtype=r.dtype),
+        )
+        _assemble(
+            _host(ix).astype(np.int64), _host(q).astype(np.int64), *self._tables(), _host(self._ok), b, r,
+            _host(dims).astype(np.int64), _host(rhs.to(rows.dtype)), _host(lb.to(rows.dtype)),
+            _host(ub.to(rows.dtype)), _host(a_sub.to(rows.dtype)), *out,
+        )  # fmt: skip
+        return tuple(torch.from_numpy(a).to(rows.device) for a in out)
+
     def _test(self, q, values_t, sub, lb, ub):
         """The static layout's barrier test, in one compiled pass: (N, B) h(s_t) and the linearised
         condition's right side rhs (jac·ā ≥ −rhs; 0 in unused slots), and (N,) whether a row needs
         the QP (a condition broken, or the action out of its own bounds) and its smallest barrier."""
         cfg, b = self.config, self._width
-        host = lambda t: np.ascontiguousarray(t.detach().cpu().numpy())  # noqa: E731
-        vt, vp = host(values_t), host(sub.to(values_t.dtype))
+        vt, vp = _host(values_t), _host(sub.to(values_t.dtype))
         n = vt.shape[0]
         h_t, rhs = np.empty((n, b), dtype=vt.dtype), np.empty((n, b), dtype=vt.dtype)
         need, cbf_min = np.empty(n, dtype=np.bool_), np.empty(n, dtype=vt.dtype)
-        tables = self._host_tables
-        if tables is None:
-            tables = self._host_tables = (host(self._long), host(self._float))
         one = vt.dtype.type  # the constants in the values' dtype, as the tensor formulas have them
         _barrier_test(
-            host(q).astype(np.int64), *tables, b, vt, vp, host(lb), host(ub),
+            _host(q).astype(np.int64), *self._tables(), b, vt, vp, _host(lb), _host(ub),
             one(cfg.margin), one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
         )  # fmt: skip
         dev = values_t.device
@@ -335,7 +365,6 @@ class CBFShield:
         ub = high - a_sub
         delta = cfg.margin
         if self._static:
-            b = self._width
             # Only the barriers' columns of the predicted values are read; lazy values (an
             # environment's, e.g. the kitchen's) compute just those.
             sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
@@ -358,15 +387,15 @@ class CBFShield:
             # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
             # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows, and in
             # the static layout just the barriers' columns.
-            if self._static:  # columns among the barriers' (`_used`), signs and slots from q's tables
-                q_ix = q.index_select(0, ix)
+            if self._static:
                 rows = jac_pred.rows(ix, self._used) if hasattr(jac_pred, "rows") else None
                 rows = jac_pred.index_select(0, ix).index_select(1, self._used) if rows is None else rows
-                sub = self._long.index_select(0, q_ix)[:, b : 2 * b]
-                sign_ix, sel_ix = self._float.index_select(0, q_ix)[:, :b], self._ok.index_select(0, q_ix)
-            else:
-                rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
-                sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
+                posed.G, posed.h, posed.sel, posed.lb, posed.ub, posed.hold = self._assemble(
+                    ix, q, rows, dims, rhs, lb, ub, a_sub
+                )
+                return posed
+            rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
+            sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
             # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
             # product broadcast over the short last axis is very slow on CPU).
             jac = rows.index_select(2, dims)
@@ -518,27 +547,70 @@ def linearize(
 
 
 @numba.njit(cache=True, nogil=True)
-def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs, need, cbf_min):
-    """Per row i at state q[i]: barrier k (slot k of q's row of `long`/`flt`: its column of the values,
-    its column of `sub`, the predicted values' barrier columns; its sign; +inf after it when unused)
-    has h = sign·value at s_t and at the prediction; rhs = (h_pred − δ) − (1 − α)(h_t − δ). Row i
-    needs the QP if some rhs < 0 or its action is out of its own bounds (lb > 0 or ub < 0)."""
-    for i in range(values_t.shape[0]):
+def _barrier_values(q, long, flt, b, values, h, cbf_min):
+    """Per row i at state q[i]: barrier k (slot k of q's row of `long`/`flt`: its column of the values;
+    its sign; +inf after it when unused) is h = sign·value (0 in unused slots); cbf_min their least
+    (+inf for none; NaN if one is NaN, as a tensor min has it)."""
+    for i in range(values.shape[0]):
         qi = q[i]
-        broken = False
         low = np.inf
         for k in range(b):
             if flt[qi, b + k] != 0:  # an unused slot
-                h_t[i, k], rhs[i, k] = 0, 0
+                h[i, k] = 0
+                continue
+            v = values[i, long[qi, k]] * flt[qi, k]
+            h[i, k] = v
+            if np.isnan(v) or v < low:
+                low = low if np.isnan(low) else v
+        cbf_min[i] = low
+
+
+@numba.njit(cache=True, nogil=True)
+def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs, need, cbf_min):
+    """`_barrier_values` at s_t, and per row i the linearised conditions: barrier k's column of `sub`
+    (the predicted values' barrier columns) is in slot b + k of `long`; rhs = (h_pred − δ) − (1 − α)(h_t − δ)
+    (0 in unused slots). Row i needs the QP if some rhs < 0 or its action is out of its own bounds
+    (lb > 0 or ub < 0)."""
+    _barrier_values(q, long, flt, b, values_t, h_t, cbf_min)
+    for i in range(values_t.shape[0]):
+        qi = q[i]
+        broken = False
+        for k in range(b):
+            if flt[qi, b + k] != 0:
+                rhs[i, k] = 0
                 continue
             s = flt[qi, k]
-            ht = values_t[i, long[qi, k]] * s
-            r = (sub[i, long[qi, b + k]] * s - delta) - keep * (ht - delta)
-            h_t[i, k], rhs[i, k] = ht, r
+            r = (sub[i, long[qi, b + k]] * s - delta) - keep * (h_t[i, k] - delta)
+            rhs[i, k] = r
             broken = broken or r < 0
-            if ht < low or np.isnan(ht):  # NaN stays, as in a tensor min
-                low = ht if not np.isnan(low) else low
         for d in range(lb.shape[1]):
             broken = broken or lb[i, d] > 0 or ub[i, d] < 0
         need[i] = broken
-        cbf_min[i] = low
+
+
+def _host(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().cpu().numpy())
+
+
+@numba.njit(cache=True, nogil=True)
+def _assemble(ix, q, long, flt, ok, b, rows, dims, rhs, lb, ub, a_sub, G, h, sel, lb_ix, ub_ix, hold):
+    """`CBFShield._assemble`: row t is environment ix[t]; barrier k's column among `rows`' is in slot
+    b + k of `long`, its sign in slot k of `flt`."""
+    for t in range(len(ix)):
+        i = ix[t]
+        qi = q[i]
+        for k in range(b):
+            col, s = long[qi, b + k], flt[qi, k]
+            for d in range(len(dims)):
+                G[t, k, d] = -(s * rows[t, col, dims[d]])  # s = ±1: the product is exact
+            r = rhs[i, k]
+            h[t, k] = 0 if np.isnan(r) else r
+            sel[t, k] = ok[qi, k]
+        for d in range(len(dims)):
+            lo, hi = lb[i, d], ub[i, d]
+            v = -a_sub[i, d]
+            if v < lo:  # clamp(min=lo, max=hi): hi where lo > hi, NaN stays NaN
+                v = lo
+            if v > hi:
+                v = hi
+            lb_ix[t, d], ub_ix[t, d], hold[t, d] = lo, hi, v
