@@ -156,3 +156,25 @@ def test_per_state_tables_give_the_masked_clause_computation(which):
         assert torch.equal(got.reward, reward_ref) and torch.equal(got.waiting, waiting_ref)
         assert torch.equal(got.clause, clause_ref) and torch.equal(got.literal, literal_ref)
     assert len(set(q.tolist())) == c.num_states and (~waiting_ref).any() and waiting_ref.any()
+
+
+def test_threads_split_the_batch_without_changing_it():
+    # Large batches are split into one chunk per thread (as many as torch uses); the chunks must
+    # cover every environment exactly as one thread does.
+    c = _kitchen_automata()[0]
+    g = torch.Generator().manual_seed(3)
+    n = 3001
+    q = torch.randint(0, c.num_states, (n,), generator=g)
+    vals = torch.rand(n, len(c.predicates), generator=g) * 4 - 2
+    action = torch.rand(n, 3, generator=g)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = c.advance(q, vals, action)
+        torch.set_num_threads(2)
+        two = c.advance(q, vals, action)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one[1], two[1]) and torch.equal(one[2], two[2])
+    for field in ("reward", "waiting", "clause", "literal"):
+        assert torch.equal(getattr(one[0], field), getattr(two[0], field))

@@ -435,3 +435,20 @@ def test_module_does_not_import_simulators() -> None:
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_threads_split_the_batch_without_changing_it() -> None:
+    # Large batches are split into one chunk per thread (as many as torch uses); every chunk boundary
+    # must leave the results exactly as one thread gives them.
+    rng = np.random.default_rng(37)
+    p = random_feasible(rng, 1001, 4, 6)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = batch(p)
+        torch.set_num_threads(2)
+        two = batch(p)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one.x, two.x) and torch.equal(one.feasible, two.feasible)
+    assert one.feasible.all()
