@@ -367,16 +367,21 @@ def test_the_shield_keeps_both_robots_in_their_safe_boxes_under_a_random_policy(
     assert all(v < 0 for v in run(False).values())
 
 
+def _wandered(seed: int, draws: int, steps: int, n: int = 64):
+    """A path world of n environments reset with `seed` and moved by `steps` random actions (drawn from
+    a generator seeded with `draws`): (the world, the generator, its state)."""
+    core = path_core(n)
+    core.reset(seed=seed)
+    g = torch.Generator().manual_seed(draws)
+    for _ in range(steps):
+        core.world.step({a: torch.rand(n, 7, generator=g) * 2 - 1 for a in AGENTS})
+    return core.world, g, core.world.get_state()
+
+
 def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
     # `linearize` defers the Jacobian; the shield reads only the rows it corrects. Those rows must be
     # the whole Jacobian's rows exactly, and any other use must see the whole tensor.
-    core = path_core(64)
-    core.reset(seed=3)
-    w = core.world
-    g = torch.Generator().manual_seed(0)
-    for _ in range(3):
-        w.step({a: torch.rand(64, 7, generator=g) * 2 - 1 for a in AGENTS})
-    state = w.get_state()
+    w, g, state = _wandered(seed=3, draws=0, steps=3)
     for a in AGENTS:
         act = torch.rand(64, 7, generator=g) * 2 - 1
         values, jac = w.linearize(a, state, act)
@@ -394,13 +399,7 @@ def test_exact_predicate_derivatives_match_central_differences():
     # must agree with central differences, including a target the hand holds (it moves with it: 0).
     from tltl_bench.envs.kitchen.predicates import FAMILIES, _central_differences, all_keys
 
-    core = path_core(64)
-    core.reset(seed=5)
-    w = core.world
-    g = torch.Generator().manual_seed(2)
-    for _ in range(15):
-        w.step({a: torch.rand(64, 7, generator=g) * 2 - 1 for a in AGENTS})
-    s = w.get_state()
+    w, _, s = _wandered(seed=5, draws=2, steps=15)
     held = {a: s.attached[a].clone() for a in AGENTS}
     held["baxter"][::2, OBJECTS.index("red")] = 1.0  # Baxter holds the plate in every other env
     held["jaco"][1::4, OBJECTS.index("ketchup")] = 1.0
