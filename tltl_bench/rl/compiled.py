@@ -1,4 +1,5 @@
-"""What the compiled (numba) loops of the FSPA step and the QP solver share: how many threads a batch gets.
+"""What the compiled (numba) loops of the FSPA step, the shield and the QP solver share: how many threads
+a batch gets, and the conversions of their arguments and results.
 
 A compiled loop over a large batch is split into one chunk per thread. The number of threads follows
 torch's (`torch.set_num_threads`, the one knob of intra-op parallelism a user already sets), capped by
@@ -10,6 +11,7 @@ times slower than the same loop on one thread.
 from __future__ import annotations
 
 import numba
+import numpy as np
 import torch
 
 
@@ -19,3 +21,14 @@ def chunks(n: int, minimum: int) -> int:
     if n < minimum:
         return 1
     return max(1, min(torch.get_num_threads(), numba.get_num_threads()))
+
+
+def host(t: torch.Tensor, dtype=None) -> np.ndarray:
+    """A tensor as the C-contiguous numpy array a compiled loop takes (no copy when it already is one;
+    `dtype` a numpy dtype to convert to)."""
+    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
+
+
+def back(*arrays: np.ndarray, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A compiled loop's outputs as tensors on the device of `like` (no copy on CPU)."""
+    return tuple(torch.from_numpy(a).to(like.device) for a in arrays)

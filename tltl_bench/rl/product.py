@@ -185,7 +185,7 @@ class CompiledFSPA:
         cols = [int(i) for c, m in enumerate(n_lit) for i in self.lit_index[c, :m].tolist()]
         neg = [s < 0 for c, m in enumerate(n_lit) for s in self.lit_sign[c, :m].tolist()]
         act = [bool(a) for c, m in enumerate(n_lit) for a in self.lit_actionable[c, :m].tolist()]
-        host = lambda t: np.ascontiguousarray(t.cpu().numpy())  # noqa: E731
+        host = compiled.host
         self._kernel_tables = (
             host(clause),
             host(edge),
@@ -203,21 +203,20 @@ class CompiledFSPA:
     def _advance(self, q: torch.Tensor, values: torch.Tensor):
         """One pass over the literals of the clauses out of q: (next states, edges, the best open
         clause's actionable min (−inf: none is open), that clause, its deciding literal)."""
-        vals = np.ascontiguousarray(values.detach().cpu().numpy())
+        vals = compiled.host(values)
         n = vals.shape[0]
         q_next, edge = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
         best = np.empty(n, dtype=vals.dtype)
         clause, literal = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
         rho_max = float(np.asarray(RHO_MAX, dtype=vals.dtype))  # the pad as the values' dtype has it
-        q_np = np.ascontiguousarray(q.detach().cpu().numpy(), dtype=np.int64)
+        q_np = compiled.host(q, np.int64)
         out = (q_next, edge, best, clause, literal)
         threads = compiled.chunks(n, _PARALLEL_MIN)
         if threads > 1:
             _advance_parallel(vals, q_np, self._kernel_tables, rho_max, *out, threads)
         else:
             _advance_range(vals, q_np, self._kernel_tables, rho_max, *out, 0, n)
-        dev = values.device
-        return tuple(torch.from_numpy(a).to(dev) for a in (q_next, edge, best, clause, literal))
+        return compiled.back(q_next, edge, best, clause, literal, like=values)
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
     def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:

@@ -325,7 +325,7 @@ def active_set(
         _solve_parallel(*data, tol, max_iter, x, status, steps, threads)
     else:
         _solve_range(*data, tol, max_iter, x, status, steps, 0, B)
-    return _back(x, G), _back(status, G), _back(steps, G)
+    return compiled.back(x, status, steps, like=G)
 
 
 # What `classify` finds a problem to be.
@@ -384,7 +384,7 @@ def classify(
     real = np.zeros((N, m), dtype=np.bool_)
     row_norm = np.zeros((N, m))
     _classify(_f64(G), _f64(h), _bool(mask), _f64(lb), _f64(ub), _f64(q), kind, real, row_norm)
-    return _back(kind, G), _back(real, G), _back(row_norm, G)
+    return compiled.back(kind, real, row_norm, like=G)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -427,20 +427,16 @@ def accept(
     xs = np.array(x.detach().cpu().numpy(), dtype=np.float64, order="C")  # a copy: clamped in place
     ok = np.zeros(len(idx), dtype=np.bool_)
     _accept(_f64(G), _f64(h), _bool(real), _f64(lb), _f64(ub), _i64(idx), xs, _bool(settled), slack, ok)
-    return _back(xs, G), _back(ok, G)
+    return compiled.back(xs, ok, like=G)
 
 
 def _f64(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)
+    return compiled.host(t, np.float64)
 
 
 def _bool(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.bool_)
+    return compiled.host(t, np.bool_)
 
 
 def _i64(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.int64)
-
-
-def _back(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
-    return torch.from_numpy(a).to(like.device)
+    return compiled.host(t, np.int64)

@@ -44,6 +44,7 @@ import numba
 import numpy as np
 import torch
 
+from tltl_bench.rl import compiled
 from tltl_bench.rl.product import CompiledFSPA
 from tltl_bench.rl.qp import DeferredFields, solve_batch, solve_piqp
 
@@ -255,7 +256,7 @@ class CBFShield:
         ``lazy``, the first is a function of no argument that makes the (N, T·L) layout."""
         if self._static:
             h, cbf_min = self._values(q, values)
-            layout = lambda: self._scatter(h, self._long.index_select(0, q), self._float.index_select(0, q))  # noqa: E731
+            layout = lambda: self._scatter_at(h, q)  # noqa: E731
         else:
             cols, sign, sel, pos = self._barriers(q, values)
             h = values.gather(1, cols) * sign
@@ -266,24 +267,24 @@ class CBFShield:
     def _tables(self):
         """The static layout's per-state tables as numpy arrays, for the compiled loops."""
         if self._host_tables is None:
-            self._host_tables = (_host(self._long), _host(self._float))
+            self._host_tables = (compiled.host(self._long), compiled.host(self._float))
         return self._host_tables
 
     def _values(self, q, values):
         """The static layout's (N, B) barrier values (0 in unused slots) and (N,) least, in one
         compiled pass."""
-        v = _host(values)
+        v = compiled.host(values)
         n, b = v.shape[0], self._width
         h, cbf_min = np.empty((n, b), dtype=v.dtype), np.empty(n, dtype=v.dtype)
-        _barrier_values(_host(q).astype(np.int64), *self._tables(), b, v, h, cbf_min)
-        return torch.from_numpy(h).to(values.device), torch.from_numpy(cbf_min).to(values.device)
+        _barrier_values(compiled.host(q, np.int64), *self._tables(), b, v, h, cbf_min)
+        return compiled.back(h, cbf_min, like=values)
 
     def _assemble(self, ix, q, rows, dims, rhs, lb, ub, a_sub):
         """The static layout's QPs of rows `ix`, in one compiled pass: G (B, K, D) = −sign·(the
         barriers' Jacobian rows, `rows` (B, U, A) over the barriers' columns `_used`, on the shielded
         dimensions `dims`), h (B, K) = rhs (NaN as 0), the real barriers (B, K), the bounds and the
         fallback hold = −a_rl clipped to them (B, D)."""
-        r = _host(rows)
+        r = compiled.host(rows)
         B, b, nd = len(ix), self._width, len(dims)
         out = (
             np.empty((B, b, nd), dtype=r.dtype),
@@ -293,29 +294,32 @@ class CBFShield:
             np.empty((B, nd), dtype=r.dtype),
             np.empty((B, nd), dtype=r.dtype),
         )
+        host, same = compiled.host, lambda t: compiled.host(t.to(rows.dtype))
         _assemble(
-            _host(ix).astype(np.int64), _host(q).astype(np.int64), *self._tables(), _host(self._ok), b, r,
-            _host(dims).astype(np.int64), _host(rhs.to(rows.dtype)), _host(lb.to(rows.dtype)),
-            _host(ub.to(rows.dtype)), _host(a_sub.to(rows.dtype)), *out,
+            host(ix, np.int64), host(q, np.int64), *self._tables(), host(self._ok), b, r,
+            host(dims, np.int64), same(rhs), same(lb), same(ub), same(a_sub), *out,
         )  # fmt: skip
-        return tuple(torch.from_numpy(a).to(rows.device) for a in out)
+        return compiled.back(*out, like=rows)
 
     def _test(self, q, values_t, sub, lb, ub):
         """The static layout's barrier test, in one compiled pass: (N, B) h(s_t) and the linearised
         condition's right side rhs (jac·ā ≥ −rhs; 0 in unused slots), and (N,) whether a row needs
         the QP (a condition broken, or the action out of its own bounds) and its smallest barrier."""
         cfg, b = self.config, self._width
-        vt, vp = _host(values_t), _host(sub.to(values_t.dtype))
+        vt, vp = compiled.host(values_t), compiled.host(sub.to(values_t.dtype))
         n = vt.shape[0]
         h_t, rhs = np.empty((n, b), dtype=vt.dtype), np.empty((n, b), dtype=vt.dtype)
         need, cbf_min = np.empty(n, dtype=np.bool_), np.empty(n, dtype=vt.dtype)
         one = vt.dtype.type  # the constants in the values' dtype, as the tensor formulas have them
         _barrier_test(
-            _host(q).astype(np.int64), *self._tables(), b, vt, vp, _host(lb), _host(ub),
-            one(cfg.margin), one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
+            compiled.host(q, np.int64), *self._tables(), b, vt, vp, compiled.host(lb),
+            compiled.host(ub), one(cfg.margin), one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
         )  # fmt: skip
-        dev = values_t.device
-        return tuple(torch.from_numpy(a).to(dev) for a in (h_t, rhs, need, cbf_min))
+        return compiled.back(h_t, rhs, need, cbf_min, like=values_t)
+
+    def _scatter_at(self, h: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """`_scatter` of the static layout's barrier values h at states q."""
+        return self._scatter(h, self._long.index_select(0, q), self._float.index_select(0, q))
 
     def _scatter(self, h: torch.Tensor, long: torch.Tensor, flt: torch.Tensor) -> torch.Tensor:
         """(N, T·L) the `_select` layout of per-state barrier values h (NaN in unused slots)."""
@@ -370,7 +374,7 @@ class CBFShield:
             sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
             sub = values_pred.index_select(1, self._used) if sub is None else sub
             h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub)  # need: jac·ā ≥ −rhs
-            h_show = lambda: self._scatter(h_t, self._long.index_select(0, q), self._float.index_select(0, q))  # noqa: E731
+            h_show = lambda: self._scatter_at(h_t, q)  # noqa: E731
         else:
             cols, sign, sel, pos = self._barriers(q, values_t)
             h_t = values_t.gather(1, cols) * sign
@@ -568,8 +572,8 @@ def _barrier_values(q, long, flt, b, values, h, cbf_min):
 @numba.njit(cache=True, nogil=True)
 def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs, need, cbf_min):
     """`_barrier_values` at s_t, and per row i the linearised conditions: barrier k's column of `sub`
-    (the predicted values' barrier columns) is in slot b + k of `long`; rhs = (h_pred − δ) − (1 − α)(h_t − δ)
-    (0 in unused slots). Row i needs the QP if some rhs < 0 or its action is out of its own bounds
+    (the predicted values' barrier columns) is in slot b + k of `long`;
+    rhs = (h_pred − δ) − (1 − α)(h_t − δ) (0 in unused slots). Row i needs the QP if some rhs < 0 or its action is out of its own bounds
     (lb > 0 or ub < 0)."""
     _barrier_values(q, long, flt, b, values_t, h_t, cbf_min)
     for i in range(values_t.shape[0]):
@@ -586,10 +590,6 @@ def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs,
         for d in range(lb.shape[1]):
             broken = broken or lb[i, d] > 0 or ub[i, d] < 0
         need[i] = broken
-
-
-def _host(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().cpu().numpy())
 
 
 @numba.njit(cache=True, nogil=True)
