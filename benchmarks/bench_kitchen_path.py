@@ -1,8 +1,9 @@
 """cook_serve-v0, path backend: env steps per second at N = 1, 256, 4096, beside the robosuite backend.
 
 Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]
-[--baseline DIR] [--threads T]``; prints markdown tables. ``--baseline`` times another checkout (``git worktree add
-/tmp/prev <rev>``) with the same loop, size by size, in the same run.
+[--baseline DIR [--pairs K]] [--threads T]``; prints markdown tables. ``--baseline`` times another
+checkout (``git worktree add /tmp/prev <rev>``) with the same loop, size by size, in the same run;
+``--pairs K`` instead alternates K timings of both at N = 4096 and prints their spread.
 
 Every figure is the whole `SpecCore.step` of both agents with the FSPA reward and the CBF shield on
 (random actions in [−1, 1]), in env steps per second (N environments × steps / seconds), timed after
@@ -148,6 +149,31 @@ def print_breakdown(n: int, parts: dict[str, float]) -> None:
         print(f"| {name} | {sec * 1e3:.2f} | {sec / whole:.0%} | {rate} |")
 
 
+def _in_process(root: Path, n: int, steps: int, warm: int, threads: int) -> float:
+    """env steps/s of the checkout at `root` (`time_core`), timed in a fresh process."""
+    cmd = [sys.executable, __file__, "--root", str(root.resolve()), "--threads", str(threads),
+           "--worker", str(n), str(steps), str(warm)]  # fmt: skip
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])[0]
+
+
+def print_pairs(n: int, baseline: Path, pairs: int, steps: int, warm: int, threads: int) -> None:
+    """Alternate `pairs` timings of this checkout and `baseline` at N = n (this one first, each in a
+    fresh process) and print the spread of each and of the paired ratios: on a shared machine whose
+    speed drifts, one pair is a sample, not a figure."""
+    mine, theirs = [], []
+    for _ in range(pairs):
+        mine.append(_in_process(ROOT, n, steps, warm, threads))
+        theirs.append(_in_process(baseline, n, steps, warm, threads))
+    ratios = [a / b for a, b in zip(mine, theirs)]
+    print(f"N = {n}, {pairs} alternating pairs of {steps} steps after {warm}, {threads} torch thread(s):\n")
+    print("| | min | median | max |")
+    print("| --- | ---: | ---: | ---: |")
+    for name, v in (("this checkout, env steps/s", mine), (f"{baseline}, env steps/s", theirs)):
+        print(f"| {name} | {min(v):,.0f} | {statistics.median(v):,.0f} | {max(v):,.0f} |")
+    print(f"| paired ratio | {min(ratios):.2f} | {statistics.median(ratios):.2f} | {max(ratios):.2f} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="steps per size (default: by size)")
@@ -161,6 +187,13 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="another checkout (e.g. `git worktree add /tmp/prev <rev>`) timed by the same loop, size by "
         "size in the same run",
+    )
+    parser.add_argument(
+        "--pairs",
+        type=int,
+        default=0,
+        help="with --baseline: only time N = 4096, alternating K times this checkout and the baseline, each "
+        "in a fresh process, and print the spread of both and of their ratio (the machine's speed drifts)",
     )
     parser.add_argument(
         "--worker", nargs=3, type=int, metavar=("N", "STEPS", "WARMUP"), help=argparse.SUPPRESS
@@ -181,6 +214,11 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(time_core(core, steps, warm)))
         return 0
     big = SIZES[-1]
+    if args.pairs:
+        if args.baseline is None:
+            parser.error("--pairs needs --baseline")
+        print_pairs(big, args.baseline, args.pairs, args.steps or 20, args.warmup, args.threads)
+        return 0
     if args.breakdown_only:
         core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
         print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
@@ -192,10 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((f"path, N = {n}", steps, *time_core(core, steps, args.warmup)))
         del core
         if args.baseline is not None:
-            cmd = [sys.executable, __file__, "--root", str(args.baseline.resolve()), "--threads", str(args.threads),
-                   "--worker", str(n), str(steps), str(args.warmup)]  # fmt: skip
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-            baseline[n] = json.loads(out.strip().splitlines()[-1])[0]
+            baseline[n] = _in_process(args.baseline, n, steps, args.warmup, args.threads)
     core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
     try:
         rows.append(("robosuite, N = 1", args.robosuite_steps, *time_core(core, args.robosuite_steps, 1)))
