@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python benchmarks/bench_kitchen_path.py [--steps S] [--warmup W] [--robosuite-steps R]
 [--baseline DIR [--pairs K]] [--threads T]``; prints markdown tables. ``--baseline`` times another
 checkout (``git worktree add /tmp/prev <rev>``) with the same loop, size by size, in the same run;
-``--pairs K`` instead alternates K timings of both at N = 4096 and prints their spread.
+``--pairs K`` instead alternates K timings of both at one size (``--pairs-size``, default 4096) and
+prints their spread.
 
 Every figure is the whole `SpecCore.step` of both agents with the FSPA reward and the CBF shield on
 (random actions in [−1, 1]), in env steps per second (N environments × steps / seconds), timed after
@@ -192,9 +193,11 @@ def main(argv: list[str] | None = None) -> int:
         "--pairs",
         type=int,
         default=0,
-        help="with --baseline: only time N = 4096, alternating K times this checkout and the baseline, each "
-        "in a fresh process, and print the spread of both and of their ratio (the machine's speed drifts)",
+        help="with --baseline: only time one size (--pairs-size), alternating K times this checkout and the "
+        "baseline, each in a fresh process, and print the spread of both and of their ratio (the machine's "
+        "speed drifts)",
     )
+    parser.add_argument("--pairs-size", type=int, default=SIZES[-1], help="N of --pairs (default 4096)")
     parser.add_argument(
         "--worker", nargs=3, type=int, metavar=("N", "STEPS", "WARMUP"), help=argparse.SUPPRESS
     )
@@ -217,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.pairs:
         if args.baseline is None:
             parser.error("--pairs needs --baseline")
-        print_pairs(big, args.baseline, args.pairs, args.steps or 20, args.warmup, args.threads)
+        steps = args.steps or {1: 100, 256: 20}.get(args.pairs_size, 20)
+        print_pairs(args.pairs_size, args.baseline, args.pairs, steps, args.warmup, args.threads)
         return 0
     if args.breakdown_only:
         core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -161,6 +162,8 @@ def test_per_state_tables_give_the_masked_clause_computation(which):
 def test_threads_split_the_batch_without_changing_it():
     # Large batches are split into one chunk per thread (as many as torch uses); the chunks must
     # cover every environment exactly as one thread does.
+    if numba.get_num_threads() < 2:
+        pytest.skip("numba has one thread here: nothing is split")
     c = _kitchen_automata()[0]
     g = torch.Generator().manual_seed(3)
     n = 3001

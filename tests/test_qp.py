@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -440,6 +441,8 @@ def test_module_does_not_import_simulators() -> None:
 def test_threads_split_the_batch_without_changing_it() -> None:
     # Large batches are split into one chunk per thread (as many as torch uses); every chunk boundary
     # must leave the results exactly as one thread gives them.
+    if numba.get_num_threads() < 2:
+        pytest.skip("numba has one thread here: nothing is split")
     rng = np.random.default_rng(37)
     p = random_feasible(rng, 1001, 4, 6)
     threads = torch.get_num_threads()

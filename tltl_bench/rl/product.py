@@ -167,11 +167,12 @@ class CompiledFSPA:
         for q, r in enumerate(rows):
             self.out_clause[q, : len(r)] = r
             self.out_valid[q, : len(r)] = True
-        self._compile_out_tables()
+        self._compile_kernel_tables()
 
-    def _compile_out_tables(self) -> None:
-        """Per state and out clause (`out_clause` order), the tables `_advance_kernel` reads: the
-        clause's edge and whether it belongs to D(q) (gives reward); plus the literal tables as arrays."""
+    def _compile_kernel_tables(self) -> None:
+        """The tables `_advance_range` reads: per state and out clause (`out_clause` order) the clause,
+        its edge, whether it exists and whether it belongs to D(q) (gives reward); the literals of every
+        clause, flattened; and each edge's destination."""
         clause = self.out_clause
         if self.clauses:
             edge = self.clause_edge[clause]

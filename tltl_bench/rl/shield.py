@@ -63,7 +63,7 @@ class ShieldConfig:
             enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
             and, in floating point, reach it exactly (a robot pressed against a wall).
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
-            batched solver has a fixed cost of 1-3 ms per call, piqp about 0.1-0.3 ms per problem
+            batched solver has a fixed cost of about 0.3 ms per call, piqp about 0.07-0.3 ms per problem
             with the conversions; `make perf` measures both, `benchmarks/bench_qp.py`).
     """
 
