@@ -37,11 +37,13 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType, ObservationNorm, TransformedEnv, set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import ClipPPOLoss, ValueEstimators
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
 
 from tltl_bench.envs.torchrl import SpecTorchEnv, make_torch_env
 
 CHECKPOINT_VERSION = 1
+UPDATE_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_target", "state_value")
 LOSS_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction")
 
 
@@ -195,7 +197,7 @@ def make_critic(env: SpecTorchEnv, agent: str, config: PPOConfig) -> ValueOperat
 
 
 def make_loss(actor: ProbabilisticActor, critic: ValueOperator, agent: str, config: PPOConfig) -> ClipPPOLoss:
-    """The agent's clipped PPO loss, with GAE as its value estimator, on the agent's keys."""
+    """The agent's clipped PPO loss on the agent's keys (the advantages come from `make_gae`)."""
     loss = ClipPPOLoss(
         actor,
         critic,
@@ -215,13 +217,29 @@ def make_loss(actor: ProbabilisticActor, critic: ValueOperator, agent: str, conf
         done=(agent, "done"),
         terminated=(agent, "terminated"),
     )
-    loss.make_value_estimator(ValueEstimators.GAE, gamma=config.gamma, lmbda=config.lmbda)
     return loss
 
 
+def make_gae(agent: str, config: PPOConfig) -> GAE:
+    """The agent's GAE over values already in the batch (`_update` writes them with one plain pass of the
+    critic over the observations and one over the next observations: TorchRL's own call of the value
+    network goes through `vmap`, which on a CPU took about 80% of the update at the kitchen's sizes)."""
+    gae = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=None)
+    gae.set_keys(
+        value=(agent, "state_value"),
+        advantage=(agent, "advantage"),
+        value_target=(agent, "value_target"),
+        reward=(agent, "reward"),
+        done=(agent, "done"),
+        terminated=(agent, "terminated"),
+    )
+    return gae
+
+
 def fit_obs_norm(env: SpecTorchEnv, agent: str, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and standard deviation of the agent's world features over random rollouts (one-hot: 0 and 1)."""
-    world_dim = env.core.world.obs_dim[agent]
+    """Mean and standard deviation of the agent's features (world and goal) over random rollouts (one-hot:
+    0 and 1)."""
+    world_dim = env.core.feature_dim(agent)
     data = env.rollout(steps, break_when_any_done=False)
     obs = data.get((agent, "observation")).reshape(-1, data.get((agent, "observation")).shape[-1])
     loc = torch.zeros(obs.shape[-1])
@@ -420,6 +438,7 @@ def train_ppo(
     actors = {a: make_actor(base, a, config) for a in agents}
     critics = {a: make_critic(base, a, config) for a in agents}
     losses = {a: make_loss(actors[a], critics[a], a, config) for a in agents}
+    gaes = {a: make_gae(a, config) for a in agents}
     # fused: one kernel for all parameters, about twice as fast on CPU as the per-tensor loop
     optims = {a: torch.optim.Adam(losses[a].parameters(), lr=config.lr, fused=True) for a in agents}
     if reward_model is not None:
@@ -507,7 +526,7 @@ def train_ppo(
                     )
                 if reward_model is not None:
                     metrics[a].update(reward_model.rewrite(data, a))
-                metrics[a].update(_update(losses[a], optims[a], data, a, config))
+                metrics[a].update(_update(losses[a], gaes[a], optims[a], data, a, config))
             collector.update_policy_weights_()
             frames += data.numel()
             iteration += 1
@@ -538,20 +557,24 @@ def train_ppo(
     return result()
 
 
-def _update(loss: ClipPPOLoss, optim: torch.optim.Optimizer, data: TensorDictBase, agent: str,
+def _update(loss: ClipPPOLoss, gae: GAE, optim: torch.optim.Optimizer, data: TensorDictBase, agent: str,
             config: PPOConfig) -> dict:  # fmt: skip
     """GAE, then `epochs` passes of minibatch PPO for one agent; returns the mean loss terms."""
     with torch.no_grad():
-        loss.value_estimator(
-            data, params=loss.critic_network_params, target_params=loss.target_critic_network_params
-        )
+        critic = loss.critic_network
+        critic(data)
+        critic(data.get("next"))
+        gae(data)
     acted = data.get((agent, "mask")).reshape(-1)
-    flat = data.select(agent, ("next", agent)).reshape(-1)[acted]
+    # Only what the loss reads, gathered once per epoch in shuffled order: minibatches are then slices
+    # (indexing the whole batch's tensordict per minibatch cost about a quarter of the update).
+    flat = data.select(*[(agent, key) for key in UPDATE_KEYS]).reshape(-1)[acted]
     terms: dict[str, list[float]] = {}
     params = list(loss.parameters())
     for _ in range(config.epochs):
-        for idx in torch.randperm(len(flat)).split(config.minibatch):
-            out = loss(flat[idx])
+        shuffled = flat[torch.randperm(len(flat))]
+        for start in range(0, len(shuffled), config.minibatch):
+            out = loss(shuffled[start : start + config.minibatch])
             total = out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
             optim.zero_grad()
             total.backward()
