@@ -115,10 +115,21 @@ def _reference_step_and_reward(c: CompiledFSPA, q, values_next, action):
     mask = c.progress_mask[q].gather(1, clauses) & c.out_valid[q] & env_ok.all(dim=-1)
     best, k = torch.where(mask, clause_val, -torch.inf).max(dim=1)
     waiting = ~mask.any(dim=1)
-    reward = torch.where(waiting, -torch.linalg.vector_norm(action, dim=-1), best)
     literal = torch.where(waiting, -1, clause_lit.gather(1, k[:, None]).squeeze(1))
     clause = torch.where(waiting, -1, clauses.gather(1, k[:, None]).squeeze(1))
-    return c.edge_dst[edge], edge, reward, waiting, clause, literal
+    # No open clause: the clause of D(q) whose least task literal is largest, if that literal is unmet.
+    task = c.task_column[c.lit_index[clauses]] & (c.lit_sign[clauses] != 0)
+    t_raw = torch.where(task, raw, torch.inf)
+    t_val, t_lit = t_raw.min(dim=-1)
+    has = task.any(dim=-1) & c.progress_mask[q].gather(1, clauses) & c.out_valid[q]
+    t_best, tk = torch.where(has, t_val, -torch.inf).max(dim=1)
+    use = waiting & (t_best > -torch.inf) & (t_best <= 0)
+    best = torch.where(use, t_best, best)
+    clause = torch.where(use, clauses.gather(1, tk[:, None]).squeeze(1), clause)
+    literal = torch.where(use, t_lit.gather(1, tk[:, None]).squeeze(1), literal)
+    waiting = waiting & ~use
+    reward = torch.where(waiting, -torch.linalg.vector_norm(action, dim=-1), best)
+    return c.edge_dst[edge], edge, reward, waiting, clause, literal, use
 
 
 def _kitchen_automata():
@@ -146,7 +157,7 @@ def test_per_state_tables_give_the_masked_clause_computation(which):
     smooth = torch.rand(n, 1, generator=g) < 0.5
     vals = torch.where(smooth, torch.rand(n, p, generator=g) * 4 - 2, vals)
     action = torch.rand(n, 3, generator=g)
-    q_ref, edge_ref, reward_ref, waiting_ref, clause_ref, literal_ref = _reference_step_and_reward(
+    q_ref, edge_ref, reward_ref, waiting_ref, clause_ref, literal_ref, fallback = _reference_step_and_reward(
         c, q, vals, action
     )
     q_next, edge = c.step(q, vals)
@@ -157,6 +168,9 @@ def test_per_state_tables_give_the_masked_clause_computation(which):
         assert torch.equal(got.reward, reward_ref) and torch.equal(got.waiting, waiting_ref)
         assert torch.equal(got.clause, clause_ref) and torch.equal(got.literal, literal_ref)
     assert len(set(q.tolist())) == c.num_states and (~waiting_ref).any() and waiting_ref.any()
+    # The kitchen's waits have closed clauses with a task literal to make true (Jaco: the bottle over the
+    # bun while the ketchup time runs; Baxter: off the plate until a hot dog is served); nav2d has none.
+    assert bool(fallback.any()) == (which != "nav")
 
 
 def test_threads_split_the_batch_without_changing_it():

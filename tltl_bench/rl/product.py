@@ -85,6 +85,9 @@ class CompiledFSPA:
         predicates: the order of the predicate-value columns the caller will pass (default: the FSPA's
             own, sorted). Predicates the FSPA does not use may be included; they are ignored.
         device, dtype: where the tensors live.
+        task: the predicate instances the task formula itself names (default: all). Actionable ones are
+            the agent's *task literals*: what `best_task_clause` ranks a state's ways on by; a predicate
+            only the knowledge base's rules name (a safe box) is the shield's to keep.
     """
 
     def __init__(
@@ -94,6 +97,7 @@ class CompiledFSPA:
         predicates: Iterable[str] | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        task: Iterable[str] | None = None,
     ) -> None:
         self.fspa = fspa
         self.device = torch.device(device)
@@ -107,6 +111,11 @@ class CompiledFSPA:
             )
         is_act = _actionable_fn(actionable)
         self.actionable = tuple(bool(is_act(k)) for k in self.predicates)
+        named = set(self.predicates if task is None else task)
+        #: (P,) the agent's task literals' columns: actionable predicates the task formula names.
+        self.task_column = torch.tensor(
+            [a and k in named for k, a in zip(self.predicates, self.actionable)], dtype=torch.bool
+        )
 
         self.num_states = len(fspa.states)
         self.trap = sorted(fspa.trap)
@@ -268,23 +277,59 @@ class CompiledFSPA:
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
         _, _, best, clause, literal = self._advance(q, values_next)
-        return self._reward(best, clause, literal, action)
+        return self._reward(best, clause, literal, action, q, values_next)
 
     def advance(
         self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor
     ) -> tuple[RewardInfo, torch.Tensor, torch.Tensor]:
         """`reward` and `step` together, reading the literals once: (info, next states, edges)."""
         q_next, edge, best, clause, literal = self._advance(q, values_next)
-        return self._reward(best, clause, literal, action), q_next, edge
+        return self._reward(best, clause, literal, action, q, values_next), q_next, edge
 
-    def _reward(self, best, clause, literal, action) -> RewardInfo:
+    def best_task_clause(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Of the clauses of D(q), open or not, the one whose least task literal is largest.
+
+        Returns (N,) that clause (−1 where no clause of D(q) has a task literal) and (N,) that least
+        robustness (−inf there). This is how the scripted expert picks a way out of a state that waits:
+        ``Over(ketchup, bun) ∧ KetchupApplied`` is closed until the ketchup time has passed, and the time
+        runs only while the agent holds the bottle over the bun.
+        """
+        n = q.shape[0]
+        if not self.clauses or n == 0:
+            return torch.full((n,), -1, dtype=torch.long), torch.full((n,), -torch.inf, dtype=values.dtype)
+        out = self.out_clause.index_select(0, q)  # (N, K)
+        allowed = self.out_valid.index_select(0, q) & self.progress_mask[q[:, None], out]
+        lits = self.literal_values(values, out)  # (N, K, L)
+        task = self.task_column[self.lit_index[out]] & (self.lit_sign[out] != 0)
+        score = torch.where(task, lits, torch.full_like(lits, torch.inf)).amin(dim=2)
+        score = torch.where(task.any(dim=2) & allowed, score, torch.full_like(score, -torch.inf))
+        top, best = score.max(dim=1)
+        clause = torch.where(top > -torch.inf, out.gather(1, best[:, None])[:, 0], -1)
+        return clause, top
+
+    def _reward(self, best, clause, literal, action, q=None, values_next=None) -> RewardInfo:
         # Only the clauses of D(q_t) count, and only the open ones: those whose environment literals
         # hold. An open clause of D(q) has an actionable literal, so a finite value: −inf means none
-        # is open, and the agent waits.
+        # is open, and the agent waits (−‖a‖)... unless the best clause of D(q) by its task literals
+        # still has one to make true (`best_task_clause`): then that literal's robustness is the reward.
         waiting = best == -torch.inf
+        reward = best
+        if q is not None and bool(waiting.any()):
+            rows = torch.nonzero(waiting).flatten()
+            c_w, s_w = self.best_task_clause(q[rows], values_next[rows])
+            act = (s_w <= 0) & (c_w >= 0)
+            if bool(act.any()):
+                rows, c_w, s_w = rows[act], c_w[act], s_w[act]
+                lits = self.literal_values(values_next[rows], c_w[:, None])[:, 0]  # (M, L)
+                task = self.task_column[self.lit_index[c_w]] & (self.lit_sign[c_w] != 0)
+                pos = torch.where(task, lits, torch.full_like(lits, torch.inf)).argmin(dim=1)
+                reward = reward.index_put((rows,), s_w)
+                clause = clause.index_put((rows,), c_w)
+                literal = literal.index_put((rows,), pos)
+                waiting = waiting.index_put((rows,), torch.zeros_like(act[act]))
         effort = -torch.linalg.vector_norm(action.to(best.dtype), dim=-1)
         return RewardInfo(
-            reward=torch.where(waiting, effort, best), waiting=waiting, clause=clause, literal=literal
+            reward=torch.where(waiting, effort, reward), waiting=waiting, clause=clause, literal=literal
         )
 
     # -- explanations ------------------------------------------------------------------------------------

@@ -73,7 +73,8 @@ class AgentRuntime:
         self.spec = spec
         self.knowledge = knowledge
         self.fspa = build_fspa(spec.task, spec.knowledge if knowledge else None)
-        self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device)
+        task = spec.predicate_keys(with_knowledge=False)
+        self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device, task=task)
         self.shielded = shield is not None
         self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
 
