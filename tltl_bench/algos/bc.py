@@ -198,7 +198,7 @@ def train_bc(
         if demos.data[a].shape[0] == 0:
             raise ValueError(f"no demonstrations of {a} (the expert succeeded in none of its episodes)")
     if saved is None:
-        norm = {a: norm_from_demos(demos.data[a], env.core.world.obs_dim[a], *bounds[a]) for a in agents}
+        norm = {a: norm_from_demos(demos.data[a], env.core.feature_dim(a), *bounds[a]) for a in agents}
         frames, iteration, wall, history = 0, 0, 0.0, []
     else:
         norm = {a: tuple(saved["obs_norm"][a]) for a in agents}

@@ -27,6 +27,11 @@ from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
 
+GOAL_LITERALS = 2
+"""The literals of the reward's clause described by `SpecCore.goal`."""
+GOAL_BOUND = 10.0
+"""Goal features are clipped to ±this."""
+
 
 class BatchedWorld:
     """Interface of a batched world (subclass and fill in; every tensor has a leading N dimension).
@@ -75,6 +80,12 @@ class BatchedWorld:
 
     def get_state(self) -> object:
         raise NotImplementedError
+
+    def state_rows(self, state: object, index: torch.Tensor) -> object:
+        """The environments `index` ((M,) long) of `state`, a state of M environments that `predicates`,
+        `predict` and `linearize` accept (the core evaluates a partial reset's rows alone). The default
+        indexes a tensor state."""
+        return state[index]
 
     def predicates(self, agent: str, state: object) -> torch.Tensor:
         """(N, P) robustness of the agent's predicates at `state` (differentiable in the robot's part)."""
@@ -145,6 +156,7 @@ class SpecCore:
         stages: a `StageBank` of world snapshots (or a function of the core that returns one, called
             when first needed) from which `reset` starts agents in a requested FSPA state with the
             world consistent with it; without one, `BatchedWorld.consistent_reset` is used.
+        goal_features: append the FSPA's goal features to each observation (`goal_features`).
     """
 
     def __init__(
@@ -158,8 +170,10 @@ class SpecCore:
         alpha: float = 0.5,
         shield_options: Mapping[str, object] | None = None,
         stages=None,
+        goal_features: bool = False,
     ) -> None:
         self.world = world
+        self.goal_features = bool(goal_features)
         self._stages = stages
         self.agents = tuple(world.agents)
         self.num_envs = world.num_envs
@@ -189,13 +203,109 @@ class SpecCore:
         self.done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
         self.values: dict[str, torch.Tensor] = {}
         self.generator = torch.Generator().manual_seed(0)
+        self._goal: dict[str, torch.Tensor] = {}  # the last observation's goal features
+        self._goal_columns = {a: self._task_columns(a) for a in self.agents}
+        self._goal_mask, self._goal_lookup = {}, {}  # per predicate column: read by `goal`, its place there
+        for a in self.agents:
+            p, task = len(self.runtimes[a].compiled.predicates), self._goal_columns[a]
+            self._goal_mask[a] = torch.zeros(p, dtype=torch.bool).index_fill_(0, task, True)
+            self._goal_lookup[a] = torch.zeros(p, dtype=torch.long).index_copy_(
+                0, task, torch.arange(len(task))
+            )
+
+    # -- observations --------------------------------------------------------------------------------
+    def feature_dim(self, agent: str) -> int:
+        """The observation's length before the one-hot FSPA state: world features, then goal features."""
+        goal = GOAL_LITERALS * (1 + self.world.action_dim[agent]) if self.goal_features else 0
+        return self.world.obs_dim[agent] + goal
 
     def obs_dim(self, agent: str) -> int:
-        return self.world.obs_dim[agent] + self.runtimes[agent].num_states
+        return self.feature_dim(agent) + self.runtimes[agent].num_states
+
+    def feature_bounds(self, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(feature_dim,) lower and upper bounds of the features before the one-hot state."""
+        w = self.world.obs_dim[agent]
+        low = torch.as_tensor(self.world.obs_low[agent], dtype=torch.float32).expand(w)
+        high = torch.as_tensor(self.world.obs_high[agent], dtype=torch.float32).expand(w)
+        g = self.feature_dim(agent) - w
+        return torch.cat([low, torch.full((g,), -GOAL_BOUND)]), torch.cat(
+            [high, torch.full((g,), GOAL_BOUND)]
+        )
 
     def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim) world features of the agent followed by its one-hot FSPA state."""
-        return torch.cat([self.world.observe(agent), self.runtimes[agent].one_hot(self.q[agent])], dim=1)
+        """(N, obs_dim) world features of the agent, its goal features (when on), its one-hot FSPA state."""
+        parts = [self.world.observe(agent)]
+        if self.goal_features:
+            self._goal[agent] = self.goal(agent)
+            parts.append(self._goal[agent])
+        parts.append(self.runtimes[agent].one_hot(self.q[agent]))
+        return torch.cat(parts, dim=1)
+
+    def _task_columns(self, agent: str) -> torch.Tensor:
+        """The predicate columns `goal` reads: the task literals (`CompiledFSPA.task_column`) of some
+        reward-giving clause."""
+        c = self.runtimes[agent].compiled
+        used = c.progress_mask.any(dim=0)  # clauses of some D(q)
+        lits = c.task_column[c.lit_index] & (c.lit_sign != 0) & used[:, None]
+        return torch.unique(c.lit_index[lits])
+
+    def goal(self, agent: str, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, GOAL_LITERALS · (1 + A)) the FSPA's goal features of each environment at (s_t, q_t); with
+        `rows` ((M,) long), of those environments only, (M, ·).
+
+        At q_t the Eq. 11 reward reads the clause of D(q_t) it picks (the open clause whose actionable
+        literals' least robustness is largest). The features are, for the `GOAL_LITERALS` actionable task
+        literals of that clause (`_task_columns`) with the least robustness at s_t (the first decides
+        the reward): that robustness ρ(s_t, ℓ) and its gradient by the action, ∂ρ(ŝ_{t+1}, ℓ)/∂a under the
+        world's linear model (the Jacobian the shield linearises its barriers with), taken at a = 0.
+        Together they say what is left to do and which way to act: for ``Reached(x)`` the distance to x
+        and the direction towards it, for ``GripperClosed`` how far the gripper has to close. Where no
+        clause is open (the reward is −‖a‖), the clause of D(q_t) with the largest least task literal is
+        described instead, as the scripted expert picks it: ``Over(ketchup, bun) ∧ KetchupApplied``
+        waits on the ketchup time, which runs only while the bottle is over the bun. The features are
+        zero where no clause of D(q_t) has a task literal (``Cooked``: wait) and past a clause's last
+        literal.
+        The features come from the automaton and the predicates alone, so every world has them.
+        """
+        rt = self.runtimes[agent]
+        c = rt.compiled
+        k_dim = self.world.action_dim[agent]
+        values, q, state = self.values[agent], self.q[agent], self.world.get_state()
+        if rows is not None:
+            values, q, state = values[rows], q[rows], self.world.state_rows(state, rows)
+        n = len(q)
+        # The reward's clause: the best open one, else the best by its task literals (`_reward`).
+        clause = c.reward(q, values, torch.zeros(n, 1)).clause
+        waiting = clause < 0
+        if bool(waiting.any()):  # a state that waits on the environment alone: the best way out anyway
+            w = torch.nonzero(waiting).flatten()
+            clause = clause.index_put((w,), c.best_task_clause(q[w], values[w])[0])
+        goal_mask = c.task_column
+        cols, sign = c.lit_index[clause.clamp(min=0)], c.lit_sign[clause.clamp(min=0)]
+        live = goal_mask[cols] & (sign != 0) & (clause >= 0)[:, None]
+        rho = values.gather(1, cols) * sign
+        k = min(GOAL_LITERALS, cols.shape[1])
+        least, pos = torch.where(live, rho, torch.full_like(rho, torch.inf)).topk(k, dim=1, largest=False)
+        valid = torch.isfinite(least)
+        picked, picked_sign = cols.gather(1, pos), sign.gather(1, pos)
+        task, lookup = self._goal_columns[agent], self._goal_lookup[agent]
+        zero = torch.zeros(n, k_dim)
+        if hasattr(self.world, "linearize"):
+            _, jac = self.world.linearize(agent, state, zero)
+        else:
+            _, jac = linearize(
+                lambda s: self.world.predicates(agent, s),
+                lambda s, u: self.world.predict(agent, s, u),
+                state,
+                zero,
+            )
+        jac_task = jac.rows(torch.arange(n), task) if hasattr(jac, "rows") else jac.index_select(1, task)
+        grad = jac_task.gather(1, lookup[picked][:, :, None].expand(n, k, k_dim)) * picked_sign[:, :, None]
+        feats = torch.cat([least.clamp(-GOAL_BOUND, GOAL_BOUND)[:, :, None], grad], dim=2)
+        feats = torch.where(valid[:, :, None], feats, torch.zeros_like(feats)).clamp(-GOAL_BOUND, GOAL_BOUND)
+        out = torch.zeros(n, GOAL_LITERALS, 1 + k_dim)
+        out[:, :k] = feats
+        return out.reshape(n, -1).to(torch.float32)
 
     def seed(self, seed: int | None) -> None:
         if seed is not None:
@@ -251,7 +361,22 @@ class SpecCore:
                 waiting=rt.compiled.waits[self.q[a]],
             )
         self.t = torch.where(mask, torch.zeros_like(self.t), self.t)
-        return {a: self.observe(a) for a in self.agents}, infos
+        return {a: self._observe_after_reset(a, mask) for a in self.agents}, infos
+
+    def _observe_after_reset(self, agent: str, mask: torch.Tensor) -> torch.Tensor:
+        """`observe`, with the goal features of a partial reset computed for the reset rows alone (the
+        others are those of the last observation: their state has not changed since)."""
+        last = self._goal.get(agent)
+        if not self.goal_features or last is None or bool(mask.all()):
+            return self.observe(agent)
+        goal = last.clone()
+        rows = torch.nonzero(mask).flatten()
+        if len(rows):
+            goal[rows] = self.goal(agent, rows)
+        self._goal[agent] = goal
+        return torch.cat(
+            [self.world.observe(agent), goal, self.runtimes[agent].one_hot(self.q[agent])], dim=1
+        )
 
     @property
     def stage_bank(self):

@@ -129,6 +129,19 @@ class Nav2dWorld(BatchedWorld):
         x, y = state[:, 0:1], state[:, 1:2]
         return torch.cat([inside, h + x, h - x, h + y, h - y], dim=1)
 
+    def linearize(
+        self, agent: str, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, P) values at the state predicted under `action` and (N, P, 2) their action Jacobian, in
+        closed form (the same numbers autograd gives, without a backward pass per predicate)."""
+        pred = self.predict(agent, state, action.detach())
+        values = self.predicates(agent, pred)
+        d = pred[:, None, :] - self.centres[None]
+        norm = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+        towards = torch.where(norm > 0, -d / norm.clamp_min(1e-12), torch.zeros_like(d))
+        walls = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]).expand(len(pred), 4, 2)
+        return values, self.step_size * torch.cat([towards, walls], dim=1)
+
     def observe(self, agent: str) -> torch.Tensor:
         rel = (self.centres[None] - self.pos[:, None, :]).reshape(self.num_envs, -1)
         return torch.cat([self.pos, rel], dim=1)
@@ -160,6 +173,7 @@ def make_nav2d(
     spec: str | Path | None = None,
     shield_options: dict | None = None,
     batched: bool = False,
+    goal_features: bool = False,
 ):
     """Make nav2d-v0 (see the module docstring for every option)."""
     loaded = load_spec(spec or task_path("nav2d.tltl"), require_task=True)
@@ -172,6 +186,7 @@ def make_nav2d(
         horizon=horizon,
         alpha=alpha,
         shield_options=shield_options,
+        goal_features=goal_features,
     )
     if batched or num_envs != 1:
         return core

@@ -59,8 +59,9 @@ class SpecParallelEnv(ParallelEnv):
         self._act_spaces = {}
         for a in self.possible_agents:
             q = core.runtimes[a].num_states
-            low = np.concatenate([np.full(w.obs_dim[a], w.obs_low[a]), np.zeros(q)]).astype(np.float32)
-            high = np.concatenate([np.full(w.obs_dim[a], w.obs_high[a]), np.ones(q)]).astype(np.float32)
+            feat_low, feat_high = (b.numpy() for b in core.feature_bounds(a))
+            low = np.concatenate([feat_low, np.zeros(q)]).astype(np.float32)
+            high = np.concatenate([feat_high, np.ones(q)]).astype(np.float32)
             self._obs_spaces[a] = spaces.Box(low, high, dtype=np.float32)
             self._act_spaces[a] = spaces.Box(
                 np.full(w.action_dim[a], w.action_low[a], dtype=np.float32),

@@ -104,14 +104,10 @@ class SpecTorchEnv(EnvBase):
         )
         for a in self.agents:
             q = self.core.runtimes[a].num_states
-            w, d, k = world.obs_dim[a], self.core.obs_dim(a), world.action_dim[a]
-            # bounds may be one number or one per feature; the one-hot part lies in [0, 1]
-            low = torch.cat(
-                [torch.as_tensor(world.obs_low[a], dtype=torch.float32).expand(w), torch.zeros(q)]
-            )
-            high = torch.cat(
-                [torch.as_tensor(world.obs_high[a], dtype=torch.float32).expand(w), torch.ones(q)]
-            )
+            d, k = self.core.obs_dim(a), world.action_dim[a]
+            # the world's (and goal) features, then the one-hot part in [0, 1]
+            feat_low, feat_high = self.core.feature_bounds(a)
+            low, high = torch.cat([feat_low, torch.zeros(q)]), torch.cat([feat_high, torch.ones(q)])
             info = Composite(
                 {
                     "fspa_state": Categorical(n=q, shape=(n, 1), dtype=torch.int64),

@@ -42,7 +42,8 @@ Observation (each agent, float32, in [−3, 3]): its own end-effector position (
 and knob position (3); the centres of the sausage, bun, ketchup, red, blue and green plates (18); the
 bottle's quaternion (4); the ketchup stand (3); cooking and ketchup progress (cook_time / T and
 ketchup_time / k, at most 2) (2); hot dog ready (1); customer present (1); what it holds, one-hot over
-the six objects (6): 54 numbers; followed by the one-hot FSPA state (appended by the core).
+the six objects (6): 54 numbers; with ``goal_features=True`` the FSPA's goal features (2 × 8 numbers,
+`tltl_bench.envs.core.SpecCore.goal`); followed by the one-hot FSPA state (appended by the core).
 
 The world state (`state.KitchenState`) and the predicates (`predicates.py`) are documented there;
 ``tasks/kitchen.kb`` declares every predicate with its meaning.
@@ -116,6 +117,7 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
     render_size ((int, int), (240, 320)): (height, width) of rendered images.
     cook_spec, serve_spec (path, None): other spec files for the agents.
     shield_options (dict, None): extra `ShieldConfig` fields (default margin 0.01, see above).
+    goal_features (bool, False): append the FSPA's goal features to each observation (see "Spaces").
     batched (bool, False): return the `SpecCore` (N = 1) instead of the PettingZoo env (for
         ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). With the robosuite backend
         ``num_envs`` must be 1: one robosuite simulation per environment.
@@ -188,6 +190,7 @@ def make_cook_serve(
     num_envs: int = 1,
     batched: bool = False,
     backend: str = "robosuite",
+    goal_features: bool = False,
     stages: str | None = "expert",
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
@@ -240,6 +243,7 @@ def make_cook_serve(
         alpha=alpha,
         shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
         stages=bank,
+        goal_features=goal_features,
     )
     if batched or num_envs != 1:
         return core

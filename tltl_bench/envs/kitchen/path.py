@@ -672,6 +672,9 @@ class PathKitchenWorld(BatchedWorld):
     def get_state(self) -> KitchenState:
         return self._state
 
+    def state_rows(self, state: KitchenState, index: torch.Tensor) -> KitchenState:
+        return state.rows(index)
+
     def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
         pred = state.origin
         if pred is not None and pred.agent == agent and pred.action.requires_grad and torch.is_grad_enabled():

@@ -708,3 +708,49 @@ def observation(library: PredicateLibrary, state: KitchenState, agent: str) -> t
         s.attached[agent],
     ]
     return torch.cat(parts, dim=1)
+
+
+@gradient("On")
+def _on_grad(lib, state, agent, args):
+    # min(r − ‖Δxy‖, tol − |Δz|) of the object's centre against its rest: the object moves with the
+    # hand that holds it (the rest pose never does), so the derivative by Δp is that of the smaller
+    # term where the agent holds the object, and 0 where it does not.
+    obj = torch.stack([state.obj(o) for o, _ in args], dim=1)  # (N, M, 3)
+    rest = torch.stack([_rest(lib, state, o, p) for o, p in args], dim=1)
+    d = obj - rest
+    r = torch.tensor([_ON_RADIUS[p] for _, p in args], dtype=lib.dtype)
+    xy = r - torch.linalg.vector_norm(d[..., :2], dim=-1)
+    z = _ON_TOL_Z - d[..., 2].abs()
+    idx = lib.constant(("on-obj", args), lambda: [lib.obj_index[o] for o, _ in args], torch.long)
+    held = state.attached[agent].index_select(1, idx).unsqueeze(-1)  # (N, M, 1)
+    g = _zeros_grad(state, len(args), lib.dtype)
+    by_xy = torch.cat([-_unit(d[..., :2]), torch.zeros_like(d[..., :1])], dim=-1)
+    by_z = torch.cat([torch.zeros_like(d[..., :2]), -torch.sign(d[..., 2:])], dim=-1)
+    g[..., :3] = torch.where((xy <= z).unsqueeze(-1), by_xy, by_z) * held
+    return g
+
+
+@gradient("Over")
+def _over_grad(lib, state, agent, args):
+    # min(4 cm − ‖Δxy‖, h − 3 cm, 15 cm − h) of the bottle against the bun: as for On, it moves only
+    # with the hand that holds the bottle.
+    lay = lib.layout
+    bottle, bun = state.obj("ketchup"), state.obj("bun")
+    dxy = bottle[:, :2] - bun[:, :2]
+    xy = 0.04 - torch.linalg.vector_norm(dxy, dim=-1)
+    h = (bottle[:, 2] - lay.ketchup_half_height) - (bun[:, 2] + lay.bun_half[2])
+    low, high = h - 0.03, 0.15 - h
+    held = state.attached[agent][:, lib.obj_index["ketchup"]][:, None]
+    g = _zeros_grad(state, 1, lib.dtype)
+    g[:, 0, :2] = torch.where((xy <= torch.minimum(low, high))[:, None], -_unit(dxy), 0.0) * held
+    g[:, 0, 2] = torch.where(
+        (low < xy) & (low <= high), 1.0, torch.where((high < xy) & (high < low), -1.0, 0.0)
+    )
+    g[:, 0, 2] *= held[:, 0]
+    return g
+
+
+@gradient("SwitchOn")
+def _switch_on_grad(lib, state, agent, args):
+    # The switch turns by the grasp rule, not with the end effector's displacement: 0.
+    return _zeros_grad(state, 1, lib.dtype)
