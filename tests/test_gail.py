@@ -52,9 +52,10 @@ def test_the_gail_method_file_loads_with_the_ablations_budget():
     ppo = load_method("ppo-fspa-kb")
     assert method.algorithm == "gail" and method.env_options() == {"shield": False, "knowledge": True}
     config = method.config()
-    assert config.frames == ppo.config().frames == 163_840 and config.demos == 200
-    for name in ("num_envs", "frames_per_batch", "hidden", "epochs", "minibatch", "lr", "clip"):
-        assert getattr(config, name) == getattr(ppo.config(), name), name
+    assert config.frames == ppo.config().frames == 1_048_576 and config.demos == 200
+    for task in (None, "cook_serve"):
+        for name in ("frames", "num_envs", "frames_per_batch", "hidden", "epochs", "minibatch", "lr", "clip"):
+            assert getattr(method.config(task), name) == getattr(ppo.config(task), name), (task, name)
     assert method.trainer().describe()["algorithm"] == "gail"
 
 

@@ -131,15 +131,22 @@ def test_the_four_ablations_load_and_differ_only_in_their_toggles():
         configs = [asdict(m.config(task)) for m in methods.values()]
         assert all(c == configs[0] for c in configs)  # the same budget and hyperparameters, per task
     kitchen = methods["ppo-fspa"].trainer("cook_serve").config
-    assert kitchen.num_envs == 256 and kitchen.frames > methods["ppo-fspa"].config().frames
+    assert kitchen.num_envs == 2048 and kitchen.frames > methods["ppo-fspa"].config().frames
     assert methods["ppo-fspa"].config(frames=1000).frames == 1000  # a suite may set the budget
     trainer = methods["ppo-fspa"].trainer("nav2d", frames=2000)
-    assert trainer.config.frames == 2000 and trainer.describe()["hyperparameters"]["hidden"] == [
-        400,
-        300,
-        200,
-        100,
-    ]
+    assert trainer.config.frames == 2000 and trainer.describe()["hyperparameters"]["hidden"] == [64, 64]
+
+
+def test_the_papers_configuration_is_a_method_of_its_own():
+    paper, default = load_method("ppo-fspa-cbf-kb-paper"), load_method("ppo-fspa-cbf-kb")
+    assert paper.env_options() == default.env_options()
+    for task in (None, "cook_serve"):
+        c = paper.config(task)
+        assert (c.hidden, c.epochs, c.minibatch, c.lr) == ((400, 300, 200, 100), 5, 128, 3e-4)
+        assert (c.curriculum, c.progress_bonus) == (
+            default.config(task).curriculum,
+            default.config(task).progress_bonus,
+        )
 
 
 def test_other_toml_files_beside_the_methods_are_not_methods(tmp_path):

@@ -203,13 +203,19 @@ def cmd_leaderboard(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    """The main job: check every spec, then run the `quick` suite end to end and print the leaderboard."""
+    """The main job: check every spec, then run the `quick` and `quick-kitchen` suites and print the leaderboard."""
     status = cmd_check_all(args)
     if status:
         return status
-    ns = argparse.Namespace(suite=args.suite, runs=args.runs, out=args.out, task=None, method=None, seed=None,
-                            frames=None, threads=1, no_leaderboard=False)  # fmt: skip
-    return cmd_run(ns)
+    names = [name for name in args.suite.split(",") if name]
+    for i, name in enumerate(names):
+        last = i == len(names) - 1
+        ns = argparse.Namespace(suite=name, runs=args.runs, out=args.out, task=None, method=None, seed=None,
+                                frames=None, threads=args.threads, no_leaderboard=not last)  # fmt: skip
+        status = cmd_run(ns)
+        if status:
+            return status
+    return 0
 
 
 def cmd_figure(args) -> int:
@@ -410,7 +416,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="override every method's training budget")
     p.add_argument("--runs", default="runs", help="where records and checkpoints go (default: runs)")
     p.add_argument("--out", default="results", help="where the leaderboard goes (default: results)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="torch threads (default 2: the large batches of the default methods gain from both cores)",
+    )
     p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
     p.set_defaults(func=cmd_run)
 
@@ -421,10 +432,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_leaderboard)
 
     p = sub.add_parser(
-        "bench", help="the main job: check every spec, run the quick suite, print the leaderboard"
+        "bench",
+        help="the main job: check every spec, run the quick suites (nav2d and a short kitchen run), print the leaderboard",
     )
     p.add_argument("--tasks", default="tasks", help="folder of spec files (default: tasks)")
-    p.add_argument("--suite", default="quick")
+    p.add_argument("--suite", default="quick,quick-kitchen", help="suites to run, comma-separated")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--runs", default="runs", help="records and checkpoints (default: runs)")
     p.add_argument(
         "--out", default="runs", help="leaderboard (default: runs; results/ holds the committed one)"

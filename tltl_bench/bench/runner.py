@@ -12,7 +12,7 @@ import sys
 import time
 import tomllib
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from tltl_bench.bench.evaluate import evaluate
@@ -25,11 +25,17 @@ BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 
 @dataclass(frozen=True)
 class Suite:
+    """Tasks × methods × seeds. ``frames`` (task → budget) overrides the methods' budget for a task, and
+    ``evals`` (labels of `EvalSpec`s) keeps only those evaluations: a short suite (`make bench`'s kitchen
+    run) says so in its records' config, so a full run never reuses them."""
+
     name: str
     description: str
     tasks: tuple[str, ...]
     methods: tuple[str, ...]
     seeds: tuple[int, ...]
+    frames: dict = field(default_factory=dict)
+    evals: tuple[str, ...] | None = None
 
 
 def load_suites(path: str | Path | None = None) -> dict[str, Suite]:
@@ -41,6 +47,8 @@ def load_suites(path: str | Path | None = None) -> dict[str, Suite]:
             tuple(body["tasks"]),
             tuple(body["methods"]),
             tuple(int(s) for s in body["seeds"]),
+            {str(k): int(v) for k, v in body.get("frames", {}).items()},
+            tuple(body["evals"]) if "evals" in body else None,
         )
         for name, body in data.items()
     }
@@ -85,8 +93,10 @@ def check_method_tasks(method) -> None:
 
 
 def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
-            command: str = "", progress: Callable[[dict], None] | None = None) -> dict:  # fmt: skip
-    """Train, evaluate and record one (task, method, seed); resume or skip as the record says."""
+            command: str = "", progress: Callable[[dict], None] | None = None,
+            evals: Iterable[str] | None = None) -> dict:  # fmt: skip
+    """Train, evaluate and record one (task, method, seed); resume or skip as the record says. `evals`
+    keeps only the task's evaluations of those labels."""
     from tltl_bench.algos.config import load_method
 
     task = get_task(task_name)
@@ -104,6 +114,10 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         record = None
     trainer = method.trainer(task_name, frames=frames)
     config = {"task": task_name, "method": method.to_dict(), **trainer.describe()}
+    specs = task.evals
+    if evals is not None:
+        specs = tuple(ev for ev in task.evals if ev.label in set(evals))
+        config["evals"] = [ev.label for ev in specs]
     if record is None or record.get("config") != config:
         record = new_record(task_name, method_name, seed, config, command)
     write_json_atomic(rec_path, record)
@@ -147,7 +161,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
                             "wall_time": result.wall_time}, result.act)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
     record["evaluation"] = []
-    for ev in task.evals:
+    for ev in specs:
         options = {**ev.options, **method.env_options()}
         results = evaluate(
             result.act,
@@ -203,7 +217,9 @@ def run_suite(
             inner.n = point["frames"]
             inner.refresh()
 
-        rec = run_one(task_name, method_name, seed, runs, frames=frames, command=command, progress=progress)
+        budget = frames if frames is not None else suite.frames.get(task_name)
+        rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
+                      evals=suite.evals)  # fmt: skip
         inner.close()
         records.append(rec)
         summary = ", ".join(

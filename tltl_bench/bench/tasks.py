@@ -45,8 +45,18 @@ class BenchTask:
     steps: int = 400
 
 
+# Every method, in training and in every evaluation, observes the FSPA's goal features
+# (`tltl_bench.envs.core.SpecCore.goal`): a departure from the paper's observation (s, q), documented with
+# its effect in the README ("Departures from the paper").
+OBSERVATION = {"goal_features": True}
+
 TASKS: dict[str, BenchTask] = {
-    "nav2d": BenchTask("nav2d", "nav2d-v0", evals=(EvalSpec("default", "nav2d-v0"),)),
+    "nav2d": BenchTask(
+        "nav2d",
+        "nav2d-v0",
+        options=dict(OBSERVATION),
+        evals=(EvalSpec("default", "nav2d-v0", dict(OBSERVATION)),),
+    ),
     # The kitchen. Methods train on the batched path-level kitchen, in episodes of 200 steps (the
     # curriculum starts them in random stages of the task, so short episodes see many stages; the
     # paper probes Jaco's stages over 200 steps), and are evaluated from the start of the task in both
@@ -61,11 +71,16 @@ TASKS: dict[str, BenchTask] = {
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
-        options={"backend": "path", "horizon": 200},
+        options={"backend": "path", "horizon": 200, **OBSERVATION},
         evals=(
-            EvalSpec("path", "cook_serve-v0", {"backend": "path"}, partner="expert"),
+            EvalSpec("path", "cook_serve-v0", {"backend": "path", **OBSERVATION}, partner="expert"),
             EvalSpec(
-                "robosuite", "cook_serve-v0", {"backend": "robosuite"}, batch=1, trials=5, partner="expert"
+                "robosuite",
+                "cook_serve-v0",
+                {"backend": "robosuite", **OBSERVATION},
+                batch=1,
+                trials=5,
+                partner="expert",
             ),
         ),
         steps=800,
