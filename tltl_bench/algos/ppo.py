@@ -207,32 +207,23 @@ def make_loss(actor: ProbabilisticActor, critic: ValueOperator, agent: str, conf
         loss_critic_type="smooth_l1",
         normalize_advantage=True,
     )
-    loss.set_keys(
-        action=(agent, "action"),
-        sample_log_prob=(agent, "action_log_prob"),
-        value=(agent, "state_value"),
-        advantage=(agent, "advantage"),
-        value_target=(agent, "value_target"),
-        reward=(agent, "reward"),
-        done=(agent, "done"),
-        terminated=(agent, "terminated"),
-    )
+    loss.set_keys(action=(agent, "action"), sample_log_prob=(agent, "action_log_prob"), **_value_keys(agent))
     return loss
+
+
+def _value_keys(agent: str) -> dict[str, tuple[str, str]]:
+    """The agent's keys of the values, advantages and returns, as `ClipPPOLoss` and `GAE` name them."""
+    names = {"value": "state_value", "advantage": "advantage", "value_target": "value_target"}
+    names |= {"reward": "reward", "done": "done", "terminated": "terminated"}
+    return {key: (agent, name) for key, name in names.items()}
 
 
 def make_gae(agent: str, config: PPOConfig) -> GAE:
     """The agent's GAE over values already in the batch (`_update` writes them with one plain pass of the
     critic over the observations and one over the next observations: TorchRL's own call of the value
-    network goes through `vmap`, which on a CPU took about 80% of the update at the kitchen's sizes)."""
+    network goes through `vmap`, which on a CPU took about a third of the update at the kitchen's sizes)."""
     gae = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=None)
-    gae.set_keys(
-        value=(agent, "state_value"),
-        advantage=(agent, "advantage"),
-        value_target=(agent, "value_target"),
-        reward=(agent, "reward"),
-        done=(agent, "done"),
-        terminated=(agent, "terminated"),
-    )
+    gae.set_keys(**_value_keys(agent))
     return gae
 
 
