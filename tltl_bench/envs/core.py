@@ -205,10 +205,9 @@ class SpecCore:
         self.generator = torch.Generator().manual_seed(0)
         self._goal: dict[str, torch.Tensor] = {}  # the last observation's goal features
         self._goal_columns = {a: self._task_columns(a) for a in self.agents}
-        self._goal_mask, self._goal_lookup = {}, {}  # per predicate column: read by `goal`, its place there
+        self._goal_lookup = {}  # per predicate column: its place among those `goal` reads
         for a in self.agents:
             p, task = len(self.runtimes[a].compiled.predicates), self._goal_columns[a]
-            self._goal_mask[a] = torch.zeros(p, dtype=torch.bool).index_fill_(0, task, True)
             self._goal_lookup[a] = torch.zeros(p, dtype=torch.long).index_copy_(
                 0, task, torch.arange(len(task))
             )
@@ -232,14 +231,27 @@ class SpecCore:
             [high, torch.full((g,), GOAL_BOUND)]
         )
 
-    def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim) world features of the agent, its goal features (when on), its one-hot FSPA state."""
+    def observe(self, agent: str, goal: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, obs_dim) world features of the agent, its goal features (when on; `goal` if given, else
+        computed), its one-hot FSPA state."""
         parts = [self.world.observe(agent)]
         if self.goal_features:
-            self._goal[agent] = self.goal(agent)
+            self._goal[agent] = self.goal(agent) if goal is None else goal
             parts.append(self._goal[agent])
         parts.append(self.runtimes[agent].one_hot(self.q[agent]))
         return torch.cat(parts, dim=1)
+
+    def _linearize(self, agent: str, state: object, action: torch.Tensor):
+        """(N, P) predicate values at the state predicted under `action` and their (N, P, A) action
+        Jacobian: the world's own `linearize` where it has one, else autograd through `predict`."""
+        if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
+            return self.world.linearize(agent, state, action)
+        return linearize(
+            lambda s: self.world.predicates(agent, s),
+            lambda s, u: self.world.predict(agent, s, u),
+            state,
+            action,
+        )
 
     def _task_columns(self, agent: str) -> torch.Tensor:
         """The predicate columns `goal` reads: the task literals (`CompiledFSPA.task_column`) of some
@@ -280,25 +292,15 @@ class SpecCore:
         if bool(waiting.any()):  # a state that waits on the environment alone: the best way out anyway
             w = torch.nonzero(waiting).flatten()
             clause = clause.index_put((w,), c.best_task_clause(q[w], values[w])[0])
-        goal_mask = c.task_column
         cols, sign = c.lit_index[clause.clamp(min=0)], c.lit_sign[clause.clamp(min=0)]
-        live = goal_mask[cols] & (sign != 0) & (clause >= 0)[:, None]
+        live = c.task_column[cols] & (sign != 0) & (clause >= 0)[:, None]
         rho = values.gather(1, cols) * sign
         k = min(GOAL_LITERALS, cols.shape[1])
         least, pos = torch.where(live, rho, torch.full_like(rho, torch.inf)).topk(k, dim=1, largest=False)
         valid = torch.isfinite(least)
         picked, picked_sign = cols.gather(1, pos), sign.gather(1, pos)
         task, lookup = self._goal_columns[agent], self._goal_lookup[agent]
-        zero = torch.zeros(n, k_dim)
-        if hasattr(self.world, "linearize"):
-            _, jac = self.world.linearize(agent, state, zero)
-        else:
-            _, jac = linearize(
-                lambda s: self.world.predicates(agent, s),
-                lambda s, u: self.world.predict(agent, s, u),
-                state,
-                zero,
-            )
+        _, jac = self._linearize(agent, state, torch.zeros(n, k_dim))
         jac_task = jac.rows(torch.arange(n), task) if hasattr(jac, "rows") else jac.index_select(1, task)
         grad = jac_task.gather(1, lookup[picked][:, :, None].expand(n, k, k_dim)) * picked_sign[:, :, None]
         feats = torch.cat([least.clamp(-GOAL_BOUND, GOAL_BOUND)[:, :, None], grad], dim=2)
@@ -373,10 +375,7 @@ class SpecCore:
         rows = torch.nonzero(mask).flatten()
         if len(rows):
             goal[rows] = self.goal(agent, rows)
-        self._goal[agent] = goal
-        return torch.cat(
-            [self.world.observe(agent), goal, self.runtimes[agent].one_hot(self.q[agent])], dim=1
-        )
+        return self.observe(agent, goal)
 
     @property
     def stage_bank(self):
@@ -446,15 +445,7 @@ class SpecCore:
             calls = []
             for a in self.agents:
                 act = proposed[a]
-                if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
-                    vals_pred, jac = self.world.linearize(a, state, act)
-                else:
-                    vals_pred, jac = linearize(
-                        lambda s, a=a: self.world.predicates(a, s),
-                        lambda s, u, a=a: self.world.predict(a, s, u),
-                        state,
-                        act,
-                    )
+                vals_pred, jac = self._linearize(a, state, act)
                 calls.append((self.runtimes[a].shield, self.q[a], act, self.values[a], vals_pred, jac))
             shield_out = dict(zip(self.agents, correct_jointly(calls)))
         for a in self.agents:

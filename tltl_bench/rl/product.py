@@ -286,26 +286,29 @@ class CompiledFSPA:
         q_next, edge, best, clause, literal = self._advance(q, values_next)
         return self._reward(best, clause, literal, action, q, values_next), q_next, edge
 
-    def best_task_clause(self, q: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def best_task_clause(
+        self, q: torch.Tensor, values: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Of the clauses of D(q), open or not, the one whose least task literal is largest.
 
-        Returns (N,) that clause (−1 where no clause of D(q) has a task literal) and (N,) that least
-        robustness (−inf there). This is how the scripted expert picks a way out of a state that waits:
+        Returns (N,) that clause (−1 where no clause of D(q) has a task literal), (N,) that least
+        robustness (−inf there) and (N,) its literal's position in the clause. This is how the scripted expert picks a way out of a state that waits:
         ``Over(ketchup, bun) ∧ KetchupApplied`` is closed until the ketchup time has passed, and the time
         runs only while the agent holds the bottle over the bun.
         """
         n = q.shape[0]
         if not self.clauses or n == 0:
-            return torch.full((n,), -1, dtype=torch.long), torch.full((n,), -torch.inf, dtype=values.dtype)
+            none = torch.full((n,), -1, dtype=torch.long)
+            return none, torch.full((n,), -torch.inf, dtype=values.dtype), none
         out = self.out_clause.index_select(0, q)  # (N, K)
         allowed = self.out_valid.index_select(0, q) & self.progress_mask[q[:, None], out]
         lits = self.literal_values(values, out)  # (N, K, L)
         task = self.task_column[self.lit_index[out]] & (self.lit_sign[out] != 0)
-        score = torch.where(task, lits, torch.full_like(lits, torch.inf)).amin(dim=2)
+        score, literal = torch.where(task, lits, torch.full_like(lits, torch.inf)).min(dim=2)
         score = torch.where(task.any(dim=2) & allowed, score, torch.full_like(score, -torch.inf))
         top, best = score.max(dim=1)
         clause = torch.where(top > -torch.inf, out.gather(1, best[:, None])[:, 0], -1)
-        return clause, top
+        return clause, top, literal.gather(1, best[:, None])[:, 0]
 
     def _reward(self, best, clause, literal, action, q=None, values_next=None) -> RewardInfo:
         # Only the clauses of D(q_t) count, and only the open ones: those whose environment literals
@@ -316,13 +319,10 @@ class CompiledFSPA:
         reward = best
         if q is not None and bool(waiting.any()):
             rows = torch.nonzero(waiting).flatten()
-            c_w, s_w = self.best_task_clause(q[rows], values_next[rows])
+            c_w, s_w, pos = self.best_task_clause(q[rows], values_next[rows])
             act = (s_w <= 0) & (c_w >= 0)
             if bool(act.any()):
-                rows, c_w, s_w = rows[act], c_w[act], s_w[act]
-                lits = self.literal_values(values_next[rows], c_w[:, None])[:, 0]  # (M, L)
-                task = self.task_column[self.lit_index[c_w]] & (self.lit_sign[c_w] != 0)
-                pos = torch.where(task, lits, torch.full_like(lits, torch.inf)).argmin(dim=1)
+                rows, c_w, s_w, pos = rows[act], c_w[act], s_w[act], pos[act]
                 reward = reward.index_put((rows,), s_w)
                 clause = clause.index_put((rows,), c_w)
                 literal = literal.index_put((rows,), pos)
