@@ -83,15 +83,34 @@ def test_waiting_state_reward_is_minus_the_effort():
 
 
 def test_non_actionable_literals_gate_their_clause_and_are_filtered_out_of_its_min():
-    fspa = build_fspa(parse("F (Go & Customer)"))
+    fspa = build_fspa(parse("F (!Go & Customer)"))
     c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Customer", "Go"))
     q = c.initial(2)
     action = torch.tensor([[0.3], [0.3]])
-    # env 0: the customer is here, so the clause is open and its reward is ρ(Go), not min(ρ(Go), 2.0);
-    # env 1: no customer, the clause is closed and the agent waits: −‖a‖.
-    info = c.reward(q, values([2.0, 0.7], [-3.0, 0.7]), action)
+    # env 0: the customer is here, so the clause is open and its reward is ρ(!Go), not min(ρ(!Go), 2.0);
+    # env 1: no customer, the clause is closed, and with !Go already true the agent waits: −‖a‖.
+    info = c.reward(q, values([2.0, -0.7], [-3.0, -0.7]), action)
     assert info.reward.tolist() == pytest.approx([0.7, -0.3])
     assert info.waiting.tolist() == [False, True]
+
+
+def test_a_closed_clause_rewards_its_actionable_literal_not_the_environments():
+    # `Timer` runs only while `Go` holds (the ketchup time over the bun): until it has passed, the
+    # reward is ρ(Go), however far the timer is, below 0 and above it alike (keep Go true).
+    fspa = build_fspa(parse("F (Go & Timer)"))
+    c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Go", "Timer"))
+    info = c.reward(c.initial(2), values([-0.2, -0.9], [0.3, -0.9]), torch.tensor([[0.4], [0.4]]))
+    assert info.reward.tolist() == pytest.approx([-0.2, 0.3])
+    assert not info.waiting.any()
+    assert "Go" in c.explain(fspa.initial, info, 0)
+
+
+def test_a_clause_that_only_asks_to_stay_away_waits_with_minus_the_effort():
+    # Not `Near` until `Ready` (Baxter keeps off the plate until the hot dog is ready): away, it waits.
+    fspa = build_fspa(parse("(!Near U Ready) & F Near"))
+    c = CompiledFSPA(fspa, actionable={"Near"}, predicates=("Near", "Ready"))
+    info = c.reward(c.initial(1), values([-0.5, -1.0]), torch.tensor([[0.3, 0.4]]))
+    assert bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-0.5)
 
 
 def test_predicate_columns_may_include_unused_ones_but_not_miss_used_ones():
@@ -117,13 +136,15 @@ def _reference_step_and_reward(c: CompiledFSPA, q, values_next, action):
     waiting = ~mask.any(dim=1)
     literal = torch.where(waiting, -1, clause_lit.gather(1, k[:, None]).squeeze(1))
     clause = torch.where(waiting, -1, clauses.gather(1, k[:, None]).squeeze(1))
-    # No open clause: the clause of D(q) whose least task literal is largest, if that literal is unmet.
+    # No open clause: the clause of D(q) whose least task literal is largest, if that literal is unmet
+    # or the clause has a positive task literal (one to keep true while the environment's comes).
     task = c.task_column[c.lit_index[clauses]] & (c.lit_sign[clauses] != 0)
     t_raw = torch.where(task, raw, torch.inf)
     t_val, t_lit = t_raw.min(dim=-1)
     has = task.any(dim=-1) & c.progress_mask[q].gather(1, clauses) & c.out_valid[q]
     t_best, tk = torch.where(has, t_val, -torch.inf).max(dim=1)
-    use = waiting & (t_best > -torch.inf) & (t_best <= 0)
+    positive = ((c.lit_sign[clauses] > 0) & task).any(dim=-1).gather(1, tk[:, None]).squeeze(1)
+    use = waiting & (t_best > -torch.inf) & ((t_best <= 0) | positive)
     best = torch.where(use, t_best, best)
     clause = torch.where(use, clauses.gather(1, tk[:, None]).squeeze(1), clause)
     literal = torch.where(use, t_lit.gather(1, tk[:, None]).squeeze(1), literal)

@@ -286,12 +286,9 @@ class SpecCore:
         if rows is not None:
             values, q, state = values[rows], q[rows], self.world.state_rows(state, rows)
         n = len(q)
-        # The reward's clause: the best open one, else the best by its task literals (`_reward`).
-        clause = c.reward(q, values, torch.zeros(n, 1)).clause
-        waiting = clause < 0
-        if bool(waiting.any()):  # a state that waits on the environment alone: the best way out anyway
-            w = torch.nonzero(waiting).flatten()
-            clause = clause.index_put((w,), c.best_task_clause(q[w], values[w])[0])
+        # The reward's clause: the best open one, else the best by its task literals (`_reward`), also
+        # where the reward waits (−‖a‖): the way out the state waits on.
+        clause = c.goal_clause(q, values)
         cols, sign = c.lit_index[clause.clamp(min=0)], c.lit_sign[clause.clamp(min=0)]
         live = c.task_column[cols] & (sign != 0) & (clause >= 0)[:, None]
         rho = values.gather(1, cols) * sign

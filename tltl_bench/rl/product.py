@@ -195,6 +195,7 @@ class CompiledFSPA:
         cols = [int(i) for c, m in enumerate(n_lit) for i in self.lit_index[c, :m].tolist()]
         neg = [s < 0 for c, m in enumerate(n_lit) for s in self.lit_sign[c, :m].tolist()]
         act = [bool(a) for c, m in enumerate(n_lit) for a in self.lit_actionable[c, :m].tolist()]
+        task = [bool(self.task_column[i]) for i in cols]
         host = compiled.host
         self._kernel_tables = (
             host(clause),
@@ -208,25 +209,30 @@ class CompiledFSPA:
             # `literal_values` pads a clause shorter than the widest with RHO_MAX, which its min sees.
             np.array([m < width for m in n_lit], dtype=np.bool_),
             host(self.edge_dst if self.num_edges else torch.zeros(1, dtype=torch.long)),
+            np.array(task, dtype=np.bool_),
         )
 
     def _advance(self, q: torch.Tensor, values: torch.Tensor):
         """One pass over the literals of the clauses out of q: (next states, edges, the best open
-        clause's actionable min (−inf: none is open), that clause, its deciding literal)."""
+        clause's actionable min (−inf: none is open), that clause, its deciding literal, the
+        `best_task_clause` triple (clause, least task literal, its position) and whether that clause has
+        a positive task literal)."""
         vals = compiled.host(values)
         n = vals.shape[0]
         q_next, edge = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-        best = np.empty(n, dtype=vals.dtype)
+        best, task_best = np.empty(n, dtype=vals.dtype), np.empty(n, dtype=vals.dtype)
         clause, literal = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        task_clause, task_literal = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        task_positive = np.empty(n, dtype=np.bool_)
         rho_max = float(np.asarray(RHO_MAX, dtype=vals.dtype))  # the pad as the values' dtype has it
         q_np = compiled.host(q, np.int64)
-        out = (q_next, edge, best, clause, literal)
+        out = (q_next, edge, best, clause, literal, task_clause, task_best, task_literal, task_positive)
         threads = compiled.chunks(n, _PARALLEL_MIN)
         if threads > 1:
-            _advance_parallel(vals, q_np, self._kernel_tables, rho_max, *out, threads)
+            _advance_parallel(vals, q_np, self._kernel_tables, rho_max, out, threads)
         else:
-            _advance_range(vals, q_np, self._kernel_tables, rho_max, *out, 0, n)
-        return compiled.back(q_next, edge, best, clause, literal, like=values)
+            _advance_range(vals, q_np, self._kernel_tables, rho_max, out, 0, n)
+        return compiled.back(*out, like=values)
 
     # -- robustness of literals, clauses and guards ---------------------------------------------------
     def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
@@ -276,15 +282,21 @@ class CompiledFSPA:
             values_next: (N, P) predicate values at s_{t+1}.
             action: (N, A) the action a_t (for −‖a‖ while waiting).
         """
-        _, _, best, clause, literal = self._advance(q, values_next)
-        return self._reward(best, clause, literal, action, q, values_next)
+        _, _, *rest = self._advance(q, values_next)
+        return self._reward(*rest, action)
 
     def advance(
         self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor
     ) -> tuple[RewardInfo, torch.Tensor, torch.Tensor]:
         """`reward` and `step` together, reading the literals once: (info, next states, edges)."""
-        q_next, edge, best, clause, literal = self._advance(q, values_next)
-        return self._reward(best, clause, literal, action, q, values_next), q_next, edge
+        q_next, edge, *rest = self._advance(q, values_next)
+        return self._reward(*rest, action), q_next, edge
+
+    def goal_clause(self, q: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """(N,) the clause the reward reads at (s, q), and where none is open the `best_task_clause`
+        (−1 where D(q) has no task literal): the clause the goal features describe."""
+        _, _, best, clause, _, task_clause, _, _, _ = self._advance(q, values)
+        return torch.where(best > -torch.inf, clause, task_clause)
 
     def best_task_clause(
         self, q: torch.Tensor, values: torch.Tensor
@@ -296,37 +308,26 @@ class CompiledFSPA:
         ``Over(ketchup, bun) ∧ KetchupApplied`` is closed until the ketchup time has passed, and the time
         runs only while the agent holds the bottle over the bun.
         """
-        n = q.shape[0]
-        if not self.clauses or n == 0:
-            none = torch.full((n,), -1, dtype=torch.long)
-            return none, torch.full((n,), -torch.inf, dtype=values.dtype), none
-        out = self.out_clause.index_select(0, q)  # (N, K)
-        allowed = self.out_valid.index_select(0, q) & self.progress_mask[q[:, None], out]
-        lits = self.literal_values(values, out)  # (N, K, L)
-        task = self.task_column[self.lit_index[out]] & (self.lit_sign[out] != 0)
-        score, literal = torch.where(task, lits, torch.full_like(lits, torch.inf)).min(dim=2)
-        score = torch.where(task.any(dim=2) & allowed, score, torch.full_like(score, -torch.inf))
-        top, best = score.max(dim=1)
-        clause = torch.where(top > -torch.inf, out.gather(1, best[:, None])[:, 0], -1)
-        return clause, top, literal.gather(1, best[:, None])[:, 0]
+        _, _, _, _, _, clause, score, literal, _ = self._advance(q, values)
+        return clause, score, literal
 
-    def _reward(self, best, clause, literal, action, q=None, values_next=None) -> RewardInfo:
+    def _reward(
+        self, best, clause, literal, task_clause, task_best, task_literal, task_positive, action
+    ) -> RewardInfo:
         # Only the clauses of D(q_t) count, and only the open ones: those whose environment literals
         # hold. An open clause of D(q) has an actionable literal, so a finite value: −inf means none
         # is open, and the agent waits (−‖a‖)... unless the best clause of D(q) by its task literals
-        # still has one to make true (`best_task_clause`): then that literal's robustness is the reward.
+        # (`best_task_clause`) still has one to make true, or has one to keep true while the
+        # environment's literal comes (Over(ketchup, bun) while the ketchup time runs): then the
+        # least such literal's robustness is the reward, as if the clause were open. Only a clause
+        # whose task literals are all negative and hold (stay away from the plate until the hot dog
+        # is ready) leaves the agent waiting.
         waiting = best == -torch.inf
-        reward = best
-        if q is not None and bool(waiting.any()):
-            rows = torch.nonzero(waiting).flatten()
-            c_w, s_w, pos = self.best_task_clause(q[rows], values_next[rows])
-            act = (s_w <= 0) & (c_w >= 0)
-            if bool(act.any()):
-                rows, c_w, s_w, pos = rows[act], c_w[act], s_w[act], pos[act]
-                reward = reward.index_put((rows,), s_w)
-                clause = clause.index_put((rows,), c_w)
-                literal = literal.index_put((rows,), pos)
-                waiting = waiting.index_put((rows,), torch.zeros_like(act[act]))
+        use = waiting & (task_clause >= 0) & ((task_best <= 0) | task_positive)
+        reward = torch.where(use, task_best, best)
+        clause = torch.where(use, task_clause, clause)
+        literal = torch.where(use, task_literal, literal)
+        waiting = waiting & ~use
         effort = -torch.linalg.vector_norm(action.to(best.dtype), dim=-1)
         return RewardInfo(
             reward=torch.where(waiting, effort, reward), waiting=waiting, clause=clause, literal=literal
@@ -363,28 +364,42 @@ class CompiledFSPA:
 
 
 @numba.njit(cache=True, nogil=True)
-def _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, literal, start, stop):
+def _advance_range(values, q, tables, rho_max, out, start, stop):
     """Environments start:stop. Per environment i, over the out clauses k of q[i]: the transition (the
     edge of the clause of largest robustness: its min over literals, floored by RHO_MAX where
-    `literal_values` pads it) and the reward's best open clause of D(q) (largest min over actionable
+    `literal_values` pads it), the reward's best open clause of D(q) (largest min over actionable
     literals among the clauses whose environment literals hold) with the position of its least
-    satisfied actionable literal. Ties go to the first clause and literal, as ``max``/``min`` indices
-    do."""
-    out_clause, out_edge, out_valid, out_progress, lit_start, lit_col, lit_neg, lit_act, padded, edge_dst = (
-        tables
-    )
+    satisfied actionable literal, and the best clause of D(q) by its task literals, open or not
+    (largest min over them; `best_task_clause`) with that min and its position. Ties go to the first
+    clause and literal, as ``max``/``min`` indices do."""
+    (
+        out_clause,
+        out_edge,
+        out_valid,
+        out_progress,
+        lit_start,
+        lit_col,
+        lit_neg,
+        lit_act,
+        padded,
+        edge_dst,
+        lit_task,
+    ) = tables
+    q_next, edge, best, clause, literal, task_clause, task_best, task_literal, task_positive = out
     K = out_clause.shape[1]
     for i in range(start, stop):
         qi = q[i]
         top, k_top = -np.inf, 0
         win, k_win, j_win = -np.inf, 0, 0
+        t_win, k_t, j_t, t_pos = -np.inf, -1, -1, False
         for k in range(K):
             if not out_valid[qi, k]:
                 continue
             c = out_clause[qi, k]
-            act_min, env_min = np.inf, np.inf
+            act_min, env_min, task_min = np.inf, np.inf, np.inf
             all_min = rho_max if padded[c] else np.inf
-            j_min, j_first = -1, -1
+            j_min, j_first, j_task = -1, -1, -1
+            pos = False
             first = lit_start[c]
             for j in range(lit_start[c + 1] - first):
                 v = values[i, lit_col[first + j]]
@@ -397,12 +412,18 @@ def _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, liter
                         act_min, j_min = v, j
                 elif v < env_min:
                     env_min = v
+                if lit_task[first + j]:
+                    pos = pos or not lit_neg[first + j]
+                    if v < task_min:
+                        task_min, j_task = v, j
             all_min = min(all_min, act_min, env_min)
             if all_min > top:
                 top, k_top = all_min, k
             if out_progress[qi, k] and env_min > 0 and act_min > win:
                 win, k_win = act_min, k
                 j_win = j_min if j_min >= 0 else max(j_first, 0)
+            if out_progress[qi, k] and j_task >= 0 and task_min > t_win:
+                t_win, k_t, j_t, t_pos = task_min, k, j_task, pos
         e = out_edge[qi, k_top]
         edge[i] = e
         q_next[i] = edge_dst[e]
@@ -411,14 +432,20 @@ def _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, liter
             clause[i], literal[i] = -1, -1
         else:
             clause[i], literal[i] = out_clause[qi, k_win], j_win
+        task_best[i] = t_win
+        task_positive[i] = t_pos
+        if k_t < 0:
+            task_clause[i], task_literal[i] = -1, -1
+        else:
+            task_clause[i], task_literal[i] = out_clause[qi, k_t], j_t
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _advance_parallel(values, q, tables, rho_max, q_next, edge, best, clause, literal, chunks):
+def _advance_parallel(values, q, tables, rho_max, out, chunks):
     n = values.shape[0]
     per = (n + chunks - 1) // chunks
     for ch in numba.prange(chunks):
         start = ch * per
         stop = min(n, start + per)
         if start < stop:
-            _advance_range(values, q, tables, rho_max, q_next, edge, best, clause, literal, start, stop)
+            _advance_range(values, q, tables, rho_max, out, start, stop)
