@@ -75,9 +75,9 @@ rule instead; these are all of them.
    (``On(sausage, grill)``, not held) while the grill is on; the sausage is cooked once ``cook_time ≥
    cook_steps`` (40 steps, 2 s; the paper waits 5 minutes).
 6. **Ketchup flows while the bottle is held over the bun.** ``ketchup_time`` counts the steps in which
-   Jaco holds the bottle with ``Over(ketchup, bun)`` (3–15 cm above the bun, within 4 cm horizontally)
-   and the bottle is tilted at least ``ketchup_tilt`` from upright (default 0: holding it there is
-   enough); ketchup is applied once ``ketchup_time ≥ ketchup_steps`` (10).
+   Jaco holds the bottle with ``Over(ketchup, bun)`` (inside the ellipsoid 3–15 cm above the bun, 4 cm
+   in radius) and the bottle is tilted at least ``ketchup_tilt`` from upright (default 0: holding it
+   there is enough); ketchup is applied once ``ketchup_time ≥ ketchup_steps`` (10).
 7. **The hot-dog detector** reports a ready hot dog (``hotdog_ready`` = 1, latched) once a cooked sausage
    lies on the bun, not held, with ketchup applied.
 8. **The customer** puts the green plate down in the customer half of the serve region at a random step

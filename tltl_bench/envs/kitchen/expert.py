@@ -74,7 +74,7 @@ LIFT_TOL = 0.03
 REST_LIFT = 0.005
 """A carried object is set down this far above its rest pose (it drops onto it when released)."""
 OVER_HEIGHT = 0.09
-"""Over(ketchup, bun): the bottle's bottom this far above the bun's top (the literal wants 3–15 cm)."""
+"""Over(ketchup, bun): the bottle's bottom this far above the bun's top (the middle of the literal's 3–15 cm)."""
 GRIP_MARGIN = 0.012
 """A clause's gripper literal is acted on once its motion literal holds by this much (metres)."""
 STOPPED = 0.01

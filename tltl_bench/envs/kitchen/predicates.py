@@ -20,8 +20,9 @@ Holding(o)                        +0.5 if o is held by this agent, −0.5 otherw
 On(o, place)                      min(r_xy − ‖Δxy‖, 2.5 cm − |Δz|) between o's centre and      yes
                                   where it rests on the place (r_xy: grill 6 cm, bun 3 cm,
                                   stand 4 cm, serving spot 5 cm)
-Over(ketchup, bun)                min(4 cm − ‖Δxy‖, h − 3 cm, 15 cm − h), h the bottle's       yes
-                                  bottom above the bun's top
+Over(ketchup, bun)                4 cm · (1 − ‖(Δx / 4 cm, Δy / 4 cm, (h − 9 cm) / 6 cm)‖), h   yes
+                                  the bottle's bottom above the bun's top: inside the
+                                  ellipsoid 3–15 cm above the bun, 4 cm in radius
 SwitchOn                          (angle − π/6) / (π/6), clamped to [−1, 1]                    yes
 Cooked                            (cook_time − T + ½) / T, clamped to [−1, 1]                  no
 KetchupApplied                    (ketchup_time − k + ½) / k, clamped to [−1, 1]               no
@@ -543,13 +544,32 @@ def on(lib, state, agent, args):
     return torch.minimum(xy, z).t()
 
 
-@family("Over", ("object", "place"), domain=[("ketchup", "bun")])
-def over(lib, state, agent, args):
+_OVER_RADIUS, _OVER_LOW, _OVER_HIGH = 0.04, 0.03, 0.15
+"""Over(ketchup, bun): the bottle's bottom 3–15 cm above the bun's top, its axis within 4 cm of the
+bun's centre: the ellipsoid with those extents. One term, not a min of three, so that its gradient
+(the ellipsoid's inward normal) points into the region from every side at once."""
+
+
+def _over_offset(lib, state) -> torch.Tensor:
+    """(N, 3) the bottle's offset from the middle of the region over the bun, in the region's semi-axes."""
     lay = lib.layout
     bottle, bun = state.obj("ketchup"), state.obj("bun")
-    xy = 0.04 - torch.linalg.vector_norm(bottle[:, :2] - bun[:, :2], dim=-1)
     h = (bottle[:, 2] - lay.ketchup_half_height) - (bun[:, 2] + lay.bun_half[2])
-    return torch.minimum(xy, torch.minimum(h - 0.03, 0.15 - h))[:, None]
+    mid, half = (_OVER_LOW + _OVER_HIGH) / 2, (_OVER_HIGH - _OVER_LOW) / 2
+    return torch.stack(
+        [
+            (bottle[:, 0] - bun[:, 0]) / _OVER_RADIUS,
+            (bottle[:, 1] - bun[:, 1]) / _OVER_RADIUS,
+            (h - mid) / half,
+        ],
+        dim=1,
+    )
+
+
+@family("Over", ("object", "place"), domain=[("ketchup", "bun")])
+def over(lib, state, agent, args):
+    u = _over_offset(lib, state)
+    return (_OVER_RADIUS * (1 - torch.linalg.vector_norm(u, dim=1)))[:, None]
 
 
 @family("SwitchOn")
@@ -732,21 +752,14 @@ def _on_grad(lib, state, agent, args):
 
 @gradient("Over")
 def _over_grad(lib, state, agent, args):
-    # min(4 cm − ‖Δxy‖, h − 3 cm, 15 cm − h) of the bottle against the bun: as for On, it moves only
+    # r · (1 − ‖u‖), u the bottle's offset scaled by the region's semi-axes: as for On, it moves only
     # with the hand that holds the bottle.
-    lay = lib.layout
-    bottle, bun = state.obj("ketchup"), state.obj("bun")
-    dxy = bottle[:, :2] - bun[:, :2]
-    xy = 0.04 - torch.linalg.vector_norm(dxy, dim=-1)
-    h = (bottle[:, 2] - lay.ketchup_half_height) - (bun[:, 2] + lay.bun_half[2])
-    low, high = h - 0.03, 0.15 - h
+    u = _over_offset(lib, state)
+    half = (_OVER_HIGH - _OVER_LOW) / 2
+    scale = torch.tensor([1 / _OVER_RADIUS, 1 / _OVER_RADIUS, 1 / half], dtype=lib.dtype)
     held = state.attached[agent][:, lib.obj_index["ketchup"]][:, None]
     g = _zeros_grad(state, 1, lib.dtype)
-    g[:, 0, :2] = torch.where((xy <= torch.minimum(low, high))[:, None], -_unit(dxy), 0.0) * held
-    g[:, 0, 2] = torch.where(
-        (low < xy) & (low <= high), 1.0, torch.where((high < xy) & (high < low), -1.0, 0.0)
-    )
-    g[:, 0, 2] *= held[:, 0]
+    g[:, 0, :3] = -_OVER_RADIUS * _unit(u) * scale * held
     return g
 
 
