@@ -147,6 +147,7 @@ def test_the_papers_configuration_is_a_method_of_its_own():
             default.config(task).curriculum,
             default.config(task).progress_bonus,
         )
+        assert (c.curriculum_mix, default.config(task).curriculum_mix) == ("uniform", "adaptive")
 
 
 def test_other_toml_files_beside_the_methods_are_not_methods(tmp_path):

@@ -125,3 +125,39 @@ def test_bad_options_are_refused():
         SpecTorchEnv(core, curriculum=1.5)
     with pytest.raises(ValueError, match="done_mode"):
         SpecTorchEnv(core, done_mode="some")
+
+
+def test_the_adaptive_curriculum_favours_the_start_states_episodes_fail_to_leave():
+    env = make_torch_env("nav2d-v0", num_envs=512, curriculum=1.0, curriculum_mix="adaptive", seed=0)
+    env.reset()
+    mix, compiled = env.adaptive, env.core.runtimes["robot"].compiled
+    starts = mix.starts["robot"]
+    k = len(starts)
+    assert k >= 2 and torch.allclose(
+        mix.probabilities("robot"), torch.full((k,), 1.0 / k, dtype=torch.float64)
+    )
+    # Episodes from the first start state leave it (the automaton moves to another non-trap state),
+    # the others end where they began: the first state's share falls to its uniform half.
+    start = env.core.q["robot"].clone()
+    first = start == starts[0]
+    other = int(next(q for q in torch.nonzero(~compiled.is_trap).flatten().tolist() if q != int(starts[0])))
+    env.core.q["robot"] = torch.where(first, torch.full_like(start, other), start)
+    env.adaptive.stepped({"robot": ~first})
+    assert float(mix.episodes["robot"].sum()) == pytest.approx(512.0)
+    assert float(mix.leaves["robot"][0]) == pytest.approx(float(first.sum()))
+    p = mix.probabilities("robot")
+    assert float(p.sum()) == pytest.approx(1.0)
+    assert float(p[0]) < 1.0 / k and bool((p[1:] > 1.0 / k).all())
+    # the draws follow the mix, and the counts survive a checkpoint
+    env.core.q["robot"] = start
+    drawn = env.reset()["robot", "info", "fspa_state"].flatten()
+    assert float((drawn == starts[0]).float().mean()) < 0.75 / k
+    again = make_torch_env("nav2d-v0", num_envs=512, curriculum=1.0, curriculum_mix="adaptive", seed=0)
+    again.load_curriculum_state(env.curriculum_state())
+    again.reset()
+    assert torch.allclose(again.adaptive.probabilities("robot"), env.adaptive.probabilities("robot"))
+
+
+def test_an_unknown_curriculum_mix_is_refused():
+    with pytest.raises(ValueError, match="curriculum_mix"):
+        make_torch_env("nav2d-v0", num_envs=2, curriculum=0.5, curriculum_mix="greedy")

@@ -40,7 +40,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from tltl_bench.envs.torchrl import SpecTorchEnv, make_torch_env
+from tltl_bench.envs.torchrl import CURRICULUM_MIXES, SpecTorchEnv, make_torch_env
 
 CHECKPOINT_VERSION = 1
 UPDATE_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_target", "state_value")
@@ -66,6 +66,8 @@ class PPOConfig:
         max_grad_norm: gradient-norm clip per agent.
         init_log_std: the policy's initial log standard deviation (before tanh).
         curriculum: probability of starting an agent in a random non-trap, non-accepting FSPA state.
+        curriculum_mix: how that state is drawn: ``"uniform"`` (the paper's) or ``"adaptive"`` (half of
+            the draws favour the states recent episodes failed to leave; `tltl_bench.envs.torchrl`).
         progress_bonus: B ≥ 0, a training-only reward term B·(d(q_t) − d(q_{t+1})) where d is the number
             of FSPA edges to acceptance (0: the paper's Eq. 11 reward alone; see `progress_shaping`).
         norm_steps: steps of random rollouts that fit the observation normalisation.
@@ -87,6 +89,7 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     init_log_std: float = 0.0
     curriculum: float = 0.5
+    curriculum_mix: str = "uniform"
     progress_bonus: float = 0.0
     norm_steps: int = 50
     checkpoint_every: int = 1
@@ -103,6 +106,8 @@ class PPOConfig:
             )
         if not 0.0 <= self.curriculum <= 1.0:
             raise ValueError(f"curriculum is a probability in [0, 1], got {self.curriculum}")
+        if self.curriculum_mix not in CURRICULUM_MIXES:
+            raise ValueError(f"curriculum_mix must be one of {CURRICULUM_MIXES}, got {self.curriculum_mix!r}")
         if self.progress_bonus < 0:
             raise ValueError(f"progress_bonus must be >= 0, got {self.progress_bonus}")
         if self.epochs < 1 or self.minibatch < 1 or self.checkpoint_every < 1:
@@ -334,6 +339,10 @@ def _save_atomic(path: Path, state: dict) -> None:
 def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) -> dict:
     """What a checkpoint must match to be resumed: everything but the budget, which may be extended."""
     hyper = {k: v for k, v in asdict(config).items() if k != "frames"}
+    if (
+        hyper.get("curriculum_mix") == "uniform"
+    ):  # the default before the option existed: old checkpoints resume
+        del hyper["curriculum_mix"]
     return {"env_id": env_id, "env_options": dict(env_options), "config": hyper, "seed": int(seed)}
 
 
@@ -421,7 +430,12 @@ def train_ppo(
     path, saved = open_checkpoint(checkpoint_path, key, CHECKPOINT_VERSION)
 
     base = make_torch_env(
-        env_id, num_envs=config.num_envs, curriculum=config.curriculum, seed=seed, **options
+        env_id,
+        num_envs=config.num_envs,
+        curriculum=config.curriculum,
+        curriculum_mix=config.curriculum_mix,
+        seed=seed,
+        **options,
     )
     agents = base.agents
     bounds = {a: (base.observation_spec[a, "observation"].space.low[0, 0],
@@ -437,6 +451,7 @@ def train_ppo(
 
     if saved is None:
         norm = {a: fit_obs_norm(base, a, config.norm_steps) for a in agents}
+        base.clear_curriculum()  # the random rollouts above say nothing about the policy
         frames, iteration, wall, history = 0, 0, 0.0, []
     else:
         norm = {a: (saved["obs_norm"][a][0], saved["obs_norm"][a][1]) for a in agents}
@@ -448,6 +463,8 @@ def train_ppo(
             reward_model.load_state_dict(saved["reward_model"])
         torch.set_rng_state(saved["rng"]["torch"])
         base.core.generator.set_state(saved["rng"]["env"])
+        if isinstance(base, SpecTorchEnv):
+            base.load_curriculum_state(saved.get("curriculum"))
         frames, iteration, wall, history = (
             saved["frames"],
             saved["iteration"],
@@ -499,6 +516,7 @@ def train_ppo(
             "optimizers": {a: optims[a].state_dict() for a in agents},
             "obs_norm": {a: norm[a] for a in agents},
             "rng": {"torch": torch.get_rng_state(), "env": base.core.generator.get_state()},
+            "curriculum": base.curriculum_state() if isinstance(base, SpecTorchEnv) else None,
             "reward_model": reward_model.state_dict() if reward_model is not None else None,
         })  # fmt: skip
 

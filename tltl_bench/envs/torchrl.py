@@ -31,9 +31,12 @@ done environments. **Seeding**: `set_seed` seeds the core's generator, which dri
 the curriculum, so two environments with one seed produce the same episodes under the same actions.
 
 **Curriculum** (paper, "Training": the FSPA state is randomised at reset): with probability
-``curriculum`` each agent of each reset environment starts in an FSPA state drawn uniformly from those
-it can start in (`SpecCore.start_states`: its non-trap, non-accepting states, or those of the core's
-stage bank), otherwise in the state read from s_0. With a stage bank (the kitchen) the world is restored
+``curriculum`` each agent of each reset environment starts in an FSPA state drawn from those it can
+start in (`SpecCore.start_states`: its non-trap, non-accepting states, or those of the core's stage
+bank), otherwise in the state read from s_0. The draw is uniform (``curriculum_mix="uniform"``, the
+paper's) or, with ``"adaptive"``, half uniform and half in proportion to how often recent episodes
+failed to leave each state (`AdaptiveStarts`): the stages the policy has not learnt yet get the
+experience. With a stage bank (the kitchen) the world is restored
 to a snapshot consistent with the drawn state (`tltl_bench.envs.stages`); without one it is reset
 through `BatchedWorld.consistent_reset`.
 """
@@ -52,13 +55,110 @@ INFO_BOOL = ("shield_intervened", "shield_fallback", "violated", "accepted")
 INFO_KEYS = ("fspa_state", *INFO_FLOAT, *INFO_BOOL)
 
 
+CURRICULUM_MIXES = ("uniform", "adaptive")
+
+
+class AdaptiveStarts:
+    """Per agent, how often recent episodes left the FSPA state they started in, and start draws that
+    favour the states left least often.
+
+    An episode *leaves* its start state q when the automaton moves to another non-trap state; it fails
+    to when it ends first (trap, acceptance is impossible without leaving, or the horizon). Outcomes
+    are counted per start state with exponential forgetting (``decay`` per step), so the mix follows
+    the policy as it learns. The draw over the K states an agent can start in is
+
+        p(q) = ½ · 1/K + ½ · f(q) / Σ f,     f(q) = 1 − (leaves(q) + 1) / (episodes(q) + 2),
+
+    uniform where Σ f = 0. States with no clause the agent acts on (``Cooked`` alone: leaving is not
+    the agent's to do) get f = 0, so only their uniform half; a state whose way out also needs the
+    environment (Baxter's wait for the hot dog and the customer) cannot be told from one the agent
+    fails at, and is drawn more while it is not left. The counts belong to the environment, not its
+    seed: `set_seed` does not reset them (`clear` does).
+    """
+
+    def __init__(self, core: SpecCore, starts: dict[str, torch.Tensor], decay: float = 0.998) -> None:
+        self.core, self.starts, self.decay = core, starts, float(decay)
+        self.leaves = {a: torch.zeros(len(s), dtype=torch.float64) for a, s in starts.items()}
+        self.episodes = {a: torch.zeros(len(s), dtype=torch.float64) for a, s in starts.items()}
+        n = core.num_envs
+        self._start = {a: torch.full((n,), -1, dtype=torch.long) for a in starts}  # −1: not counted
+        self._slot = {}  # per agent, (Q,) the position of each FSPA state in its start list, −1 if none
+        self._active = {}  # per agent, (K,) the start states that do not wait on the environment
+        for a, s in starts.items():
+            slot = torch.full((core.runtimes[a].num_states,), -1, dtype=torch.long)
+            slot[s] = torch.arange(len(s))
+            waits = core.runtimes[a].compiled.waits[s]
+            self._slot[a] = slot
+            self._active[a] = ~waits
+
+    def probabilities(self, agent: str) -> torch.Tensor:
+        """(K,) the draw over the agent's start states."""
+        k = len(self.starts[agent])
+        rate = (self.leaves[agent] + 1) / (self.episodes[agent] + 2)
+        f = torch.where(self._active[agent], 1 - rate, torch.zeros_like(rate))
+        uniform = torch.full((k,), 1.0 / k, dtype=torch.float64)
+        total = float(f.sum())
+        return uniform if total <= 0 else 0.5 * uniform + 0.5 * f / total
+
+    def began(self, mask: torch.Tensor) -> None:
+        """Episodes began in `mask` (after the reset): remember their start states."""
+        for a in self.starts:
+            self._start[a] = torch.where(mask, self._slot[a][self.core.q[a]], self._start[a])
+
+    def stepped(self, done: dict[str, torch.Tensor]) -> None:
+        """One step happened; `done` is each agent's episode-over flag after it."""
+        for a, start in self._start.items():
+            self.leaves[a] *= self.decay
+            self.episodes[a] *= self.decay
+            counted = start >= 0
+            if not bool(counted.any()):
+                continue
+            q = self.core.q[a]
+            left = counted & (self._slot[a][q] != start) & ~self.core.runtimes[a].compiled.is_trap[q]
+            ended = counted & (left | done[a])
+            if bool(ended.any()):
+                k = len(self.starts[a])
+                idx = start[ended]
+                self.episodes[a] += torch.bincount(idx, minlength=k).to(torch.float64)
+                self.leaves[a] += torch.bincount(start[left], minlength=k).to(torch.float64)
+                self._start[a] = torch.where(ended, torch.full_like(start, -1), start)
+
+    def clear(self) -> None:
+        """Forget every outcome (episodes in progress are not counted either)."""
+        for a in self.starts:
+            self.leaves[a].zero_()
+            self.episodes[a].zero_()
+            self._start[a].fill_(-1)
+
+    def state_dict(self) -> dict:
+        return {
+            "starts": {a: s.clone() for a, s in self.starts.items()},
+            "leaves": {a: v.clone() for a, v in self.leaves.items()},
+            "episodes": {a: v.clone() for a, v in self.episodes.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore the counts of `state_dict`; the episodes in progress (of this process) are not
+        counted. Raises ValueError where the start states differ (another task, a rebuilt bank)."""
+        starts = state["starts"]
+        if set(starts) != set(self.starts) or any(
+            not torch.equal(starts[a], s) for a, s in self.starts.items()
+        ):
+            raise ValueError(f"the curriculum's start states differ: saved {starts}, here {self.starts}")
+        self.leaves = {a: v.clone() for a, v in state["leaves"].items()}
+        self.episodes = {a: v.clone() for a, v in state["episodes"].items()}
+        for a in self.starts:
+            self._start[a].fill_(-1)
+
+
 class SpecTorchEnv(EnvBase):
     """A `SpecCore` (N environments, every agent with its spec, reward and shield) as a TorchRL env.
 
     Args:
         core: the batched core (for instance ``make("nav2d-v0", num_envs=N, batched=True)``).
-        curriculum: probability, per agent and reset environment, of starting in a uniformly drawn
-            non-trap, non-accepting FSPA state.
+        curriculum: probability, per agent and reset environment, of starting in a drawn non-trap,
+            non-accepting FSPA state.
+        curriculum_mix: how that state is drawn: ``"uniform"`` or ``"adaptive"`` (`AdaptiveStarts`).
         done_mode: ``"all"`` (the environment ends when every agent is done) or ``"any"``.
         seed: seed of the core's generator (None keeps the core's).
     """
@@ -68,17 +168,22 @@ class SpecTorchEnv(EnvBase):
         core: SpecCore,
         *,
         curriculum: float = 0.0,
+        curriculum_mix: str = "uniform",
         done_mode: str = "all",
         seed: int | None = None,
     ) -> None:
         if not 0.0 <= curriculum <= 1.0:
             raise ValueError(f"curriculum is a probability in [0, 1], got {curriculum}")
+        if curriculum_mix not in CURRICULUM_MIXES:
+            raise ValueError(f"curriculum_mix must be one of {CURRICULUM_MIXES}, got {curriculum_mix!r}")
         if done_mode not in ("all", "any"):
             raise ValueError(f"done_mode must be 'all' or 'any', got {done_mode!r}")
         super().__init__(device="cpu", batch_size=torch.Size([core.num_envs]))
         self.core = core
         self.agents = tuple(core.agents)
         self.curriculum = float(curriculum)
+        self.curriculum_mix = curriculum_mix
+        self.adaptive: AdaptiveStarts | None = None  # made with the start lists, on first use
         self.done_mode = done_mode
         n = core.num_envs
         self._starts: dict[str, torch.Tensor] | None = None  # filled on first use (a stage bank may be built)
@@ -152,6 +257,8 @@ class SpecTorchEnv(EnvBase):
             for a in self.agents:
                 for flags in (self._done, self._terminated, self._truncated):
                     flags[a] = flags[a] & ~mask
+            if self.adaptive is not None:
+                self.adaptive.began(mask)
         else:  # nothing to reset: report the current state
             obs, infos = {a: self.core.observe(a) for a in self.agents}, self._last_infos
         return self._output(obs, infos, rewards=None, root_done=self._root_done())
@@ -175,7 +282,31 @@ class SpecTorchEnv(EnvBase):
             for a in self.agents:
                 self._truncated[a] = self._truncated[a] | (root_done & ~self._done[a])
                 self._done[a] = self._terminated[a] | self._truncated[a]
+        if self.adaptive is not None:
+            self.adaptive.stepped(self._done)
         return self._output(obs, infos, rewards=rewards, root_done=root_done)
+
+    # -- the curriculum's state (for checkpoints) ------------------------------------------------------
+    _pending_curriculum: dict | None = None
+
+    def curriculum_state(self) -> dict | None:
+        """The adaptive curriculum's counts (None with a uniform mix or before the first reset)."""
+        return self.adaptive.state_dict() if self.adaptive is not None else self._pending_curriculum
+
+    def clear_curriculum(self) -> None:
+        """Forget the adaptive curriculum's outcomes so far (a no-op with a uniform mix)."""
+        if self.adaptive is not None:
+            self.adaptive.clear()
+        self._pending_curriculum = None
+
+    def load_curriculum_state(self, state: dict | None) -> None:
+        """Restore `curriculum_state` (applied at the first reset if the start lists are not made yet)."""
+        if state is None:
+            return
+        if self.adaptive is not None:
+            self.adaptive.load_state_dict(state)
+        else:
+            self._pending_curriculum = state
 
     # -- helpers -------------------------------------------------------------------------------------
     def _root_done(self) -> torch.Tensor:
@@ -188,6 +319,11 @@ class SpecTorchEnv(EnvBase):
         n, gen = self.core.num_envs, self.core.generator
         if self._starts is None:
             self._starts = {a: torch.tensor(self.core.start_states(a), dtype=torch.long) for a in self.agents}
+            if self.curriculum_mix == "adaptive":
+                self.adaptive = AdaptiveStarts(self.core, {a: s for a, s in self._starts.items() if len(s)})
+                if self._pending_curriculum is not None:
+                    self.adaptive.load_state_dict(self._pending_curriculum)
+                    self._pending_curriculum = None
         starts = {}
         for a in self.agents:
             choices = self._starts[a]
@@ -195,7 +331,11 @@ class SpecTorchEnv(EnvBase):
             if len(choices) == 0:
                 starts[a] = q_reset
                 continue
-            pick = choices[torch.randint(len(choices), (n,), generator=gen)]
+            if self.adaptive is not None:
+                p = self.adaptive.probabilities(a)
+                pick = choices[torch.multinomial(p, n, replacement=True, generator=gen)]
+            else:
+                pick = choices[torch.randint(len(choices), (n,), generator=gen)]
             draw = torch.rand(n, generator=gen) < self.curriculum
             starts[a] = torch.where(draw & mask, pick, q_reset)
         return starts
@@ -245,6 +385,7 @@ def make_torch_env(
     num_envs: int = 1,
     *,
     curriculum: float = 0.0,
+    curriculum_mix: str = "uniform",
     done_mode: str = "all",
     seed: int | None = None,
     **options,
@@ -254,7 +395,7 @@ def make_torch_env(
     Args:
         env_id: a registered id (``"nav2d-v0"``).
         num_envs: N, the batch size.
-        curriculum: see `SpecTorchEnv`.
+        curriculum, curriculum_mix: see `SpecTorchEnv`.
         done_mode: see `SpecTorchEnv`.
         seed: seed of the environment's generator.
         **options: the environment's own options (``shield``, ``knowledge``, ``horizon``, ...).
@@ -275,4 +416,6 @@ def make_torch_env(
     core = getattr(made, "core", made)  # the PettingZoo front (N = 1) holds a core too
     if not isinstance(core, SpecCore):
         raise TypeError(f"{env_id} made a {type(made).__name__}, which holds no SpecCore")
-    return SpecTorchEnv(core, curriculum=curriculum, done_mode=done_mode, seed=seed)
+    return SpecTorchEnv(
+        core, curriculum=curriculum, curriculum_mix=curriculum_mix, done_mode=done_mode, seed=seed
+    )
