@@ -195,3 +195,15 @@ def test_a_malformed_method_file_is_refused_with_the_reason(tmp_path, text, mess
     (tmp_path / "bad.toml").write_text(text)
     with pytest.raises(ValueError, match=message):
         load_method("bad", directory=tmp_path)
+
+
+def test_a_checkpoint_of_another_run_is_refused_with_what_differs(tmp_path):
+    from tltl_bench.algos.ppo import CHECKPOINT_VERSION, open_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    key = {"env_id": "nav2d-v0", "config": {"lr": 1e-3, "epochs": 2}, "seed": 0}
+    torch.save({"version": CHECKPOINT_VERSION, "key": {**key, "config": {"lr": 3e-4, "epochs": 2}}}, path)
+    with pytest.raises(ValueError, match=r"config\.lr: 0\.0003 there, 0\.001 here.*delete it") as err:
+        open_checkpoint(path, key, CHECKPOINT_VERSION)
+    assert getattr(err.value, "user_error", False) and "epochs" not in str(err.value)
+    assert open_checkpoint(tmp_path / "none.pt", key, CHECKPOINT_VERSION)[1] is None

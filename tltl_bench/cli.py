@@ -517,6 +517,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:
         if args.debug:
             raise
+        if getattr(err, "user_error", False):  # e.g. `CheckpointMismatch`: the message says what to do
+            print(f"tltl-bench {args.command}: {err}", file=sys.stderr)
+            return 2
         print(
             f"tltl-bench {args.command}: internal error: {type(err).__name__}: {err}\n"
             "(run again with --debug for the traceback, and please report it)",

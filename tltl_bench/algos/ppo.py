@@ -40,6 +40,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from tltl_bench.algos.errors import CheckpointMismatch
 from tltl_bench.envs.torchrl import CURRICULUM_MIXES, SpecTorchEnv, make_torch_env
 
 CHECKPOINT_VERSION = 1
@@ -355,7 +356,7 @@ def open_checkpoint(checkpoint_path, key: str, version: int) -> tuple[Path | Non
         return path, None
     saved = torch.load(path, weights_only=False)
     if saved.get("version") != version or saved["key"] != key:
-        raise ValueError(f"checkpoint {path} belongs to another run: {saved.get('key')} != {key}")
+        raise CheckpointMismatch(path, saved.get("key") or {}, key, saved.get("version"), version)
     return path, saved
 
 
