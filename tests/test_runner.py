@@ -50,3 +50,25 @@ def test_a_per_task_table_for_an_unknown_task_is_refused(tmp_path):
         check_method_tasks(load_method("typo", tmp_path))
     for name in ("ppo-fspa", "ppo-fspa-cbf", "ppo-fspa-kb", "ppo-fspa-cbf-kb", "bc", "gail"):
         check_method_tasks(load_method(name))
+
+
+def test_a_finished_run_gains_a_new_evaluation_from_its_checkpoint(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from tltl_bench.bench import tasks
+
+    runs = tmp_path / "runs"
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    nav2d = tasks.TASKS["nav2d"]
+    extra = replace(nav2d.evals[0], label="again", trials=4)
+    monkeypatch.setitem(tasks.TASKS, "nav2d", replace(nav2d, evals=(*nav2d.evals, extra)))
+    again = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    labels = [ev["label"] for ev in again["evaluation"]]
+    assert labels == [record["evaluation"][0]["label"], "again"]
+    assert again["evaluation"][0] == record["evaluation"][0]  # kept, not made again
+    assert again["evaluation"][1]["agents"]["robot"]["trials"] == 4
+    assert again["curves"] == record["curves"] and again["finished"] == record["finished"]
+    assert (
+        json.loads((runs / "nav2d/ppo-fspa-cbf-kb/seed0/record.json").read_text())["evaluation"]
+        == again["evaluation"]
+    )

@@ -2,7 +2,8 @@
 
 A run lives in ``RUNS/<task>/<method>/seed<k>/``: ``record.json`` (written atomically after every
 training iteration and at the end) and the trainer's checkpoint. Calling the runner again skips finished
-runs and resumes unfinished ones from their checkpoint, so a killed suite loses at most one iteration.
+runs and resumes unfinished ones from their checkpoint, so a killed suite loses at most one iteration; a
+finished run whose task has gained an evaluation since is evaluated there from its checkpoint.
 """
 
 from __future__ import annotations
@@ -106,18 +107,25 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         raise ValueError(f"method {method_name} does not support task {task_name}")
     run_dir = Path(runs) / task_name / method_name / f"seed{seed}"
     rec_path = run_dir / "record.json"
-    if rec_path.exists():
-        record = read_json(rec_path)
-        if record.get("status") == "done":
-            return record
-    else:
-        record = None
     trainer = method.trainer(task_name, frames=frames)
     config = {"task": task_name, "method": method.to_dict(), **trainer.describe()}
     specs = task.evals
     if evals is not None:
         specs = tuple(ev for ev in task.evals if ev.label in set(evals))
         config["evals"] = [ev.label for ev in specs]
+    record = read_json(rec_path) if rec_path.exists() else None
+    if record is not None and record.get("status") == "done":
+        # A finished run; evaluations the task has gained since are made from its checkpoint.
+        have = {ev.get("label") for ev in record.get("evaluation", [])}
+        missing = [ev for ev in specs if ev.label not in have]
+        checkpoint = run_dir / "checkpoint.pt"
+        if not missing or record.get("config") != config or not checkpoint.exists():
+            return record
+        result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
+                               checkpoint_path=str(checkpoint))  # fmt: skip
+        record["evaluation"] += _evaluations(result.act, missing, task, method, seed)
+        write_json_atomic(rec_path, record)
+        return record
     if record is None or record.get("config") != config:
         record = new_record(task_name, method_name, seed, config, command)
     write_json_atomic(rec_path, record)
@@ -160,11 +168,20 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
                             "wall_time": result.wall_time}, result.act)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
-    record["evaluation"] = []
+    record["evaluation"] = _evaluations(result.act, specs, task, method, seed)
+    record["status"] = "done"
+    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    write_json_atomic(rec_path, record)
+    return record
+
+
+def _evaluations(act, specs, task, method, seed: int) -> list[dict]:
+    """The record entries of evaluating policy `act` in each of `specs`."""
+    out = []
     for ev in specs:
         options = {**ev.options, **method.env_options()}
         results = evaluate(
-            result.act,
+            act,
             ev.env_id,
             options,
             trials=ev.trials or task.trials,
@@ -173,12 +190,9 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             batch=ev.batch,
             partner=ev.partner,
         )
-        record["evaluation"].append({"label": ev.label, "env": ev.env_id, "options": options,
-                                     "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
-    record["status"] = "done"
-    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    write_json_atomic(rec_path, record)
-    return record
+        out.append({"label": ev.label, "env": ev.env_id, "options": options,
+                    "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
+    return out
 
 
 def run_suite(

@@ -68,6 +68,8 @@ TASKS: dict[str, BenchTask] = {
     #   Baxter can serve only once a hot dog is ready, and its score must not hang on Jaco's policy.
     # * The robosuite evaluation runs 5 trials per robot, not 30: a trial is up to 800 physics-kitchen
     #   steps at about 40 steps/s (20 s), and every run of a suite pays it.
+    # * The team evaluations ("path-team", "robosuite-team") run both learnt policies together, with no
+    #   scripted partner: Baxter serves only what Jaco cooks.
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
@@ -81,6 +83,10 @@ TASKS: dict[str, BenchTask] = {
                 batch=1,
                 trials=5,
                 partner="expert",
+            ),
+            EvalSpec("path-team", "cook_serve-v0", {"backend": "path", **OBSERVATION}),
+            EvalSpec(
+                "robosuite-team", "cook_serve-v0", {"backend": "robosuite", **OBSERVATION}, batch=1, trials=5
             ),
         ),
         steps=800,
