@@ -86,8 +86,8 @@ class CompiledFSPA:
             own, sorted). Predicates the FSPA does not use may be included; they are ignored.
         device, dtype: where the tensors live.
         task: the predicate instances the task formula itself names (default: all). Actionable ones are
-            the agent's *task literals*: what `best_task_clause` ranks a state's ways on by; a predicate
-            only the knowledge base's rules name (a safe box) is the shield's to keep.
+            the agent's *task literals*: what a state's best task clause (`_advance_range`) is ranked
+            by; a predicate only the knowledge base's rules name (a safe box) is the shield's to keep.
     """
 
     def __init__(
@@ -214,9 +214,10 @@ class CompiledFSPA:
 
     def _advance(self, q: torch.Tensor, values: torch.Tensor):
         """One pass over the literals of the clauses out of q: (next states, edges, the best open
-        clause's actionable min (−inf: none is open), that clause, its deciding literal, the
-        `best_task_clause` triple (clause, least task literal, its position) and whether that clause has
-        a positive task literal)."""
+        clause's actionable min (−inf: none is open), that clause, its deciding literal, and the best
+        task clause of D(q), open or not (the one whose least task literal is largest: the way out a
+        waiting state is rewarded for), with that least literal, its position, and whether the clause
+        has a positive task literal)."""
         vals = compiled.host(values)
         n = vals.shape[0]
         q_next, edge = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
@@ -293,23 +294,10 @@ class CompiledFSPA:
         return self._reward(*rest, action), q_next, edge
 
     def goal_clause(self, q: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-        """(N,) the clause the reward reads at (s, q), and where none is open the `best_task_clause`
-        (−1 where D(q) has no task literal): the clause the goal features describe."""
+        """(N,) the clause the reward reads at (s, q), and where none is open the best task clause
+        (`_advance`; −1 where D(q) has no task literal): the clause the goal features describe."""
         _, _, best, clause, _, task_clause, _, _, _ = self._advance(q, values)
         return torch.where(best > -torch.inf, clause, task_clause)
-
-    def best_task_clause(
-        self, q: torch.Tensor, values: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Of the clauses of D(q), open or not, the one whose least task literal is largest.
-
-        Returns (N,) that clause (−1 where no clause of D(q) has a task literal), (N,) that least
-        robustness (−inf there) and (N,) its literal's position in the clause. This is how the scripted expert picks a way out of a state that waits:
-        ``Over(ketchup, bun) ∧ KetchupApplied`` is closed until the ketchup time has passed, and the time
-        runs only while the agent holds the bottle over the bun.
-        """
-        _, _, _, _, _, clause, score, literal, _ = self._advance(q, values)
-        return clause, score, literal
 
     def _reward(
         self, best, clause, literal, task_clause, task_best, task_literal, task_positive, action
@@ -317,7 +305,7 @@ class CompiledFSPA:
         # Only the clauses of D(q_t) count, and only the open ones: those whose environment literals
         # hold. An open clause of D(q) has an actionable literal, so a finite value: −inf means none
         # is open, and the agent waits (−‖a‖)... unless the best clause of D(q) by its task literals
-        # (`best_task_clause`) still has one to make true, or has one to keep true while the
+        # (`_advance`) still has one to make true, or has one to keep true while the
         # environment's literal comes (Over(ketchup, bun) while the ketchup time runs): then the
         # least such literal's robustness is the reward, as if the clause were open. Only a clause
         # whose task literals are all negative and hold (stay away from the plate until the hot dog
@@ -370,7 +358,7 @@ def _advance_range(values, q, tables, rho_max, out, start, stop):
     `literal_values` pads it), the reward's best open clause of D(q) (largest min over actionable
     literals among the clauses whose environment literals hold) with the position of its least
     satisfied actionable literal, and the best clause of D(q) by its task literals, open or not
-    (largest min over them; `best_task_clause`) with that min and its position. Ties go to the first
+    (largest min over them) with that min and its position. Ties go to the first
     clause and literal, as ``max``/``min`` indices do."""
     (
         out_clause,
