@@ -131,7 +131,7 @@ def record_demos(
             expert = expert_cls(core, noise=noise, seed=seed + run)
             obs, infos = core.reset(seed=seed + run)
             q = {a: infos[a].fspa_state.clone() for a in agents}
-            traces = {a: [core.values[a].clone()] for a in agents}
+            traces = {a: [core.world_values(a).clone()] for a in agents}
             steps = {a: [] for a in agents}
             done = {a: torch.zeros(batch, dtype=torch.bool) for a in agents}
             length = {a: torch.full((batch,), core.horizon, dtype=torch.long) for a in agents}
@@ -141,7 +141,7 @@ def record_demos(
                     nxt, rew, term, trunc, info = core.step(acts)
                 for a in agents:
                     live = ~done[a]
-                    traces[a].append(core.values[a].clone())
+                    traces[a].append(core.world_values(a).clone())
                     steps[a].append({
                         "observation": obs[a], "action": acts[a], "fspa_state": q[a],
                         "next_observation": nxt[a], "next_fspa_state": info[a].fspa_state.clone(),

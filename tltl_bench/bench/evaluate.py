@@ -153,7 +153,9 @@ def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = N
     limit = n if limit is None else limit
     obs, _ = core.reset(seed=seed)
     agents = core.agents
-    traces = {a: [core.values[a].clone()] for a in agents}
+    # the world's own predicate values: a core that tightens predicates for its agents' automata
+    # (`SpecCore` ``tighten``) is still scored on the task's predicates
+    traces = {a: [core.world_values(a).clone()] for a in agents}
     done = {a: torch.zeros(n, dtype=torch.bool) for a in agents}
     length = {a: torch.full((n,), steps, dtype=torch.long) for a in agents}
     live_rows = torch.arange(n) < limit
@@ -166,7 +168,7 @@ def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = N
         for a in agents:
             live = ~done[a] & live_rows
             i = info[a]
-            traces[a].append(core.values[a].clone())
+            traces[a].append(core.world_values(a).clone())
             s = stats[a]
             s["accepted"] += int((i.accepted & live & term[a]).sum())
             s["violations"] += int((i.violated & live).sum())

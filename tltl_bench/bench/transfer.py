@@ -30,7 +30,7 @@ def run_episode(core, policy: Policy | str, seed: int, steps: int) -> dict[str, 
         expert = KitchenExpert(core)
     agents = core.agents
     seq = {a: [int(core.q[a][0])] for a in agents}
-    traces = {a: [core.values[a][0].clone()] for a in agents}
+    traces = {a: [core.world_values(a)[0].clone()] for a in agents}
     done = dict.fromkeys(agents, False)
     trapped = dict.fromkeys(agents, False)
     for _ in range(steps):
@@ -44,7 +44,7 @@ def run_episode(core, policy: Policy | str, seed: int, steps: int) -> dict[str, 
             q = int(core.q[a][0])
             if q != seq[a][-1]:
                 seq[a].append(q)
-            traces[a].append(core.values[a][0].clone())
+            traces[a].append(core.world_values(a)[0].clone())
             trapped[a] |= bool(core.runtimes[a].compiled.is_trap[q])
             done[a] = bool(term[a][0] or trunc[a][0])
         if all(done.values()):

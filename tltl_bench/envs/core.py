@@ -142,6 +142,20 @@ class AgentStepInfo(DeferredFields):
     _deferred = ("cbf_values",)  # the TorchRL wrapper reports cbf_min only
 
 
+def _only_raised_by_progress(c) -> torch.Tensor:
+    """(P,) per predicate column of compiled FSPA `c`: no clause into the trap names it and no clause
+    that gives progress negates it (so that lowering its value only delays progress)."""
+    p = len(c.predicates)
+    ok = torch.ones(p, dtype=torch.bool)
+    if not c.clauses:
+        return ok
+    cols, sign = c.lit_index, c.lit_sign
+    trap = c.trap_mask.any(dim=0)[:, None] & (sign != 0)
+    negated = c.progress_mask.any(dim=0)[:, None] & (sign < 0)
+    bad = cols[trap | negated]
+    return ok.index_fill(0, bad.unique(), False) if len(bad) else ok
+
+
 class SpecCore:
     """Agents with specifications in a batched world.
 
@@ -157,6 +171,13 @@ class SpecCore:
             when first needed) from which `reset` starts agents in a requested FSPA state with the
             world consistent with it; without one, `BatchedWorld.consistent_reset` is used.
         goal_features: append the FSPA's goal features to each observation (`goal_features`).
+        tighten: predicate family → margin (in the predicate's units): the automaton, the reward, the
+            shield and the goal features read those predicates' values less the margin, so that an edge
+            they guard fires only once the world satisfies them by that much (a training-time
+            tightening of the spec; `predicates`). Only where it makes the task harder: a predicate
+            of the family is tightened for an agent only if no guard into its trap names it and no
+            progress guard negates it (tightening would loosen those). The tightened automaton is
+            part of what the policy observes; an evaluation scores trajectories on `world_values`.
     """
 
     def __init__(
@@ -171,6 +192,7 @@ class SpecCore:
         shield_options: Mapping[str, object] | None = None,
         stages=None,
         goal_features: bool = False,
+        tighten: Mapping[str, float] | None = None,
     ) -> None:
         self.world = world
         self.goal_features = bool(goal_features)
@@ -197,6 +219,8 @@ class SpecCore:
                 shield=config if shield else None,
                 shield_defaults=config,
             )
+        self.tighten = {k: float(v) for k, v in (tighten or {}).items() if float(v) != 0.0}
+        self._margin = {a: self._margins(a) for a in self.agents}
         n = self.num_envs
         self.q = {a: self.runtimes[a].compiled.initial(n) for a in self.agents}
         self.t = torch.zeros(n, dtype=torch.long)
@@ -211,6 +235,33 @@ class SpecCore:
             self._goal_lookup[a] = torch.zeros(p, dtype=torch.long).index_copy_(
                 0, task, torch.arange(len(task))
             )
+
+    def _margins(self, agent: str) -> torch.Tensor | None:
+        """(P,) the margin of each predicate column of `agent` (`tighten`), or None without one."""
+        if not self.tighten:
+            return None
+        family = lambda key: key.split("(", 1)[0].strip()  # noqa: E731
+        known = {family(k) for a in self.agents for k in self.runtimes[a].compiled.predicates}
+        unknown = sorted(set(self.tighten) - known)
+        if unknown:
+            raise ValueError(f"tighten names predicates no agent has: {', '.join(unknown)}; known: "
+                             f"{', '.join(sorted(known))}")  # fmt: skip
+        c = self.runtimes[agent].compiled
+        m = torch.tensor([self.tighten.get(family(k), 0.0) for k in c.predicates])
+        return m.where(_only_raised_by_progress(c), torch.zeros(())) if bool((m != 0).any()) else None
+
+    def predicates(self, agent: str, state: object) -> torch.Tensor:
+        """(N, P) the predicate values of `agent` at `state` as its automaton reads them: the world's,
+        less the `tighten` margins."""
+        values = self.world.predicates(agent, state)
+        m = self._margin[agent]
+        return values if m is None else values - m
+
+    def world_values(self, agent: str) -> torch.Tensor:
+        """(N, P) the world's own predicate values at the current state (`values` without the
+        `tighten` margins): what an evaluation scores a trajectory on."""
+        m = self._margin[agent]
+        return self.values[agent] if m is None else self.values[agent] + m
 
     # -- observations --------------------------------------------------------------------------------
     def feature_dim(self, agent: str) -> int:
@@ -245,9 +296,11 @@ class SpecCore:
         """(N, P) predicate values at the state predicted under `action` and their (N, P, A) action
         Jacobian: the world's own `linearize` where it has one, else autograd through `predict`."""
         if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
-            return self.world.linearize(agent, state, action)
+            values, jac = self.world.linearize(agent, state, action)
+            m = self._margin[agent]
+            return (values if m is None else values - m), jac
         return linearize(
-            lambda s: self.world.predicates(agent, s),
+            lambda s: self.predicates(agent, s),
             lambda s, u: self.world.predict(agent, s, u),
             state,
             action,
@@ -337,7 +390,7 @@ class SpecCore:
         infos = {}
         for a in self.agents:
             rt = self.runtimes[a]
-            self.values[a] = self.world.predicates(a, state).detach()
+            self.values[a] = self.predicates(a, state).detach()
             # The automaton reads s_0 first: the state after reset has already taken its edge on s_0.
             q0, _ = rt.compiled.step(rt.compiled.initial(n), self.values[a])
             if initial_states and a in initial_states:
@@ -401,7 +454,7 @@ class SpecCore:
         natural = {}
         for a in self.agents:
             rt = self.runtimes[a]
-            natural[a], _ = rt.compiled.step(rt.compiled.initial(n), self.world.predicates(a, state).detach())
+            natural[a], _ = rt.compiled.step(rt.compiled.initial(n), self.predicates(a, state).detach())
         need = {a: mask & (q >= 0) & (q != natural[a]) for a, q in want.items()}
         restoring = torch.zeros(n, dtype=torch.bool)
         for v in need.values():
@@ -456,7 +509,7 @@ class SpecCore:
         obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}
         for a in self.agents:
             rt = self.runtimes[a]
-            values_next = self.world.predicates(a, new_state).detach()
+            values_next = self.predicates(a, new_state).detach()
             q_t = self.q[a]
             res = rt.step(q_t, values_next, executed[a])
             sh = shield_out.get(a)
