@@ -268,13 +268,74 @@ def test_a_grasp_attaches_and_the_object_follows_then_rests_on_the_grill():
     dr.go("jaco", grill + up(0.06), 1)
     s = dr.state()
     assert torch.allclose(s.obj("sausage")[0] - s.eef_pos["jaco"][0], -up(0.01), atol=2e-3)
-    dr.go("jaco", grill + up(0.04), -1)  # released 3 cm above the plate: it comes to rest on it
+    dr.go("jaco", grill + up(0.02), 1)
+    dr.go("jaco", grill + up(0.02), -1)  # released 1 cm above the plate: it comes to rest on it
     s = dr.state()
     assert int(s.held["jaco"][0]) == -1 and s.attached["jaco"].sum() == 0
     assert (
         torch.allclose(s.obj("sausage")[0][2], grill[2])
         and float((s.obj("sausage")[0] - grill)[:2].norm()) < 0.01
     )
+
+
+def _holding_the_sausage(core):
+    """A driver whose Jaco holds the sausage 1 cm below its end effector, lifted 6 cm off its plate."""
+    core.reset(seed=0)
+    dr = Driver(core)
+    sausage = dr.state().obj("sausage")
+    dr.go("jaco", sausage + up(0.01), -1)
+    dr.go("jaco", sausage + up(0.01), 1)
+    dr.go("jaco", sausage + up(0.07), 1)
+    assert int(dr.state().held["jaco"][0]) == OBJECTS.index("sausage")
+    return dr
+
+
+def test_a_sausage_dropped_from_high_rolls_across_its_axis():
+    """Let go 3 cm above the hot plate, the sausage (lying along y) rolls ROLL in x, towards
+    where the hand was moving; 1 cm above, it rests where it was let go (the test above)."""
+    from tltl_bench.envs.kitchen.path import ROLL
+
+    core = path_core(1, randomize=False)
+    dr = _holding_the_sausage(core)
+    grill = torch.tensor(core.world.layout.grill_centre)
+    dr.go("jaco", grill + up(0.04), 1)
+    before = dr.state().obj("sausage")[0].clone()
+    st = dr.state()
+    d = core.world.dynamics["jaco"]
+    push = torch.tensor([[0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]])  # moving +x as the fingers open
+    for _ in range(3):
+        core.step({"jaco": push, "baxter": torch.zeros(1, 7)})
+    st = dr.state()
+    assert int(st.held["jaco"][0]) == -1
+    after = st.obj("sausage")[0]
+    moved = after - before
+    hand = 3 * d.gain * 0.2  # about how far the hand carried it while the fingers opened
+    assert float(moved[0]) > ROLL and float(moved[0]) < ROLL + 2 * hand + 0.01
+    assert abs(float(moved[1])) < 0.01  # the roll is across the axis (x); y is the hand's drift
+
+
+def test_a_held_sausage_cannot_pass_into_the_grills_body():
+    """Carried low towards the grill's side, the sausage stops at the side (the hand stops
+    horizontally), and rises freely; over the top, it then passes."""
+    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF
+
+    core = path_core(1, randomize=False)
+    dr = _holding_the_sausage(core)
+    lay = core.world.layout
+    low = torch.tensor([lay.grill_pos[0], lay.grill_pos[1], lay.grill_top - 0.01])
+    side = torch.tensor([lay.grill_pos[0], 0.0, lay.grill_top + 0.01])  # in front of the grill
+    side[1] = lay.grill_pos[1] + GRILL_BODY_HALF[1] + 0.08
+    dr.go("jaco", side + up(0.1), 1)
+    dr.go("jaco", side, 1)
+    dr.go("jaco", low, 1, limit=60)  # straight at the side, below the top
+    s = dr.state().obj("sausage")[0]
+    front = lay.grill_pos[1] + GRILL_BODY_HALF[1] + lay.sausage_half_length
+    assert float(s[1]) >= front - 1e-3  # stopped at the side
+    dr.go("jaco", side + up(0.08), 1)
+    dr.go("jaco", torch.tensor(lay.grill_centre) + up(0.03), 1)  # over the top, then down onto it
+    s = dr.state().obj("sausage")[0]
+    assert float((s[:2] - torch.tensor(lay.grill_centre)[:2]).norm()) < 0.01
+    assert float(s[2] - lay.sausage_radius) >= lay.grill_top - 1e-4
 
 
 def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_grill():
@@ -429,3 +490,33 @@ def test_the_lazy_linearisation_converts_like_a_tensor():
     plain = jac.materialize()
     assert values.tolist() == values.materialize().tolist() and values.numpy().shape == tuple(values.shape)
     assert torch.equal(copy.deepcopy(jac), plain) and torch.equal(pickle.loads(pickle.dumps(jac)), plain)
+
+
+def test_tighten_lowers_reached_on_and_over_where_that_only_makes_the_task_harder():
+    """``tighten``: the automaton, reward and shield read Reached, On and Over less the margin, except
+    Baxter's Reached(red), which a guard into its trap names (its task forbids it before a hot dog is
+    ready); the world's own predicates are untouched; an unknown family is refused."""
+    from tltl_bench.envs.core import SpecCore
+
+    plain, tight = path_core(4), path_core(4, tighten=0.015)
+    plain.reset(seed=3)
+    tight.reset(seed=3)
+    for agent in AGENTS:
+        keys = plain.runtimes[agent].compiled.predicates
+        shift = torch.tensor(
+            [
+                0.015 if k.startswith(("Reached(", "On(", "Over(")) and k != "Reached(red)" else 0.0
+                for k in keys
+            ]
+        )
+        assert shift.sum() > 0
+        state = tight.world.get_state()
+        assert torch.allclose(tight.values[agent], plain.values[agent] - shift)
+        assert torch.allclose(tight.predicates(agent, state), tight.world.predicates(agent, state) - shift)
+        values, jac = tight._linearize(agent, state, torch.zeros(4, 7))
+        values0, jac0 = plain._linearize(agent, plain.world.get_state(), torch.zeros(4, 7))
+        assert torch.allclose(values, values0 - shift)
+        assert torch.allclose(torch.as_tensor(jac), torch.as_tensor(jac0))
+    assert "Reached(red)" in tight.runtimes["baxter"].compiled.predicates
+    with pytest.raises(ValueError, match="Onn"):
+        SpecCore(tight.world, {a: tight.runtimes[a].spec for a in AGENTS}, tighten={"Onn": 0.01})

@@ -2,7 +2,9 @@
 
 These tests train for real (TorchRL PPO on the batched worlds, the shield and the FSPA reward on) and so
 take most of a minute each; they guard the trainer, the reward and the observation against changes that
-would silently stop learning.
+would silently stop learning. Their budgets are fixed in frames (1,048,576 on nav2d, 655,360 in the
+kitchen: 40-60 s each on this project's 2-core machine at its usual speed). The time is not asserted:
+the host's speed drifts by up to 4x, and speed is measured side by side in `benchmarks/bench_train.py`.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ def test_nav2d_ppo_fspa_cbf_kb_reaches_90_percent_within_a_minute():
     torch.set_num_threads(2)
     config, options, task = _setup("nav2d", frames=1_048_576)
     result = train_ppo(task.env_id, options, config, seed=0)
-    assert result.wall_time < 60, f"training took {result.wall_time:.0f} s"
     ev = evaluate(result.act, task.env_id, {**task.evals[0].options, **options}, trials=30, steps=task.steps)
     assert ev["robot"].success_rate >= 0.9, ev["robot"].success_rate
     assert ev["robot"].violations == 0
@@ -36,7 +37,6 @@ def test_a_short_kitchen_training_lifts_a_probed_stage_above_a_random_policy():
     torch.set_num_threads(2)
     config, options, task = _setup("cook_serve", frames=655_360)
     result = train_ppo(task.env_id, options, config, seed=0)
-    assert result.wall_time < 60, f"training took {result.wall_time:.0f} s"
     gen = torch.Generator().manual_seed(0)
 
     def random_policy(agent, obs):

@@ -50,6 +50,17 @@ class BenchTask:
 # its effect in the README ("Departures from the paper").
 OBSERVATION = {"goal_features": True}
 
+TIGHTEN = 0.015
+"""In the kitchen each agent's automaton reads ``Reached``, ``On`` and ``Over`` tightened by 1.5 cm
+(``tighten``), in training and in every evaluation, and every trial is scored on the task's own
+predicates. The fingers close and open over several steps and a hand still moving drags what it grasps
+or lets go: a grasp or placement learnt to hold by a hair at the path level fails in the physics
+kitchen. The automaton's state is part of what the policy observes, so the tightened automaton is the
+policy's; the score is not (a departure from the paper, with its measured effect in the README)."""
+
+KITCHEN = {"tighten": TIGHTEN, **OBSERVATION}
+"""What every kitchen environment of the benchmark has on, in training and in evaluation."""
+
 TASKS: dict[str, BenchTask] = {
     "nav2d": BenchTask(
         "nav2d",
@@ -66,27 +77,27 @@ TASKS: dict[str, BenchTask] = {
     #   both tasks (64 randomised path episodes), so a 400-step cut would fail every method.
     # * Each robot is evaluated with the other played by the scripted expert (partner="expert"):
     #   Baxter can serve only once a hot dog is ready, and its score must not hang on Jaco's policy.
-    # * The robosuite evaluation runs 5 trials per robot, not 30: a trial is up to 800 physics-kitchen
-    #   steps at about 40 steps/s (20 s), and every run of a suite pays it.
+    # * The robosuite evaluations run 10 trials per robot, not 30: a trial is up to 800 physics-kitchen
+    #   steps at 10-40 steps/s (20-80 s), and every run of a suite pays it.
     # * The team evaluations ("path-team", "robosuite-team") run both learnt policies together, with no
     #   scripted partner: Baxter serves only what Jaco cooks.
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
-        options={"backend": "path", "horizon": 200, **OBSERVATION},
+        options={"backend": "path", "horizon": 200, **KITCHEN},
         evals=(
-            EvalSpec("path", "cook_serve-v0", {"backend": "path", **OBSERVATION}, partner="expert"),
+            EvalSpec("path", "cook_serve-v0", {"backend": "path", **KITCHEN}, partner="expert"),
             EvalSpec(
                 "robosuite",
                 "cook_serve-v0",
-                {"backend": "robosuite", **OBSERVATION},
+                {"backend": "robosuite", **KITCHEN},
                 batch=1,
-                trials=5,
+                trials=10,
                 partner="expert",
             ),
-            EvalSpec("path-team", "cook_serve-v0", {"backend": "path", **OBSERVATION}),
+            EvalSpec("path-team", "cook_serve-v0", {"backend": "path", **KITCHEN}),
             EvalSpec(
-                "robosuite-team", "cook_serve-v0", {"backend": "robosuite", **OBSERVATION}, batch=1, trials=5
+                "robosuite-team", "cook_serve-v0", {"backend": "robosuite", **KITCHEN}, batch=1, trials=10
             ),
         ),
         steps=800,

@@ -126,6 +126,14 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         the shield's linear model exactly, the rules above apply batched; no physics, no rendering but a
         top-down sketch). ``num_envs`` (int, 1): N for the path backend; N > 1 returns the `SpecCore`.
 
+    tighten (float, 0.0): tighten ``Reached``, ``On`` and ``Over`` by this many metres for the
+        automaton, the reward, the shield and the goal features (`SpecCore` ``tighten``: only where that
+        makes the task harder, so not Baxter's ``Reached(red)``, which its task forbids before a hot dog
+        is ready): a target counts as reached, an object as placed and the bottle as over the bun only
+        that far inside the region. The benchmark's kitchen uses 1.5 cm in training and evaluation
+        alike, and scores every trial on the task's own predicates (`SpecCore.world_values`), so that a
+        learnt grasp or placement keeps a margin for the physics kitchen (the fingers close and open
+        over several steps, and a hand still moving drags the object; see the README).
     stages ("expert" | None, "expert"): where mid-task starts come from. ``"expert"``: a bank of world
         snapshots recorded by the expert stage by stage (`tltl_bench.envs.kitchen.bank`: recorded on
         first use, a few seconds on the path backend and about a minute on robosuite, then cached on
@@ -192,6 +200,7 @@ def make_cook_serve(
     backend: str = "robosuite",
     goal_features: bool = False,
     stages: str | None = "expert",
+    tighten: float = 0.0,
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
     if stages not in ("expert", None):
@@ -232,7 +241,8 @@ def make_cook_serve(
         same = {"shield": shield, "knowledge": knowledge, "horizon": horizon, "alpha": alpha,
                 "randomize": randomize, "cook_steps": cook_steps, "ketchup_steps": ketchup_steps,
                 "customer_steps": customer_steps, "ketchup_tilt": ketchup_tilt, "cook_spec": cook_spec,
-                "serve_spec": serve_spec, "shield_options": shield_options}  # fmt: skip
+                "serve_spec": serve_spec, "shield_options": shield_options,
+                "tighten": tighten or None}  # fmt: skip
         bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None})
     core = SpecCore(
         world,
@@ -244,6 +254,7 @@ def make_cook_serve(
         shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
         stages=bank,
         goal_features=goal_features,
+        tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,
     )
     if batched or num_envs != 1:
         return core

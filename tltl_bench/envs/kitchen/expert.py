@@ -181,8 +181,8 @@ class KitchenExpert:
 
     def _values(self, agent: str) -> torch.Tensor:
         world = self.core.world
-        with torch.no_grad():
-            return world.predicates(agent, world.get_state()).detach()
+        with torch.no_grad():  # as the automaton reads them (`SpecCore.predicates`: with its margins)
+            return self.core.predicates(agent, world.get_state()).detach()
 
     # -- the world's side -----------------------------------------------------------------------------
     def _target(self, state, agent: str, key: str) -> tuple[torch.Tensor, bool]:

@@ -19,7 +19,8 @@ models would still step one by one and simulate contacts that this level abstrac
 Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
 
 * **Position** follows exactly the model of `KitchenState.predict`:
-  ``Δp = damping·dt·v + gain·a[:3]``, ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is exact here.
+  ``Δp = damping·dt·v + gain·a[:3]``, ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is exact
+  here, except where a held object meets the grill's body or the counter (below).
   Actions are clamped to [−1, 1] (the same bounds).
 * **Orientation integrates the angular-velocity action** with the same structure,
   ``Δθ = damping·dt·ω + ROT_SCALE·gain·a[3:6]``, ``ω' = Δθ / dt`` (world frame, q' = exp(Δθ) ⊗ q),
@@ -40,10 +41,22 @@ centre (the knob) stays put. Cooking and ketchup timers, the hot-dog detector (l
 (the green plate appears at the spot drawn at reset on the drawn step) follow rules 5–8, evaluated on the
 state after the move as in `KitchenWorld.step`.
 
-What the path level leaves out (by design): contacts. End effectors and held objects pass through the
-counter, the grill and each other (the shield's safe box, grill ellipsoid and ``Apart`` barriers are what
-keeps a policy out of those; without the shield nothing stops it), released objects do not tip, roll or
-bounce, and Baxter's idle left arm is not modelled. At reset one seed gives the same layout, homes,
+Two contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
+README's "Departures from the paper" has the robosuite trials that showed it):
+
+* **A held object cannot pass into the grill's body or below the counter** (`_blocked`): carried at the
+  grill's side below its top, the object stops there (the hand stops horizontally and may still rise);
+  coming down from above, it stops on the hot plate. Only the object in hand is tested, as a box turned
+  with it.
+* **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
+  (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
+  was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
+
+What the path level leaves out (by design): the other contacts. End effectors pass through the counter,
+the grill and each other, and held objects through the bun, the plates and the robots (the shield's safe
+box, grill ellipsoid and ``Apart`` barriers are what keeps a policy out of those; without the shield
+nothing stops it), released objects other than a dropped sausage do not tip, roll or bounce, and
+Baxter's idle left arm is not modelled. At reset one seed gives the same layout, homes,
 poses, customer and observations as the robosuite kitchen (to float32 rounding; see
 ``tests/test_kitchen_path.py``); from there the end effectors follow the fitted model exactly rather
 than robosuite's OSC (0.7 mm rms, ≤ 5.5 mm one-step error, ``config/dynamics.json``).
@@ -100,6 +113,13 @@ GRASP = {"jaco": ("sausage", "ketchup", "switch"), "baxter": ("red",)}
 """What closing each gripper can act on, in the order of its reach plan (`KitchenWorld._reach`)."""
 
 _SAUSAGE, _BUN, _KETCHUP, _RED, _BLUE, _GREEN = range(len(OBJECTS))
+
+DROP_LIMIT = 0.015
+"""A sausage let go with its bottom more than this (metres) above the surface below it rolls (`ROLL`)."""
+ROLL = 0.08
+"""How far a dropped sausage rolls across its axis before it comes to rest (metres)."""
+GRILL_BODY_HALF = (0.10, 0.12)
+"""Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
 _PLATES = (_RED, _BLUE, _GREEN)
 
 
@@ -133,6 +153,19 @@ def _unit_quats(parts: torch.Tensor) -> torch.Tensor:
     """(..., 4) the quaternions with components `parts` (4, ...), normalised as
     ``torch.nn.functional.normalize(·, dim=-1)`` of the contiguous (..., 4) tensor (as ever)."""
     return torch.nn.functional.normalize(parts.movedim(0, -1).contiguous(), dim=-1)
+
+
+def _box_extents(quat: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """(..., 3) half extents along the world axes of boxes with body half extents `half` (..., 3) turned
+    by unit quaternions `quat` (..., 4): ``|R| @ half``."""
+    w, x, y, z = quat.unbind(-1)
+    rows = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    hx, hy, hz = half.unbind(-1)
+    return torch.stack([r0.abs() * hx + r1.abs() * hy + r2.abs() * hz for r0, r1, r2 in rows], dim=-1)
 
 
 def _rotation_quat(theta: torch.Tensor) -> torch.Tensor:
@@ -207,6 +240,18 @@ class PathKitchenWorld(BatchedWorld):
                 lay.plate_half_height,
             ]
         )
+        r, p = lay.ketchup_radius, lay.plate_radius
+        self._body_half = f32(
+            [
+                (lay.sausage_radius, lay.sausage_half_length, lay.sausage_radius),  # lying along y
+                lay.bun_half,
+                (r, r, lay.ketchup_half_height),
+                (p, p, lay.plate_half_height),
+                (p, p, lay.plate_half_height),
+                (p, p, lay.plate_half_height),
+            ]
+        )
+        self._grill_body_half = f32(GRILL_BODY_HALF)
         self._grill_xy = f32(lay.grill_pos[:2])
         self._grill_half = f32([0.095, 0.115])  # the hot plate (assets/grill.xml)
         self._grill_top = f32(lay.grill_top)
@@ -392,6 +437,7 @@ class PathKitchenWorld(BatchedWorld):
         # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
         carry_over, gain, rot_gain, dt = self._dynamics_constants()
         delta = carry_over * self._stacked("eef_vel", s.eef_vel) + gain * act[..., :3]
+        delta = self._blocked(delta, obj_pos, obj_quat, held, carrying)
         eef_pos = self._stacked("eef_pos", s.eef_pos) + delta
         eef_vel = delta / dt
         dtheta = carry_over * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
@@ -471,6 +517,41 @@ class PathKitchenWorld(BatchedWorld):
         views = tuple(stacked)
         self._stacks[name] = (stacked, views)
         return dict(zip(AGENTS, views))
+
+    def _blocked(self, delta, obj_pos, obj_quat, held, carrying):
+        """`delta` (2, N, 3) with the moves a held object cannot make taken out: it cannot
+        pass into the grill's body (coming from the side, the hand stops horizontally and may still
+        rise; from above, it stops on the hot plate) nor below the counter's top. Only the object in
+        hand is tested (not what a plate carries), as an axis-aligned box turned with the object."""
+        lay = self.layout
+        out = delta
+        for i, a in enumerate(AGENTS):
+            rows = torch.nonzero(carrying[a]).flatten()
+            if len(rows) == 0:
+                continue
+            k = held[a].index_select(0, rows).clamp(min=0)
+            m = torch.arange(len(rows))
+            p = obj_pos.index_select(0, rows)[m, k]  # (M, 3)
+            ext = _box_extents(obj_quat.index_select(0, rows)[m, k], self._body_half[k])
+            d = delta[i].index_select(0, rows)
+            q = p + d
+            reach = self._grill_body_half + ext[:, :2]
+            inside_now = ((p[:, :2] - self._grill_xy).abs() < reach).all(dim=1) & (
+                p[:, 2] - ext[:, 2] < self._grill_top
+            )
+            over = ((q[:, :2] - self._grill_xy).abs() < reach).all(dim=1)
+            hit = over & (q[:, 2] - ext[:, 2] < self._grill_top) & ~inside_now
+            from_above = p[:, 2] - ext[:, 2] >= self._grill_top - 1e-4
+            dz = torch.where(hit & from_above, self._grill_top + ext[:, 2] - p[:, 2], d[:, 2])
+            dxy = torch.where((hit & ~from_above)[:, None], torch.zeros_like(d[:, :2]), d[:, :2])
+            dz = torch.maximum(dz, lay.table_top + ext[:, 2] - p[:, 2]).where(
+                p[:, 2] - ext[:, 2] >= lay.table_top - 1e-4, dz
+            )  # the counter (an object already below it, from a snapshot, may move)
+            d = torch.cat([dxy, dz[:, None]], dim=1)
+            if out is delta:
+                out = delta.clone()
+            out[i].index_copy_(0, rows, d)
+        return out
 
     def _follow(self, obj_pos, obj_quat, attached, carrying, delta, rot):
         """Attached objects translate with their gripper (`delta`, (2, N, 3)) and turn with its rotation
@@ -601,6 +682,7 @@ class PathKitchenWorld(BatchedWorld):
         m = len(rows)
         p = pos[torch.arange(m), held]  # (M, 3)
         bottom = p[:, 2] - self._half_z[held]
+        p, pos = self._roll(p, pos, att, held, bottom, rows, agent)
         busy = (att + attached[other].index_select(0, rows)) > 0  # moving objects support nothing
         support = torch.full((m,), lay.table_top)
         # the grill's hot plate
@@ -626,6 +708,36 @@ class PathKitchenWorld(BatchedWorld):
         dz = support + self._half_z[held] - p[:, 2]
         pos[..., 2] = pos[..., 2] + att * dz[:, None]
         return obj_pos.index_copy(0, rows, pos)
+
+    def _roll(self, p, pos, att, held, bottom, rows, agent):
+        """A sausage let go more than `DROP_LIMIT` above the surface under it rolls `ROLL` across its
+        axis, towards where the hand was moving; returns the held object's position and the
+        rows' object positions, moved."""
+        lay = self.layout
+        in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
+        under = torch.where(in_grill, self._grill_top, torch.full_like(bottom, lay.table_top))
+        surfaces = self._surfaces
+        q = pos.index_select(1, surfaces)
+        top = q[..., 2] + self._half_z[surfaces]
+        d = p[:, None, :2] - q[..., :2]
+        below = torch.cat(
+            [torch.linalg.vector_norm(d[:, :3], dim=-1) <= lay.plate_radius,
+             (d[:, 3].abs() <= self._bun_half_xy).all(dim=1)[:, None]], dim=1,
+        ) & (top <= bottom[:, None] + 0.02)  # fmt: skip
+        under = torch.maximum(under, torch.where(below, top, -math.inf).amax(dim=1))
+        drops = (held == _SAUSAGE) & (bottom - under > DROP_LIMIT)
+        if not bool(drops.any()):
+            return p, pos
+        w, x, y, z = self._state.obj_quat.index_select(0, rows)[:, _SAUSAGE].unbind(-1)
+        axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z)], dim=1)  # R·(0, 1, 0), in xy
+        across = torch.stack([-axis[:, 1], axis[:, 0]], dim=1)
+        across = across / torch.linalg.vector_norm(across, dim=1, keepdim=True).clamp(min=1e-6)
+        vel = self._state.eef_vel[agent].index_select(0, rows)[:, :2]
+        sign = torch.where((across * vel).sum(dim=1) < 0, -1.0, 1.0)
+        shift = torch.where(drops[:, None], ROLL * sign[:, None] * across, torch.zeros_like(across))
+        pos = pos.clone()
+        pos[..., :2] = pos[..., :2] + att[..., None] * shift[:, None, :]
+        return p + torch.cat([shift, torch.zeros_like(shift[:, :1])], dim=1), pos
 
     # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
     def snapshot(self) -> dict[str, torch.Tensor]:
