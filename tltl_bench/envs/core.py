@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.runtime import AgentRuntime
@@ -142,6 +143,11 @@ class AgentStepInfo(DeferredFields):
     _deferred = ("cbf_values",)  # the TorchRL wrapper reports cbf_min only
 
 
+def _family(key: str) -> str:
+    """The predicate family of an instance key: ``"On(sausage, grill)"`` → ``"On"``."""
+    return parse_key(key)[0]
+
+
 def _only_raised_by_progress(c) -> torch.Tensor:
     """(P,) per predicate column of compiled FSPA `c`: no clause into the trap names it and no clause
     that gives progress negates it (so that lowering its value only delays progress)."""
@@ -220,6 +226,11 @@ class SpecCore:
                 shield_defaults=config,
             )
         self.tighten = {k: float(v) for k, v in (tighten or {}).items() if float(v) != 0.0}
+        known = {_family(k) for a in self.agents for k in self.runtimes[a].compiled.predicates}
+        unknown = sorted(set(self.tighten) - known)
+        if unknown:
+            raise ValueError(f"tighten names predicates no agent has: {', '.join(unknown)}; known: "
+                             f"{', '.join(sorted(known))}")  # fmt: skip
         self._margin = {a: self._margins(a) for a in self.agents}
         n = self.num_envs
         self.q = {a: self.runtimes[a].compiled.initial(n) for a in self.agents}
@@ -240,20 +251,16 @@ class SpecCore:
         """(P,) the margin of each predicate column of `agent` (`tighten`), or None without one."""
         if not self.tighten:
             return None
-        family = lambda key: key.split("(", 1)[0].strip()  # noqa: E731
-        known = {family(k) for a in self.agents for k in self.runtimes[a].compiled.predicates}
-        unknown = sorted(set(self.tighten) - known)
-        if unknown:
-            raise ValueError(f"tighten names predicates no agent has: {', '.join(unknown)}; known: "
-                             f"{', '.join(sorted(known))}")  # fmt: skip
         c = self.runtimes[agent].compiled
-        m = torch.tensor([self.tighten.get(family(k), 0.0) for k in c.predicates])
+        m = torch.tensor([self.tighten.get(_family(k), 0.0) for k in c.predicates])
         return m.where(_only_raised_by_progress(c), torch.zeros(())) if bool((m != 0).any()) else None
 
     def predicates(self, agent: str, state: object) -> torch.Tensor:
         """(N, P) the predicate values of `agent` at `state` as its automaton reads them: the world's,
         less the `tighten` margins."""
-        values = self.world.predicates(agent, state)
+        return self._less_margin(agent, self.world.predicates(agent, state))
+
+    def _less_margin(self, agent: str, values: torch.Tensor) -> torch.Tensor:
         m = self._margin[agent]
         return values if m is None else values - m
 
@@ -297,8 +304,7 @@ class SpecCore:
         Jacobian: the world's own `linearize` where it has one, else autograd through `predict`."""
         if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
             values, jac = self.world.linearize(agent, state, action)
-            m = self._margin[agent]
-            return (values if m is None else values - m), jac
+            return self._less_margin(agent, values), jac
         return linearize(
             lambda s: self.predicates(agent, s),
             lambda s, u: self.world.predict(agent, s, u),

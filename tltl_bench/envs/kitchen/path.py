@@ -669,10 +669,8 @@ class PathKitchenWorld(BatchedWorld):
     def _settle(self, obj_pos, attached, agent, rows):
         """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
         on the surface below it (computed on those rows only; returns `obj_pos` with those rows
-        changed, a new tensor). The candidate supports (the grill's hot plate, the three plates, the bun
-        for the sausage only) are tested at once: the highest usable top wins, as in a sequence of
-        maxima."""
-        lay = self.layout
+        changed, a new tensor), on the highest usable surface (`_support`); a sausage let go more than
+        `DROP_LIMIT` above it rolls first (`_roll`)."""
         other = AGENTS[1 - AGENTS.index(agent)]
         pos = obj_pos.index_select(0, rows)
         att = attached[agent].index_select(0, rows)
@@ -682,13 +680,25 @@ class PathKitchenWorld(BatchedWorld):
         m = len(rows)
         p = pos[torch.arange(m), held]  # (M, 3)
         bottom = p[:, 2] - self._half_z[held]
-        p, pos = self._roll(p, pos, att, held, bottom, rows, agent)
         busy = (att + attached[other].index_select(0, rows)) > 0  # moving objects support nothing
-        support = torch.full((m,), lay.table_top)
-        # the grill's hot plate
+        support = self._support(p, pos, held, bottom, busy)
+        drops = (held == _SAUSAGE) & (bottom - support > DROP_LIMIT)
+        if bool(drops.any()):  # it rolls, and comes to rest on what lies under it there
+            p, pos = self._roll(p, pos, att, drops, rows, agent)
+            support = self._support(p, pos, held, bottom, busy)
+        dz = support + self._half_z[held] - p[:, 2]
+        pos[..., 2] = pos[..., 2] + att * dz[:, None]
+        return obj_pos.index_copy(0, rows, pos)
+
+    def _support(self, p, pos, held, bottom, busy):
+        """(M,) the height of the highest usable surface under held objects at `p` (M, 3) with bottoms
+        `bottom`, in the rows' object positions `pos` (M, K, 3): the counter, the grill's hot plate,
+        the three plates, the bun (for the sausage only), tested at once as a sequence of maxima;
+        `busy` (M, K) objects (moving) support nothing."""
+        lay = self.layout
+        support = torch.full((len(p),), lay.table_top)
         in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
         support = torch.where(in_grill, torch.maximum(support, self._grill_top), support)
-        # the plates, and the bun (for the sausage only)
         tol = 0.02
         surfaces = self._surfaces
         q = pos.index_select(1, surfaces)  # (M, 4, 3)
@@ -703,31 +713,12 @@ class PathKitchenWorld(BatchedWorld):
             & (held[:, None] != surfaces)
             & (top <= (bottom + tol)[:, None])
         )
-        highest = torch.where(usable, top, -math.inf).amax(dim=1)
-        support = torch.maximum(support, highest)
-        dz = support + self._half_z[held] - p[:, 2]
-        pos[..., 2] = pos[..., 2] + att * dz[:, None]
-        return obj_pos.index_copy(0, rows, pos)
+        return torch.maximum(support, torch.where(usable, top, -math.inf).amax(dim=1))
 
-    def _roll(self, p, pos, att, held, bottom, rows, agent):
-        """A sausage let go more than `DROP_LIMIT` above the surface under it rolls `ROLL` across its
-        axis, towards where the hand was moving; returns the held object's position and the
-        rows' object positions, moved."""
-        lay = self.layout
-        in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
-        under = torch.where(in_grill, self._grill_top, torch.full_like(bottom, lay.table_top))
-        surfaces = self._surfaces
-        q = pos.index_select(1, surfaces)
-        top = q[..., 2] + self._half_z[surfaces]
-        d = p[:, None, :2] - q[..., :2]
-        below = torch.cat(
-            [torch.linalg.vector_norm(d[:, :3], dim=-1) <= lay.plate_radius,
-             (d[:, 3].abs() <= self._bun_half_xy).all(dim=1)[:, None]], dim=1,
-        ) & (top <= bottom[:, None] + 0.02)  # fmt: skip
-        under = torch.maximum(under, torch.where(below, top, -math.inf).amax(dim=1))
-        drops = (held == _SAUSAGE) & (bottom - under > DROP_LIMIT)
-        if not bool(drops.any()):
-            return p, pos
+    def _roll(self, p, pos, att, drops, rows, agent):
+        """The sausages let go too high (`drops`, (M,)) roll `ROLL` across their axis, towards where the
+        hand was moving; returns the held object's position (M, 3) and the rows' object positions,
+        moved."""
         w, x, y, z = self._state.obj_quat.index_select(0, rows)[:, _SAUSAGE].unbind(-1)
         axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z)], dim=1)  # R·(0, 1, 0), in xy
         across = torch.stack([-axis[:, 1], axis[:, 0]], dim=1)
