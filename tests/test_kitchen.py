@@ -245,6 +245,31 @@ def drive(env, agent, target, grip, steps):
     return w.get_state()
 
 
+def test_held_orientation_turns_the_grippers_back_to_their_reset_orientation():
+    core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True)
+    w = core.world
+
+    def error(a: str) -> float:  # degrees from the orientation at reset
+        q = w.get_state().eef_quat[a][0].double().numpy()
+        return float(np.degrees(2 * np.arccos(min(1.0, abs(float(q @ w._hold_quat[a]))))))
+
+    try:
+        core.reset(seed=3)
+        spin = torch.tensor([[0.0, 0.0, 0.0, 0.7, -0.4, 0.0, -1.0]])
+        w.hold_orientation = False
+        for _ in range(8):
+            core.step(dict.fromkeys(AGENTS, spin))
+        turned = {a: error(a) for a in AGENTS}
+        assert min(turned.values()) > 10.0
+        w.hold_orientation = True  # the same rotation command is now ignored
+        for _ in range(20):
+            core.step(dict.fromkeys(AGENTS, spin))
+        for a in AGENTS:
+            assert error(a) < 3.0 < turned[a] / 3
+    finally:
+        w.close()
+
+
 def test_closing_the_gripper_at_the_knob_turns_the_grill_on(env):
     env.reset(seed=0)
     w = env.core.world

@@ -250,6 +250,20 @@ def test_end_effectors_follow_the_shields_model_exactly():
     assert not torch.allclose(q, w._home_quat["jaco"].expand(16, 4))  # ω integrates
 
 
+def test_held_orientation_ignores_the_angular_velocity_action():
+    core = path_core(4, hold_orientation=True, stages=None)
+    core.reset(seed=0)
+    w = core.world
+    acts = {a: torch.tensor([[0.5, -0.2, 0.1, 1.0, -1.0, 0.7, 0.0]]).repeat(4, 1) for a in AGENTS}
+    for _ in range(5):
+        w.step(acts)
+    for a in AGENTS:
+        assert torch.allclose(w.get_state().eef_quat[a], w._home_quat[a].expand(4, 4), atol=1e-6)
+    assert float(acts["jaco"][0, 3]) == 1.0  # the caller's action is untouched
+    with pytest.raises(ValueError, match="ketchup_tilt"):
+        path_core(1, hold_orientation=True, ketchup_tilt=0.3)
+
+
 def test_a_grasp_attaches_and_the_object_follows_then_rests_on_the_grill():
     core = path_core(1, randomize=False)
     core.reset(seed=0)

@@ -56,9 +56,13 @@ TIGHTEN = 0.015
 predicates. The fingers close and open over several steps and a hand still moving drags what it grasps
 or lets go: a grasp or placement learnt to hold by a hair at the path level fails in the physics
 kitchen. The automaton's state is part of what the policy observes, so the tightened automaton is the
-policy's; the score is not (a departure from the paper, with its measured effect in the README)."""
+policy's; the score is not (a departure from the paper, with its measured effect in the README).
 
-KITCHEN = {"tighten": TIGHTEN, **OBSERVATION}
+The kitchen's grippers also keep their orientation (``hold_orientation``): no kitchen task needs a
+rotation (``ketchup_tilt`` is 0), and in robosuite a rotation command drags the grip site sideways, which
+the path level, where the policies learn, does not model."""
+
+KITCHEN = {"tighten": TIGHTEN, "hold_orientation": True, **OBSERVATION}
 """What every kitchen environment of the benchmark has on, in training and in evaluation."""
 
 TASKS: dict[str, BenchTask] = {

@@ -134,6 +134,12 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         alike, and scores every trial on the task's own predicates (`SpecCore.world_values`), so that a
         learnt grasp or placement keeps a margin for the physics kitchen (the fingers close and open
         over several steps, and a hand still moving drags the object; see the README).
+    hold_orientation (bool, False): the grippers keep their orientation: the angular-velocity action is
+        ignored, and in robosuite a feedback command turns each gripper back to its orientation at reset
+        (the OSC's delta goals are re-anchored at the achieved pose each step, so a rotation command
+        would drag the grip site sideways, by 8.6 cm in 8 steps of a 0.7 command about x, and the path
+        level does not model that). No kitchen task needs a rotation unless ``ketchup_tilt`` > 0 (an
+        error with this option). The benchmark's kitchen holds the orientation (see the README).
     stages ("expert" | None, "expert"): where mid-task starts come from. ``"expert"``: a bank of world
         snapshots recorded by the expert stage by stage (`tltl_bench.envs.kitchen.bank`: recorded on
         first use, a few seconds on the path backend and about a minute on robosuite, then cached on
@@ -201,8 +207,14 @@ def make_cook_serve(
     goal_features: bool = False,
     stages: str | None = "expert",
     tighten: float = 0.0,
+    hold_orientation: bool = False,
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
+    if hold_orientation and ketchup_tilt > 0:
+        raise ValueError(
+            f"cook_serve-v0: ketchup_tilt={ketchup_tilt} needs the bottle tilted, and hold_orientation=True "
+            "keeps the grippers upright; use one or the other"
+        )
     if stages not in ("expert", None):
         raise ValueError(f"cook_serve-v0: stages is 'expert' or None, got {stages!r}")
     if backend not in ("robosuite", "path"):
@@ -227,12 +239,15 @@ def make_cook_serve(
     if backend == "path":
         from tltl_bench.envs.kitchen.path import PathKitchenWorld
 
-        world = PathKitchenWorld(keys, num_envs, layout, randomize=randomize, ketchup_tilt=ketchup_tilt)
+        world = PathKitchenWorld(
+            keys, num_envs, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, hold_orientation=hold_orientation
+        )
     else:
         from tltl_bench.envs.kitchen.world import KitchenWorld
 
         world = KitchenWorld(
-            keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size
+            keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size,
+            hold_orientation=hold_orientation,
         )
     bank = None
     if stages == "expert":
@@ -242,7 +257,7 @@ def make_cook_serve(
                 "randomize": randomize, "cook_steps": cook_steps, "ketchup_steps": ketchup_steps,
                 "customer_steps": customer_steps, "ketchup_tilt": ketchup_tilt, "cook_spec": cook_spec,
                 "serve_spec": serve_spec, "shield_options": shield_options,
-                "tighten": tighten or None}  # fmt: skip
+                "tighten": tighten or None, "hold_orientation": hold_orientation or None}  # fmt: skip
         bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None})
     core = SpecCore(
         world,

@@ -26,6 +26,8 @@ Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
   ``Δθ = damping·dt·ω + ROT_SCALE·gain·a[3:6]``, ``ω' = Δθ / dt`` (world frame, q' = exp(Δθ) ⊗ q),
   ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits (0.5 rad / 5 cm per step). Not
   calibrated against robosuite (orientation is in no predicate except the bottle's neck and tilt).
+  With ``hold_orientation`` the angular-velocity action is ignored and the gripper keeps its
+  orientation (the robosuite world holds it there with a feedback command; see `KitchenWorld`).
 * **Gripper**: ``g' = clip(g + 0.25·a[6], 0, 1)``.
 
 Rules, as in ``cook_serve.py``: a grasp attaches the nearest graspable object within 4.5 cm of the grip
@@ -185,6 +187,8 @@ class PathKitchenWorld(BatchedWorld):
         layout: geometry and timing (default `Layout()`).
         randomize: randomise the plates, the ketchup and the customer at each reset (else nominal).
         ketchup_tilt: the bottle must be tilted at least this much (radians) for ketchup to flow.
+        hold_orientation: ignore the angular-velocity action (dimensions 3–5): the grippers keep their
+            orientation.
     """
 
     def __init__(
@@ -195,10 +199,12 @@ class PathKitchenWorld(BatchedWorld):
         *,
         randomize: bool = True,
         ketchup_tilt: float = 0.0,
+        hold_orientation: bool = False,
     ) -> None:
         self.layout = lay = layout or Layout()
         self.randomize = bool(randomize)
         self.ketchup_tilt = float(ketchup_tilt)
+        self.hold_orientation = bool(hold_orientation)
         self.agents = AGENTS
         self.num_envs = n = int(num_envs)
         if n < 1:
@@ -403,6 +409,8 @@ class PathKitchenWorld(BatchedWorld):
         act = torch.stack(
             [torch.as_tensor(actions[a], dtype=torch.float32).reshape(n, -1)[:, :ACTION_DIM] for a in AGENTS]
         ).clamp(-1.0, 1.0)  # (2, N, A)
+        if self.hold_orientation:
+            act[..., 3:6] = 0.0  # a new tensor (the clamp's): the callers' actions are untouched
         # the gripper, then rule 1: grasps, the switch and releases act before the move (Jaco's first)
         g0 = self._stacked("gripper", s.gripper)
         g1 = torch.clamp(g0 + lay.gripper_rate * act[..., 6], 0.0, 1.0)

@@ -18,6 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
+import mujoco
 import numpy as np
 import torch
 
@@ -42,6 +43,9 @@ from tltl_bench.envs.kitchen.scene import CARRIED_BY, GRASPABLE, KitchenScene
 from tltl_bench.envs.kitchen.state import KitchenState
 
 _SAUSAGE_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # lying along y
+HOLD_GAIN = 4.0
+"""With ``hold_orientation``, the angular-velocity command per radian of orientation error (a critically
+stable feedback for the OSC's response, about 0.03 rad per step per unit command with 0.67 carried over)."""
 
 
 def _uniform(generator: torch.Generator, rng: tuple[tuple[float, float], tuple[float, float]]) -> np.ndarray:
@@ -60,6 +64,11 @@ class KitchenWorld(BatchedWorld):
         ketchup_tilt: the bottle must be tilted at least this much (radians from upright) for ketchup to
             flow; 0 counts holding it over the bun.
         render_size: (height, width) of rendered images.
+        hold_orientation: ignore the angular-velocity action (dimensions 3–5) and command instead the
+            rotation back to the gripper's orientation at reset (``HOLD_GAIN`` per radian of error):
+            robosuite's delta OSC re-anchors its goal at the achieved pose every step, so a rotation
+            command drags the grip site sideways (a 0.7 command about x moves Jaco's by 8.6 cm in 8
+            steps) and small orientation errors are never undone.
     """
 
     def __init__(
@@ -70,16 +79,20 @@ class KitchenWorld(BatchedWorld):
         randomize: bool = True,
         ketchup_tilt: float = 0.0,
         render_size: tuple[int, int] = (240, 320),
+        hold_orientation: bool = False,
     ) -> None:
         self.layout = layout or Layout()
         self.randomize = bool(randomize)
         self.ketchup_tilt = float(ketchup_tilt)
+        self.hold_orientation = bool(hold_orientation)
         self.agents = AGENTS
         self.num_envs = 1
         self.scene = KitchenScene(self.layout, render_size=render_size)
         self.scene.set_object_poses(self._poses(None))
         self.scene.reset()
         self.homes = self.scene.home
+        reading = self.scene.read()
+        self._hold_quat = {a: reading[f"{a}_quat"].copy() for a in AGENTS}
         self.library = PredicateLibrary(self.layout, self.homes)
         self.dynamics = load_dynamics()
         self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
@@ -173,6 +186,9 @@ class KitchenWorld(BatchedWorld):
                 self._close(a)
             elif g1 < 0.5 <= g0:
                 self._open(a)
+        if self.hold_orientation:
+            for a in AGENTS:
+                act[a] = np.r_[act[a][:3], self._hold(a), act[a][6:]]
         command = {a: np.r_[np.clip(act[a][:6], -1, 1), 1.0 if self.grip[a] >= 0.5 else -1.0] for a in AGENTS}
         self.scene.step(self.scene.action_vector(command))
         self.t += 1
@@ -197,6 +213,15 @@ class KitchenWorld(BatchedWorld):
         self._state = replace(
             state, cook_time=f(self.cook_time), ketchup_time=f(self.ketchup_time), hotdog_ready=f(self.ready)
         )
+
+    def _hold(self, agent: str) -> np.ndarray:
+        """The angular-velocity command that turns `agent`'s gripper back to its orientation at reset."""
+        now = self._state.eef_quat[agent][0].numpy().astype(np.float64)
+        inverse, error, axis = np.empty(4), np.empty(4), np.empty(3)
+        mujoco.mju_negQuat(inverse, now)
+        mujoco.mju_mulQuat(error, self._hold_quat[agent], inverse)  # world frame: now -> reset
+        mujoco.mju_quat2Vel(axis, error, 1.0)
+        return HOLD_GAIN * axis
 
     def _tilt(self, state: KitchenState) -> float:
         _, x, y, _ = state.obj_quat[0, OBJECTS.index("ketchup")].tolist()
