@@ -6,7 +6,9 @@ paper"): a `ppo-fspa-cbf-kb` checkpoint trained with an earlier kitchen configur
 trainer resumes its weights, optimiser and curriculum), then its policy runs `--trials` trials of one
 robot, the scripted expert playing the other, in the chosen backend. `--eval-tighten` sets the margin
 the evaluated agents' automata read (the benchmark's kitchen uses `tasks.TIGHTEN`; 0 is the task's own
-automaton); trials are scored on the task's predicates either way. Prints one table row.
+automaton); trials are scored on the task's predicates either way. `--orientation free` evaluates with
+the angular-velocity action passed to the robots (the benchmark's kitchen holds the grippers' orientation);
+`--frames 0` evaluates the checkpoint's weights as they are. Prints one table row.
 
     python benchmarks/transfer_finetune.py results/next/cook_serve/ppo-fspa-cbf-kb/seed0/checkpoint.pt \\
         --out /tmp/finetuned.pt --frames 2097152 --backend robosuite --agent jaco --trials 12
@@ -35,6 +37,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=12)
     ap.add_argument("--seed", type=int, default=10_000, help="the first trial's seed")
     ap.add_argument("--eval-tighten", type=float, default=TIGHTEN)
+    ap.add_argument("--orientation", choices=("hold", "free"), default="hold", help="in the evaluation")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     task, method = get_task("cook_serve"), load_method("ppo-fspa-cbf-kb")
@@ -51,13 +54,15 @@ def main(argv: list[str]) -> int:
         "backend": args.backend,
         "tighten": args.eval_tighten,
         **method.env_options(),
+        "hold_orientation": args.orientation == "hold",
     }
     ev_options.pop("horizon")
     res = evaluate(result.act, task.env_id, ev_options, trials=args.trials, steps=task.steps, seed=args.seed,
                    batch=1 if args.backend == "robosuite" else None, _alone=args.agent)[args.agent]  # fmt: skip
-    print("| checkpoint | frames | backend | agent | eval tighten | successes | violations |")
-    print("|---|---:|---|---|---:|---:|---:|")
+    print("| checkpoint | frames | backend | agent | eval tighten | orientation | successes | violations |")
+    print("|---|---:|---|---|---:|---|---:|---:|")
     print(f"| {args.checkpoint} | {result.frames:,} | {args.backend} | {args.agent} | {args.eval_tighten} | "
+          f"{args.orientation} | "
           f"{res.successes}/{res.trials} | {res.violations} |")  # fmt: skip
     return 0
 

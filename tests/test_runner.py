@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tltl_bench.bench.leaderboard import write_leaderboard
 from tltl_bench.bench.runner import run_one
 from tltl_bench.cli import main
@@ -29,6 +31,35 @@ def test_a_tiny_run_is_recorded_probed_and_ranked(tmp_path, capsys):
     assert (out / "probe_nav2d_ppo-fspa-cbf-kb.png").stat().st_size > 5_000
     # a finished run is not trained again
     assert run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)["finished"] == record["finished"]
+
+
+def test_a_run_killed_in_its_evaluations_makes_only_the_rest(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from tltl_bench.bench import runner, tasks
+
+    runs = tmp_path / "runs"
+    nav2d = tasks.TASKS["nav2d"]
+    second = replace(nav2d.evals[0], label="second", trials=3)
+    monkeypatch.setitem(tasks.TASKS, "nav2d", replace(nav2d, evals=(*nav2d.evals, second)))
+    made = []
+
+    def evaluate(*args, **kwargs):  # the real evaluation, counted; the second one is killed
+        made.append(kwargs["trials"])
+        if len(made) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    real = runner.evaluate
+    monkeypatch.setattr(runner, "evaluate", evaluate)
+    with pytest.raises(KeyboardInterrupt):
+        run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    saved = json.loads((runs / "nav2d/ppo-fspa-cbf-kb/seed0/record.json").read_text())
+    assert saved["status"] == "running" and [e["label"] for e in saved["evaluation"]] == ["default"]
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    assert made == [nav2d.trials, 3, 3]  # the first evaluation was kept, not made again
+    assert record["status"] == "done" and [e["label"] for e in record["evaluation"]] == ["default", "second"]
+    assert record["evaluation"][0] == saved["evaluation"][0]
 
 
 def test_probing_a_folder_that_is_not_a_run_is_a_clear_error(tmp_path, capsys):

@@ -8,6 +8,7 @@ finished run whose task has gained an evaluation since is evaluated there from i
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
 import time
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tltl_bench.bench.evaluate import evaluate
-from tltl_bench.bench.records import new_record, read_json, write_json_atomic
+from tltl_bench.bench.records import _jsonable, new_record, read_json, write_json_atomic
 from tltl_bench.bench.tasks import get_task
 from tltl_bench.logic.errors import closest
 
@@ -123,8 +124,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             return record
         result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
                                checkpoint_path=str(checkpoint))  # fmt: skip
-        record["evaluation"] += _evaluations(result.act, missing, task, method, seed)
-        write_json_atomic(rec_path, record)
+        _evaluations(result.act, missing, task, method, seed, record, rec_path)
         return record
     if record is None or record.get("config") != config:
         record = new_record(task_name, method_name, seed, config, command)
@@ -168,18 +168,23 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
                             "wall_time": result.wall_time}, result.act)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
-    record["evaluation"] = _evaluations(result.act, specs, task, method, seed)
+    _evaluations(result.act, specs, task, method, seed, record, rec_path)
     record["status"] = "done"
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     write_json_atomic(rec_path, record)
     return record
 
 
-def _evaluations(act, specs, task, method, seed: int) -> list[dict]:
-    """The record entries of evaluating policy `act` in each of `specs`."""
-    out = []
+def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path) -> None:
+    """Evaluate policy `act` in each of `specs` into ``record["evaluation"]``, writing the record after
+    each: a run killed in its evaluations (the robosuite ones take minutes each) keeps those it finished,
+    and its resumption makes only the rest (an entry counts if its label and options are the spec's)."""
+    out = record["evaluation"] = list(record.get("evaluation") or [])  # a new record has {}
     for ev in specs:
         options = {**ev.options, **method.env_options()}
+        as_saved = json.loads(json.dumps(options, default=_jsonable))  # tuples become lists, as in the file
+        if any(e.get("label") == ev.label and e.get("options") == as_saved for e in out):
+            continue
         results = evaluate(
             act,
             ev.env_id,
@@ -190,9 +195,10 @@ def _evaluations(act, specs, task, method, seed: int) -> list[dict]:
             batch=ev.batch,
             partner=ev.partner,
         )
+        out[:] = [e for e in out if e.get("label") != ev.label]  # a stale entry of another configuration
         out.append({"label": ev.label, "env": ev.env_id, "options": options,
                     "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
-    return out
+        write_json_atomic(rec_path, record)
 
 
 def run_suite(
