@@ -352,6 +352,29 @@ def test_a_held_sausage_cannot_pass_into_the_grills_body():
     assert float(s[2] - lay.sausage_radius) >= lay.grill_top - 1e-4
 
 
+def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
+    """Carried low into the bun's side, the sausage stops there (in robosuite it pushed the bun off its
+    plate); brought down from above, it stops on the bun's top, and lies on it when let go."""
+    core = path_core(1, randomize=False)
+    dr = _holding_the_sausage(core)
+    lay = core.world.layout
+    bun = dr.state().obj("bun")[0].clone()
+    side = bun - torch.tensor([lay.bun_half[0] + lay.sausage_radius + 0.05, 0.0, 0.0])
+    dr.go("jaco", side + up(0.08), 1)
+    dr.go("jaco", side, 1)
+    dr.go("jaco", bun, 1, limit=60)  # straight at the side, below the top
+    s = dr.state().obj("sausage")[0]
+    assert float(s[0]) <= float(bun[0]) - lay.bun_half[0] - lay.sausage_radius + 1e-3  # stopped at the side
+    assert torch.equal(dr.state().obj("bun")[0], bun)
+    dr.go("jaco", side + up(0.08), 1)
+    dr.go("jaco", bun + up(0.06), 1)
+    dr.go("jaco", bun, 1, limit=40)  # down onto it
+    s = dr.state().obj("sausage")[0]
+    assert float(s[2] - lay.sausage_radius) >= float(bun[2]) + lay.bun_half[2] - 1e-4
+    dr.go("jaco", s, -1, limit=4)
+    assert core.world_values("jaco")[0, core.world.predicate_keys["jaco"].index("On(sausage, bun)")] > 0
+
+
 def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_grill():
     core = path_core(1, randomize=False)
     core.reset(seed=0)

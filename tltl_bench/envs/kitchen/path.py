@@ -20,7 +20,7 @@ Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
 
 * **Position** follows exactly the model of `KitchenState.predict`:
   ``Δp = damping·dt·v + gain·a[:3]``, ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is exact
-  here, except where a held object meets the grill's body or the counter (below).
+  here, except where a held object meets the grill's body, the bun, the bottle or the counter (below).
   Actions are clamped to [−1, 1] (the same bounds).
 * **Orientation integrates the angular-velocity action** with the same structure,
   ``Δθ = damping·dt·ω + ROT_SCALE·gain·a[3:6]``, ``ω' = Δθ / dt`` (world frame, q' = exp(Δθ) ⊗ q),
@@ -46,16 +46,18 @@ state after the move as in `KitchenWorld.step`.
 Two contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
 README's "Departures from the paper" has the robosuite trials that showed it):
 
-* **A held object cannot pass into the grill's body or below the counter** (`_blocked`): carried at the
-  grill's side below its top, the object stops there (the hand stops horizontally and may still rise);
-  coming down from above, it stops on the hot plate. Only the object in hand is tested, as a box turned
-  with it.
+* **A held object cannot pass into the grill's body, the bun or the ketchup bottle, nor below the
+  counter** (`_blocked`): carried at an obstacle's side below its top, the object stops there (the hand
+  stops horizontally and may still rise); coming down from above, it stops on the top (the hot plate,
+  the bun). Only the object in hand is tested, as a box turned with it, against the obstacles its hand
+  does not carry. (In robosuite a sausage carried low into the bun's side pushed the bun off its plate
+  and jammed the arm there.)
 * **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
   (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
   was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
 
 What the path level leaves out (by design): the other contacts. End effectors pass through the counter,
-the grill and each other, and held objects through the bun, the plates and the robots (the shield's safe
+the grill and each other, and held objects through the plates and the robots (the shield's safe
 box, grill ellipsoid and ``Apart`` barriers are what keeps a policy out of those; without the shield
 nothing stops it), released objects other than a dropped sausage do not tip, roll or bounce, and
 Baxter's idle left arm is not modelled. At reset one seed gives the same layout, homes,
@@ -445,7 +447,7 @@ class PathKitchenWorld(BatchedWorld):
         # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
         carry_over, gain, rot_gain, dt = self._dynamics_constants()
         delta = carry_over * self._stacked("eef_vel", s.eef_vel) + gain * act[..., :3]
-        delta = self._blocked(delta, obj_pos, obj_quat, held, carrying)
+        delta = self._blocked(delta, obj_pos, obj_quat, held, attached, carrying)
         eef_pos = self._stacked("eef_pos", s.eef_pos) + delta
         eef_vel = delta / dt
         dtheta = carry_over * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
@@ -526,11 +528,12 @@ class PathKitchenWorld(BatchedWorld):
         self._stacks[name] = (stacked, views)
         return dict(zip(AGENTS, views))
 
-    def _blocked(self, delta, obj_pos, obj_quat, held, carrying):
-        """`delta` (2, N, 3) with the moves a held object cannot make taken out: it cannot
-        pass into the grill's body (coming from the side, the hand stops horizontally and may still
-        rise; from above, it stops on the hot plate) nor below the counter's top. Only the object in
-        hand is tested (not what a plate carries), as an axis-aligned box turned with the object."""
+    def _blocked(self, delta, obj_pos, obj_quat, held, attached, carrying):
+        """`delta` (2, N, 3) with the moves a held object cannot make taken out: it cannot pass into the
+        grill's body, the bun or the ketchup bottle (coming from the side, the hand stops horizontally
+        and may still rise; from above, the object stops on the top) nor below the counter's top. Only
+        the object in hand is tested (not what a plate carries), as an axis-aligned box turned with the
+        object, against the obstacles its hand does not carry (a bun on Baxter's plate is not one)."""
         lay = self.layout
         out = delta
         for i, a in enumerate(AGENTS):
@@ -539,23 +542,32 @@ class PathKitchenWorld(BatchedWorld):
                 continue
             k = held[a].index_select(0, rows).clamp(min=0)
             m = torch.arange(len(rows))
-            p = obj_pos.index_select(0, rows)[m, k]  # (M, 3)
+            here = obj_pos.index_select(0, rows)  # (M, K, 3)
+            p = here[m, k]  # (M, 3)
             ext = _box_extents(obj_quat.index_select(0, rows)[m, k], self._body_half[k])
             d = delta[i].index_select(0, rows)
-            q = p + d
-            reach = self._grill_body_half + ext[:, :2]
-            inside_now = ((p[:, :2] - self._grill_xy).abs() < reach).all(dim=1) & (
-                p[:, 2] - ext[:, 2] < self._grill_top
-            )
-            over = ((q[:, :2] - self._grill_xy).abs() < reach).all(dim=1)
-            hit = over & (q[:, 2] - ext[:, 2] < self._grill_top) & ~inside_now
-            from_above = p[:, 2] - ext[:, 2] >= self._grill_top - 1e-4
-            dz = torch.where(hit & from_above, self._grill_top + ext[:, 2] - p[:, 2], d[:, 2])
-            dxy = torch.where((hit & ~from_above)[:, None], torch.zeros_like(d[:, :2]), d[:, :2])
-            dz = torch.maximum(dz, lay.table_top + ext[:, 2] - p[:, 2]).where(
-                p[:, 2] - ext[:, 2] >= lay.table_top - 1e-4, dz
+            free = attached[a].index_select(0, rows) == 0  # (M, K)
+            turned = obj_quat.index_select(0, rows)
+            obstacles = [(self._grill_xy, self._grill_body_half, self._grill_top, None)]
+            for j in (_BUN, _KETCHUP):
+                half = _box_extents(turned[:, j], self._body_half[j])
+                obstacles.append((here[:, j, :2], half[:, :2], here[:, j, 2] + half[:, 2], free[:, j]))
+            for centre, half, top, active in obstacles:
+                q = p + d
+                reach = half + ext[:, :2]
+                inside_now = ((p[:, :2] - centre).abs() < reach).all(dim=1) & (p[:, 2] - ext[:, 2] < top)
+                over = ((q[:, :2] - centre).abs() < reach).all(dim=1)
+                hit = over & (q[:, 2] - ext[:, 2] < top) & ~inside_now
+                if active is not None:
+                    hit = hit & active
+                from_above = p[:, 2] - ext[:, 2] >= top - 1e-4
+                dz = torch.where(hit & from_above, top + ext[:, 2] - p[:, 2], d[:, 2])
+                dxy = torch.where((hit & ~from_above)[:, None], torch.zeros_like(d[:, :2]), d[:, :2])
+                d = torch.cat([dxy, dz[:, None]], dim=1)
+            dz = torch.maximum(d[:, 2], lay.table_top + ext[:, 2] - p[:, 2]).where(
+                p[:, 2] - ext[:, 2] >= lay.table_top - 1e-4, d[:, 2]
             )  # the counter (an object already below it, from a snapshot, may move)
-            d = torch.cat([dxy, dz[:, None]], dim=1)
+            d = torch.cat([d[:, :2], dz[:, None]], dim=1)
             if out is delta:
                 out = delta.clone()
             out[i].index_copy_(0, rows, d)
