@@ -240,13 +240,22 @@ def make_cook_serve(
         from tltl_bench.envs.kitchen.path import PathKitchenWorld
 
         world = PathKitchenWorld(
-            keys, num_envs, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, hold_orientation=hold_orientation
+            keys,
+            num_envs,
+            layout,
+            randomize=randomize,
+            ketchup_tilt=ketchup_tilt,
+            hold_orientation=hold_orientation,
         )
     else:
         from tltl_bench.envs.kitchen.world import KitchenWorld
 
         world = KitchenWorld(
-            keys, layout, randomize=randomize, ketchup_tilt=ketchup_tilt, render_size=render_size,
+            keys,
+            layout,
+            randomize=randomize,
+            ketchup_tilt=ketchup_tilt,
+            render_size=render_size,
             hold_orientation=hold_orientation,
         )
     bank = None
