@@ -543,14 +543,14 @@ class PathKitchenWorld(BatchedWorld):
             k = held[a].index_select(0, rows).clamp(min=0)
             m = torch.arange(len(rows))
             here = obj_pos.index_select(0, rows)  # (M, K, 3)
+            quats = obj_quat.index_select(0, rows)  # (M, K, 4)
             p = here[m, k]  # (M, 3)
-            ext = _box_extents(obj_quat.index_select(0, rows)[m, k], self._body_half[k])
+            ext = _box_extents(quats[m, k], self._body_half[k])
             d = delta[i].index_select(0, rows)
             free = attached[a].index_select(0, rows) == 0  # (M, K)
-            turned = obj_quat.index_select(0, rows)
             obstacles = [(self._grill_xy, self._grill_body_half, self._grill_top, None)]
             for j in (_BUN, _KETCHUP):
-                half = _box_extents(turned[:, j], self._body_half[j])
+                half = _box_extents(quats[:, j], self._body_half[j])
                 obstacles.append((here[:, j, :2], half[:, :2], here[:, j, 2] + half[:, 2], free[:, j]))
             for centre, half, top, active in obstacles:
                 q = p + d
