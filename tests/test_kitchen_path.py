@@ -48,9 +48,9 @@ class Driver:
         acts = {}
         for a in AGENTS:
             d = self.world.dynamics[a]
-            carry = d.damping * d.dt * st.eef_vel[a]
+            carry = torch.tensor(d.carry_over) * st.eef_vel[a]
             err = (target - st.eef_pos[a]) if a == agent else torch.zeros(n, 3)
-            v = ((0.7 * err - carry) / d.gain).clamp(-1, 1)
+            v = ((0.7 * err - carry) / torch.tensor(d.gain)).clamp(-1, 1)
             acts[a] = torch.cat([v, torch.zeros(n, 3), torch.full((n, 1), self.grip[a])], dim=1)
         _, _, _, _, info = self.core.step(acts)
         self.steps += 1
@@ -250,6 +250,54 @@ def test_end_effectors_follow_the_shields_model_exactly():
     assert not torch.allclose(q, w._home_quat["jaco"].expand(16, 4))  # ω integrates
 
 
+def test_the_model_is_per_axis_and_a_scalar_constant_applies_to_every_axis(tmp_path):
+    from tltl_bench.envs.kitchen.layout import load_dynamics
+
+    d = load_dynamics()["jaco"]
+    assert len(d.gain) == 3 and len(set(d.gain)) == 3  # robosuite's OSC is not isotropic
+    path = tmp_path / "dynamics.json"
+    path.write_text('{"dt": 0.05, "agents": {"jaco": {"gain": 0.004, "damping": [0.7, 0.6, 0.5]}}}')
+    one = load_dynamics(path)["jaco"]
+    assert one.gain == (0.004,) * 3 and one.carry_over == pytest.approx((0.035, 0.03, 0.025))
+    # a fresh arm (no velocity) moves gain·a along each axis, and the shield's model predicts it
+    core = path_core(2, stages=None)
+    core.reset(seed=0)
+    w = core.world
+    a = torch.tensor([[1.0, 1.0, 1.0, 0, 0, 0, 0], [-0.5, 0.25, 1.0, 0, 0, 0, 0]])
+    before = w.get_state()
+    w.step({"jaco": a, "baxter": torch.zeros(2, 7)})
+    moved = w.get_state().eef_pos["jaco"] - before.eef_pos["jaco"]
+    assert torch.allclose(moved, a[:, :3] * torch.tensor(d.gain), atol=1e-6)
+
+
+def test_gain_noise_draws_each_episodes_gains_and_leaves_the_layout_draws_alone():
+    plain, noisy = path_core(64, stages=None), path_core(64, stages=None, gain_noise=0.25)
+    plain.reset(seed=3)
+    noisy.reset(seed=3)
+    for a in AGENTS:  # the same layout from the same seed
+        assert torch.equal(plain.world.get_state().eef_pos[a], noisy.world.get_state().eef_pos[a])
+    assert torch.equal(plain.world.get_state().obj_pos, noisy.world.get_state().obj_pos)
+    scale = noisy.world._gain_scale
+    assert scale.shape == (2, 64, 3) and float(scale.min()) >= 0.75 and float(scale.max()) <= 1.25
+    assert float(scale.std()) > 0.1  # drawn, per agent, environment and axis
+    act = torch.tensor([[1.0, -1.0, 0.5, 0, 0, 0, 0]]).repeat(64, 1)
+    state = noisy.world.get_state()
+    predicted = noisy.world.predict("jaco", state, act)  # the shield's model is the fitted one
+    noisy.world.step({"jaco": act, "baxter": torch.zeros(64, 7)})
+    moved = noisy.world.get_state().eef_pos["jaco"] - state.eef_pos["jaco"]
+    fitted = predicted.eef_pos["jaco"] - state.eef_pos["jaco"]
+    assert torch.allclose(moved, fitted * scale[0], atol=1e-6)  # float32 positions about 1 m
+    # a partial reset draws new factors for the environments it resets only
+    mask = torch.zeros(64, dtype=torch.bool)
+    mask[:8] = True
+    noisy.world.reset(mask, torch.Generator().manual_seed(1))
+    assert torch.equal(noisy.world._gain_scale[:, 8:], scale[:, 8:])
+    assert not torch.equal(noisy.world._gain_scale[:, :8], scale[:, :8])
+    assert torch.equal(plain.world._gain_scale, torch.ones(2, 64, 3))
+    with pytest.raises(ValueError, match="backend='path'"):
+        make("cook_serve-v0", backend="robosuite", gain_noise=0.25)
+
+
 def test_held_orientation_ignores_the_angular_velocity_action():
     core = path_core(4, hold_orientation=True, stages=None)
     core.reset(seed=0)
@@ -323,7 +371,7 @@ def test_a_sausage_dropped_from_high_rolls_across_its_axis():
     assert int(st.held["jaco"][0]) == -1
     after = st.obj("sausage")[0]
     moved = after - before
-    hand = 3 * d.gain * 0.2  # about how far the hand carried it while the fingers opened
+    hand = 3 * d.gain[0] * 0.2  # about how far the hand carried it while the fingers opened
     assert float(moved[0]) > ROLL and float(moved[0]) < ROLL + 2 * hand + 0.01
     assert abs(float(moved[1])) < 0.01  # the roll is across the axis (x); y is the hand's drift
 

@@ -65,6 +65,14 @@ the path level, where the policies learn, does not model."""
 KITCHEN = {"tighten": TIGHTEN, "hold_orientation": True, **OBSERVATION}
 """What every kitchen environment of the benchmark has on, in training and in evaluation."""
 
+GAIN_NOISE = 0.25
+"""In training (not in evaluation), each path-kitchen episode draws each arm's end-effector gains, per
+axis, from ±25 % about the fitted model (``gain_noise``). robosuite's OSC moves an arm further per unit
+action along some axes and in some configurations than the fitted model does (Baxter carrying the plate:
+28 % further along y than along x); a policy trained against one exact model stops where that model
+would have stopped, overshoots in robosuite and does not come back (a departure from the paper, with its
+measured effect in the README)."""
+
 TASKS: dict[str, BenchTask] = {
     "nav2d": BenchTask(
         "nav2d",
@@ -88,7 +96,7 @@ TASKS: dict[str, BenchTask] = {
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
-        options={"backend": "path", "horizon": 200, **KITCHEN},
+        options={"backend": "path", "horizon": 200, "gain_noise": GAIN_NOISE, **KITCHEN},
         evals=(
             EvalSpec("path", "cook_serve-v0", {"backend": "path", **KITCHEN}, partner="expert"),
             EvalSpec(

@@ -2,11 +2,13 @@
 
 The CBF shield predicts each agent's next end-effector position with the linear model of the paper's
 Eq. 15, ``p_{t+1} = p_t + damping·dt·v_t + gain·a_t`` (v_t the end-effector velocity, a_t ∈ [-1, 1]³ the
-linear-velocity action, dt the control period). This script drives both robots with random
-piecewise-constant actions and fits ``gain`` and ``damping`` per robot by least squares, then reports the
-residual. Run it after changing a controller's gains (``config/*_osc_pose.json``)::
+linear-velocity action, dt the control period), per axis: robosuite's OSC moves both arms about 25 %
+further per unit action along y than along x, and Jaco about 45 % further along z. This script drives
+both robots with random piecewise-constant actions, pulled towards targets drawn over the part of the
+workspace the tasks use, and fits ``gain`` and ``damping`` per robot and axis by least squares, then
+reports the residual. Run it after changing a controller's gains (``config/*_osc_pose.json``)::
 
-    .venv/bin/python -m tltl_bench.envs.kitchen.calibrate --steps 400
+    .venv/bin/python -m tltl_bench.envs.kitchen.calibrate --steps 2000 --write
 """
 
 from __future__ import annotations
@@ -21,9 +23,16 @@ from tltl_bench.envs.kitchen.layout import AGENTS
 
 OUT = Path(__file__).resolve().parent / "config" / "dynamics.json"
 
+REACH = np.array([0.15, 0.2, 0.12])
+"""Half-widths (m) of the box about each home that the pull targets are drawn from."""
 
-def fit(steps: int = 400, hold: int = 8, seed: int = 0) -> dict:
-    """Fit (gain, damping) per agent from `steps` random steps; returns the dynamics config."""
+
+def fit(steps: int = 2000, hold: int = 8, seed: int = 0, retarget: int = 64) -> dict:
+    """Fit (gain, damping) per agent and axis from `steps` random steps; returns the dynamics config.
+
+    Every `hold` steps each arm gets a new random action plus a pull towards its current target, a
+    point drawn every `retarget` steps in `REACH` about its home (the target's z never below home's
+    less 12 cm, above the counter)."""
     from tltl_bench.envs.kitchen.scene import KitchenScene
 
     scene = KitchenScene()
@@ -32,12 +41,15 @@ def fit(steps: int = 400, hold: int = 8, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     rows: dict[str, list] = {a: [] for a in AGENTS}
     home = scene.home
+    target = dict(home)
     for t in range(steps):
+        if t % retarget == 0:
+            target = {a: home[a] + rng.uniform(-1, 1, 3) * REACH for a in AGENTS}
         if t % hold == 0:
             cmd = {}
             for a in AGENTS:
-                # random directions, pulled back towards home so the arms stay in their workspace
-                pull = np.clip((home[a] - scene.read()[f"{a}_pos"]) / 0.15, -1, 1)
+                # random directions, pulled towards the target so the arms sweep their workspace
+                pull = np.clip((target[a] - scene.read()[f"{a}_pos"]) / 0.15, -1, 1)
                 cmd[a] = np.r_[np.clip(rng.uniform(-1, 1, 3) + 0.6 * pull, -1, 1), np.zeros(3), -1.0]
         before = scene.read()
         scene.step(scene.action_vector(cmd))
@@ -46,28 +58,31 @@ def fit(steps: int = 400, hold: int = 8, seed: int = 0) -> dict:
             rows[a].append((after[f"{a}_pos"] - before[f"{a}_pos"], before[f"{a}_vel"] * dt, cmd[a][:3]))
     out = {"dt": dt, "agents": {}}
     for a in AGENTS:
-        d = np.array([r[0] for r in rows[a]]).ravel()
-        x = np.stack(
-            [np.array([r[2] for r in rows[a]]).ravel(), np.array([r[1] for r in rows[a]]).ravel()], 1
-        )
-        (gain, damping), *_ = np.linalg.lstsq(x, d, rcond=None)
-        resid = d - x @ np.array([gain, damping])
-        plain = (d * x[:, 0]).sum() / (x[:, 0] ** 2).sum()
+        d = np.array([r[0] for r in rows[a]])  # (T, 3) displacements
+        v = np.array([r[1] for r in rows[a]])  # (T, 3) velocity·dt before the step
+        u = np.array([r[2] for r in rows[a]])  # (T, 3) actions
+        fits = []
+        for k in range(3):
+            x = np.stack([u[:, k], v[:, k]], 1)
+            (gain, damping), *_ = np.linalg.lstsq(x, d[:, k], rcond=None)
+            fits.append((gain, damping, d[:, k] - x @ np.array([gain, damping])))
+        # the one-step error of the whole model, as a distance (what the shield's margin must absorb)
+        err = np.linalg.norm(np.stack([f[2] for f in fits], 1), axis=1)
         out["agents"][a] = {
-            "gain": round(float(gain), 5),
-            "damping": round(float(damping), 4),
-            "rms_error_m": round(float(np.sqrt((resid**2).mean())), 5),
-            "max_error_m": round(float(np.abs(resid).max()), 5),
-            "gain_without_velocity": round(float(plain), 5),
-            "rms_error_without_velocity_m": round(float(np.sqrt(((d - plain * x[:, 0]) ** 2).mean())), 5),
+            "gain": [round(float(f[0]), 6) for f in fits],
+            "damping": [round(float(f[1]), 4) for f in fits],
+            "rms_error_m": round(float(np.sqrt((err**2).mean())), 5),
+            "p99_error_m": round(float(np.quantile(err, 0.99)), 5),
+            "max_error_m": round(float(err.max()), 5),
         }
+    out["fit"] = {"steps": steps, "hold": hold, "retarget": retarget, "seed": seed, "reach_m": REACH.tolist()}
     scene.close()
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write", action="store_true", help=f"write {OUT.name}")
     args = parser.parse_args(argv)

@@ -140,6 +140,12 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         would drag the grip site sideways, by 8.6 cm in 8 steps of a 0.7 command about x, and the path
         level does not model that). No kitchen task needs a rotation unless ``ketchup_tilt`` > 0 (an
         error with this option). The benchmark's kitchen holds the orientation (see the README).
+    gain_noise (float, 0.0): path backend only: at each reset every environment multiplies each
+        agent's end-effector gain, per axis, by a factor drawn from U[1 − r, 1 + r] (the shield and the
+        goal features keep the fitted model). robosuite's OSC does not move an arm as far per unit action
+        everywhere in its workspace, nor equally along every axis; a policy trained against one fixed
+        model learns to stop where that model stops, and overshoots in robosuite. The benchmark's
+        kitchen trains with r = 0.25 and evaluates with 0 (see the README).
     stages ("expert" | None, "expert"): where mid-task starts come from. ``"expert"``: a bank of world
         snapshots recorded by the expert stage by stage (`tltl_bench.envs.kitchen.bank`: recorded on
         first use, a few seconds on the path backend and about a minute on robosuite, then cached on
@@ -208,8 +214,14 @@ def make_cook_serve(
     stages: str | None = "expert",
     tighten: float = 0.0,
     hold_orientation: bool = False,
+    gain_noise: float = 0.0,
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
+    if gain_noise and backend != "path":
+        raise ValueError(
+            f"cook_serve-v0: gain_noise={gain_noise} draws the path level's end-effector gains; the "
+            f"{backend} backend has its own dynamics (use backend='path')"
+        )
     if hold_orientation and ketchup_tilt > 0:
         raise ValueError(
             f"cook_serve-v0: ketchup_tilt={ketchup_tilt} needs the bottle tilted, and hold_orientation=True "
@@ -246,6 +258,7 @@ def make_cook_serve(
             randomize=randomize,
             ketchup_tilt=ketchup_tilt,
             hold_orientation=hold_orientation,
+            gain_noise=gain_noise,
         )
     else:
         from tltl_bench.envs.kitchen.world import KitchenWorld

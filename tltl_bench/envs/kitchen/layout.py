@@ -130,14 +130,38 @@ OBS_BOUND = 3.0
 
 @dataclass(frozen=True)
 class Dynamics:
-    """The shield's linear end-effector model of one agent (fitted by `calibrate.py`)."""
+    """The shield's linear end-effector model of one agent (fitted by `calibrate.py`), per axis x, y, z:
+    ``Δp = damping·dt·v + gain·a[:3]`` elementwise. robosuite's OSC is not isotropic (fitted here, both
+    arms move about 25 % further per unit action along y than along x, and Jaco about 45 % further
+    along z), so one scalar gain per arm would send the path level's hands where robosuite's do not go.
+    """
 
-    gain: float
-    damping: float
+    gain: tuple[float, float, float]
+    damping: tuple[float, float, float]
     dt: float
+
+    @property
+    def carry_over(self) -> tuple[float, float, float]:
+        """damping·dt per axis (in double precision: the factor the models multiply the velocity by)."""
+        return tuple(d * self.dt for d in self.damping)
+
+    @property
+    def rotation_gain(self) -> float:
+        """The position gain the orientation model scales (`path.ROT_SCALE`): the mean over the axes."""
+        return sum(self.gain) / 3.0
+
+
+def _per_axis(value: float | list[float]) -> tuple[float, float, float]:
+    v = [float(value)] * 3 if isinstance(value, (int, float)) else [float(x) for x in value]
+    if len(v) != 3:
+        raise ValueError(f"a dynamics constant is one number or three (x, y, z), got {value!r}")
+    return (v[0], v[1], v[2])
 
 
 def load_dynamics(path: Path = CONFIG / "dynamics.json") -> dict[str, Dynamics]:
-    """Each agent's fitted model, from ``config/dynamics.json``."""
+    """Each agent's fitted model, from ``config/dynamics.json`` (a scalar constant applies to all axes)."""
     data = json.loads(path.read_text())
-    return {a: Dynamics(v["gain"], v["damping"], data["dt"]) for a, v in data["agents"].items()}
+    return {
+        a: Dynamics(_per_axis(v["gain"]), _per_axis(v["damping"]), float(data["dt"]))
+        for a, v in data["agents"].items()
+    }

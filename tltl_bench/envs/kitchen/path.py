@@ -19,12 +19,13 @@ models would still step one by one and simulate contacts that this level abstrac
 Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
 
 * **Position** follows exactly the model of `KitchenState.predict`:
-  ``Δp = damping·dt·v + gain·a[:3]``, ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is exact
-  here, except where a held object meets the grill's body, the bun, the bottle or the counter (below).
+  ``Δp = damping·dt·v + gain·a[:3]`` (per axis), ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is
+  exact here, except where a held object meets the grill's body, the bun, the bottle or the counter
+  (below), and under ``gain_noise`` (each episode's gains drawn about the fitted ones, for training).
   Actions are clamped to [−1, 1] (the same bounds).
 * **Orientation integrates the angular-velocity action** with the same structure,
-  ``Δθ = damping·dt·ω + ROT_SCALE·gain·a[3:6]``, ``ω' = Δθ / dt`` (world frame, q' = exp(Δθ) ⊗ q),
-  ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits (0.5 rad / 5 cm per step). Not
+  ``Δθ = d̄·dt·ω + ROT_SCALE·ḡ·a[3:6]`` (d̄, ḡ the means of the axes' constants), ``ω' = Δθ / dt``
+  (world frame, q' = exp(Δθ) ⊗ q), ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits (0.5 rad / 5 cm per step). Not
   calibrated against robosuite (orientation is in no predicate except the bottle's neck and tilt).
   With ``hold_orientation`` the angular-velocity action is ignored and the gripper keeps its
   orientation (the robosuite world holds it there with a feedback command; see `KitchenWorld`).
@@ -191,6 +192,11 @@ class PathKitchenWorld(BatchedWorld):
         ketchup_tilt: the bottle must be tilted at least this much (radians) for ketchup to flow.
         hold_orientation: ignore the angular-velocity action (dimensions 3–5): the grippers keep their
             orientation.
+        gain_noise: r ≥ 0. At each reset every environment draws, per agent and axis, a factor from
+            U[1 − r, 1 + r] that its end-effector gain is multiplied by until the next reset (drawn
+            after the layout, so the layout draws are unchanged). The shield, the goal features and
+            the expert keep the fitted model (`predict`), as they do in robosuite, whose response to
+            an action varies with the arm's configuration by more than a fitted model can follow.
     """
 
     def __init__(
@@ -202,7 +208,11 @@ class PathKitchenWorld(BatchedWorld):
         randomize: bool = True,
         ketchup_tilt: float = 0.0,
         hold_orientation: bool = False,
+        gain_noise: float = 0.0,
     ) -> None:
+        if not 0.0 <= gain_noise < 1.0:
+            raise ValueError(f"gain_noise must be in [0, 1), got {gain_noise}")
+        self.gain_noise = float(gain_noise)
         self.layout = lay = layout or Layout()
         self.randomize = bool(randomize)
         self.ketchup_tilt = float(ketchup_tilt)
@@ -268,6 +278,7 @@ class PathKitchenWorld(BatchedWorld):
         self._customer_spot = torch.zeros(n, 2, dtype=torch.float32)
         self._switch_target = torch.zeros(n)
         self._ang_vel = {a: torch.zeros(n, 3) for a in AGENTS}
+        self._gain_scale = torch.ones(len(AGENTS), n, 3)  # see `gain_noise`
         self._state = self._initial(n)
         self.reset(torch.ones(n, dtype=torch.bool), None)
         self.obs_dim = {a: int(self.observe(a).shape[1]) for a in AGENTS}
@@ -390,6 +401,12 @@ class PathKitchenWorld(BatchedWorld):
         self._customer_spot = put(self._customer_spot, spot.to(torch.float32))
         self._switch_target = put(self._switch_target, torch.zeros(m))
         self._ang_vel = {a: put(self._ang_vel[a], torch.zeros(m, 3)) for a in AGENTS}
+        if self.gain_noise > 0:  # (2, N, 3): after the layout's draws, so those stay the same
+            r = self.gain_noise
+            u = torch.rand(len(AGENTS), m, 3, generator=generator, dtype=torch.float64)
+            scale = self._gain_scale.clone()
+            scale[:, idx] = (1.0 - r + 2.0 * r * u).to(torch.float32)
+            self._gain_scale = scale
 
     # -- step ----------------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, torch.Tensor]) -> None:
@@ -445,12 +462,14 @@ class PathKitchenWorld(BatchedWorld):
                 held[a] = held[a].masked_fill(opening[i], -1)
             carrying[a] = carry
         # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
-        carry_over, gain, rot_gain, dt = self._dynamics_constants()
+        carry_over, gain, rot_carry, rot_gain, dt = self._dynamics_constants()
+        if self.gain_noise > 0:
+            gain = gain * self._gain_scale
         delta = carry_over * self._stacked("eef_vel", s.eef_vel) + gain * act[..., :3]
         delta = self._blocked(delta, obj_pos, obj_quat, held, attached, carrying)
         eef_pos = self._stacked("eef_pos", s.eef_pos) + delta
         eef_vel = delta / dt
-        dtheta = carry_over * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
+        dtheta = rot_carry * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
         ang_vel = dtheta / dt
         rot = _rotation_quat(dtheta)  # (4, 2, N) components
         eef_quat = _unit_quats(_quat_mul(rot, _components(self._stacked("eef_quat", s.eef_quat))))
@@ -495,18 +514,19 @@ class PathKitchenWorld(BatchedWorld):
         self._state = replace(new, cook_time=cook, ketchup_time=ketchup, hotdog_ready=ready)
 
     def _dynamics_constants(self) -> tuple[torch.Tensor, ...]:
-        """(2, 1, 1) per agent: damping·dt, gain, ROT_SCALE·gain and dt, for the two agents' model as one
-        pass. float32, as the scalars of the per-agent formulas become in the multiply, so the results
-        are those formulas' to the bit; remade if `dynamics` changes."""
+        """Per agent, for the two agents' model as one pass: (2, 1, 3) damping·dt and gain per axis,
+        (2, 1, 1) the orientation's damping·dt and ROT_SCALE·gain (means over the axes) and dt. float32, as `KitchenState.predict` makes them, so the results
+        are its formulas' to the bit; remade if `dynamics` changes."""
         ds = [self.dynamics[a] for a in AGENTS]
         key = tuple((d.damping, d.dt, d.gain) for d in ds)
         if self._constants_key != key:
-            col = lambda v: torch.tensor(v, dtype=torch.float32).view(-1, 1, 1)  # noqa: E731
+            rows = lambda v: torch.tensor(v, dtype=torch.float32).view(len(ds), 1, -1)  # noqa: E731
             self._constants = (
-                col([d.damping * d.dt for d in ds]),
-                col([d.gain for d in ds]),
-                col([ROT_SCALE * d.gain for d in ds]),
-                col([d.dt for d in ds]),
+                rows([d.carry_over for d in ds]),
+                rows([d.gain for d in ds]),
+                rows([sum(d.carry_over) / 3.0 for d in ds]),
+                rows([ROT_SCALE * d.rotation_gain for d in ds]),
+                rows([d.dt for d in ds]),
             )
             self._constants_key = key
         return self._constants

@@ -7,9 +7,10 @@ later a fast batched "path" backend): the predicates (`predicates.py`) and the s
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
+import numpy as np
 import torch
 
 from tltl_bench.envs.kitchen.layout import OBJECTS
@@ -93,16 +94,24 @@ class KitchenState:
         return _Rows(self, index)
 
     def predict(
-        self, agent: str, action: torch.Tensor, gain: float, damping: float, dt: float, gripper_rate: float
+        self,
+        agent: str,
+        action: torch.Tensor,
+        gain: float | Sequence[float],
+        damping: float | Sequence[float],
+        dt: float,
+        gripper_rate: float,
     ) -> KitchenState:
         """The state after `action` under the linear end-effector model (paper Eq. 15).
 
         ``p' = p + damping·dt·v + gain·a[:3]`` (the carried-over velocity is the W1 part, the commanded
-        displacement the W2 part), ``g' = clip(g + gripper_rate·a[6], 0, 1)``; objects attached to the
-        agent's gripper move with it. Everything else is held constant (the other agent is not predicted).
-        Differentiable in `action`.
+        displacement the W2 part; `gain` and `damping` one number or one per axis x, y, z),
+        ``g' = clip(g + gripper_rate·a[6], 0, 1)``; objects attached to the agent's gripper move with it.
+        Everything else is held constant (the other agent is not predicted). Differentiable in `action`.
         """
-        delta = damping * dt * self.eef_vel[agent] + gain * action[:, :3]
+        carry = torch.as_tensor(np.multiply(damping, dt), dtype=action.dtype)  # damping·dt in double first
+        gain = torch.as_tensor(gain, dtype=action.dtype)
+        delta = carry * self.eef_vel[agent] + gain * action[:, :3]
         raw = self.gripper[agent] + gripper_rate * action[:, 6]
         grip = torch.clamp(raw, 0.0, 1.0)
         free = ((raw > 0.0) & (raw < 1.0)).to(action.dtype)
@@ -170,7 +179,7 @@ class Prediction:
     """How `KitchenState.predict` made a state: from `base` under `action` (for exact fast gradients).
 
     The predicted state depends on the action only through z = (Δp, g'), the agent's end-effector
-    displacement (which attached objects share) and its new gripper state, with ∂Δp/∂a_v = gain·I and
+    displacement (which attached objects share) and its new gripper state, with ∂Δp/∂a_v = diag(gain) and
     ∂g'/∂a_g = `grip_slope` (zero where the gripper is clamped at 0 or 1). See
     `predicates.linearised`.
     """
@@ -178,5 +187,5 @@ class Prediction:
     agent: str
     base: KitchenState
     action: torch.Tensor
-    gain: float
+    gain: torch.Tensor  # () or (3,): per axis
     grip_slope: torch.Tensor
