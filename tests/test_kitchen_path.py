@@ -423,6 +423,39 @@ def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
     assert core.world_values("jaco")[0, core.world.predicate_keys["jaco"].index("On(sausage, bun)")] > 0
 
 
+def test_a_held_plate_does_not_slide_on_the_counter_until_it_is_lifted():
+    core = path_core(1, randomize=False, stages=None)
+    core.reset(seed=0)
+    w, lay = core.world, core.world.layout
+    d = w.dynamics["baxter"]
+
+    def go(target, grip, steps=40):  # the world alone: Baxter may not touch the plate in its task yet
+        for _ in range(steps):
+            st = w.get_state()
+            carry = torch.tensor(d.carry_over) * st.eef_vel["baxter"]
+            v = ((0.7 * (target - st.eef_pos["baxter"]) - carry) / torch.tensor(d.gain)).clamp(-1, 1)
+            act = torch.cat([v, torch.zeros(1, 3), torch.full((1, 1), grip)], dim=1)
+            w.step({"baxter": act, "jaco": torch.zeros(1, 7)})
+
+    rim = w.get_state().obj("red")[0] + w.library.red_rim
+    go(rim + up(0.05), -1)
+    go(rim, -1)
+    go(rim, 1, steps=8)  # grasped: the plate (with the bun) rests on the counter
+    assert int(w.get_state().held["baxter"][0]) == OBJECTS.index("red")
+    plate, hand = w.get_state().obj("red")[0].clone(), w.get_state().eef_pos["baxter"][0].clone()
+    bun = w.get_state().obj("bun")[0].clone()
+    go(hand + torch.tensor([0.1, 0.1, 0.0]), 1)  # sideways, along the counter: held fast
+    assert torch.equal(w.get_state().obj("red")[0], plate)
+    go(hand + up(0.005), 1)  # lifted by less than SLIDE_LIFT: still held fast sideways
+    go(hand + torch.tensor([0.1, 0.1, 0.005]), 1)
+    assert torch.equal(w.get_state().obj("red")[0, :2], plate[:2])
+    go(hand + up(0.02), 1)  # lifted clear, it moves
+    go(hand + torch.tensor([0.1, 0.1, 0.02]), 1)
+    moved = w.get_state().obj("red")[0] - plate
+    assert torch.allclose(moved, torch.tensor([0.1, 0.1, 0.02]), atol=2e-3)
+    assert torch.allclose(w.get_state().obj("bun")[0] - bun, moved, atol=1e-5)  # the plate carries the bun
+
+
 def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_grill():
     core = path_core(1, randomize=False)
     core.reset(seed=0)

@@ -94,9 +94,10 @@ do not reach the red plate before a hot dog is ready and a customer is present.
 The shield's model
 ------------------
 The CBF shield predicts each agent's next state with the paper's linear end-effector model (Eq. 15):
-``p' = p + damping·dt·v + gain·a_v`` (v the end-effector velocity; ``gain``, ``damping`` fitted to the
-robosuite controllers by ``calibrate.py``, stored in ``config/dynamics.json``: rms error 0.7 mm per
-step, at most about 5 mm), ``g' = clip(g + 0.25·a_g, 0, 1)``; held objects move with the gripper.
+``p' = p + damping·dt·v + gain·a_v`` per axis (v the end-effector velocity; ``gain``, ``damping`` fitted
+to the robosuite controllers by ``calibrate.py`` over the tasks' workspace, stored in
+``config/dynamics.json``: one-step error 1.2–1.5 mm rms, 99 % within 4.5 mm, at most 11 mm),
+``g' = clip(g + 0.25·a_g, 0, 1)``; held objects move with the gripper.
 Orientation is not predicted (the angular velocity is not shielded). Because the model is not exact,
 the shield keeps every barrier above a margin of 1 cm rather than 0 (``shield_options={"margin": ...}``
 changes it): pushed at full speed into the safe box's faces, the grill and the other robot for 200

@@ -44,7 +44,7 @@ centre (the knob) stays put. Cooking and ketchup timers, the hot-dog detector (l
 (the green plate appears at the spot drawn at reset on the drawn step) follow rules 5–8, evaluated on the
 state after the move as in `KitchenWorld.step`.
 
-Two contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
+Three contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
 README's "Departures from the paper" has the robosuite trials that showed it):
 
 * **A held object cannot pass into the grill's body, the bun or the ketchup bottle, nor below the
@@ -53,6 +53,9 @@ README's "Departures from the paper" has the robosuite trials that showed it):
   the bun). Only the object in hand is tested, as a box turned with it, against the obstacles its hand
   does not carry. (In robosuite a sausage carried low into the bun's side pushed the bun off its plate
   and jammed the arm there.)
+* **A held object does not slide on the counter** (`_blocked`): with its bottom less than
+  `SLIDE_LIFT` (1 cm) above the counter's top, the hand moves it up or down only. (In robosuite Baxter,
+  dragging the red plate along the counter with small commands, moved it 3 cm in 120 steps.)
 * **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
   (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
   was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
@@ -64,7 +67,7 @@ nothing stops it), released objects other than a dropped sausage do not tip, rol
 Baxter's idle left arm is not modelled. At reset one seed gives the same layout, homes,
 poses, customer and observations as the robosuite kitchen (to float32 rounding; see
 ``tests/test_kitchen_path.py``); from there the end effectors follow the fitted model exactly rather
-than robosuite's OSC (0.7 mm rms, ≤ 5.5 mm one-step error, ``config/dynamics.json``).
+than robosuite's OSC (1.2–1.5 mm rms, 99 % within 4.5 mm one-step error, ``config/dynamics.json``).
 """
 
 from __future__ import annotations
@@ -123,6 +126,10 @@ DROP_LIMIT = 0.015
 """A sausage let go with its bottom more than this (metres) above the surface below it rolls (`ROLL`)."""
 ROLL = 0.08
 """How far a dropped sausage rolls across its axis before it comes to rest (metres)."""
+
+SLIDE_LIFT = 0.01
+"""A held object whose bottom is less than this (metres) above the counter's top does not slide on it:
+the hand moves it horizontally only once it has lifted it this far (`_blocked`)."""
 GRILL_BODY_HALF = (0.10, 0.12)
 """Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
 _PLATES = (_RED, _BLUE, _GREEN)
@@ -551,7 +558,8 @@ class PathKitchenWorld(BatchedWorld):
     def _blocked(self, delta, obj_pos, obj_quat, held, attached, carrying):
         """`delta` (2, N, 3) with the moves a held object cannot make taken out: it cannot pass into the
         grill's body, the bun or the ketchup bottle (coming from the side, the hand stops horizontally
-        and may still rise; from above, the object stops on the top) nor below the counter's top. Only
+        and may still rise; from above, the object stops on the top) nor below the counter's top, and it
+        does not slide on the counter (less than `SLIDE_LIFT` above it, it moves only up or down). Only
         the object in hand is tested (not what a plate carries), as an axis-aligned box turned with the
         object, against the obstacles its hand does not carry (a bun on Baxter's plate is not one)."""
         lay = self.layout
@@ -584,10 +592,14 @@ class PathKitchenWorld(BatchedWorld):
                 dz = torch.where(hit & from_above, top + ext[:, 2] - p[:, 2], d[:, 2])
                 dxy = torch.where((hit & ~from_above)[:, None], torch.zeros_like(d[:, :2]), d[:, :2])
                 d = torch.cat([dxy, dz[:, None]], dim=1)
+            bottom = p[:, 2] - ext[:, 2]
             dz = torch.maximum(d[:, 2], lay.table_top + ext[:, 2] - p[:, 2]).where(
-                p[:, 2] - ext[:, 2] >= lay.table_top - 1e-4, d[:, 2]
+                bottom >= lay.table_top - 1e-4, d[:, 2]
             )  # the counter (an object already below it, from a snapshot, may move)
-            d = torch.cat([d[:, :2], dz[:, None]], dim=1)
+            # friction: an object on the counter is lifted before it moves sideways
+            sliding = (bottom < lay.table_top + SLIDE_LIFT) & (bottom >= lay.table_top - 1e-4)
+            dxy = d[:, :2].masked_fill(sliding[:, None], 0.0)
+            d = torch.cat([dxy, dz[:, None]], dim=1)
             if out is delta:
                 out = delta.clone()
             out[i].index_copy_(0, rows, d)
