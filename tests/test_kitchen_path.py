@@ -426,7 +426,7 @@ def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
 def test_a_held_plate_does_not_slide_on_the_counter_until_it_is_lifted():
     core = path_core(1, randomize=False, stages=None)
     core.reset(seed=0)
-    w, lay = core.world, core.world.layout
+    w = core.world
     d = w.dynamics["baxter"]
 
     def go(target, grip, steps=40):  # the world alone: Baxter may not touch the plate in its task yet
