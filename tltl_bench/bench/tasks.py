@@ -68,8 +68,8 @@ KITCHEN = {"tighten": TIGHTEN, "hold_orientation": True, **OBSERVATION}
 GAIN_NOISE = 0.25
 """In training (not in evaluation), each path-kitchen episode draws each arm's end-effector gains, per
 axis, from ±25 % about the fitted model (``gain_noise``). robosuite's OSC moves an arm further per unit
-action along some axes and in some configurations than the fitted model does (Baxter carrying the plate:
-28 % further along y than along x); a policy trained against one exact model stops where that model
+action along some axes and in some configurations than the fitted model does (Baxter carrying the plate, traced:
+28 % further along y than the earlier scalar model); a policy trained against one exact model stops where that model
 would have stopped, overshoots in robosuite and does not come back (a departure from the paper, with its
 measured effect in the README)."""
 

@@ -2,8 +2,8 @@
 
 The CBF shield predicts each agent's next end-effector position with the linear model of the paper's
 Eq. 15, ``p_{t+1} = p_t + damping·dt·v_t + gain·a_t`` (v_t the end-effector velocity, a_t ∈ [-1, 1]³ the
-linear-velocity action, dt the control period), per axis: robosuite's OSC moves both arms about 25 %
-further per unit action along y than along x, and Jaco about 45 % further along z. This script drives
+linear-velocity action, dt the control period), per axis: robosuite's OSC is not isotropic (at steady speed, over the tasks' workspace, Jaco moves 20 %
+further per unit action along y than along x and 34 % further along z; Baxter 7 % and 9 %). This script drives
 both robots with random piecewise-constant actions, pulled towards targets drawn over the part of the
 workspace the tasks use, and fits ``gain`` and ``damping`` per robot and axis by least squares, then
 reports the residual. Run it after changing a controller's gains (``config/*_osc_pose.json``)::

@@ -131,9 +131,9 @@ OBS_BOUND = 3.0
 @dataclass(frozen=True)
 class Dynamics:
     """The shield's linear end-effector model of one agent (fitted by `calibrate.py`), per axis x, y, z:
-    ``Δp = damping·dt·v + gain·a[:3]`` elementwise. robosuite's OSC is not isotropic (fitted here, both
-    arms move about 25 % further per unit action along y than along x, and Jaco about 45 % further
-    along z), so one scalar gain per arm would send the path level's hands where robosuite's do not go.
+    ``Δp = damping·dt·v + gain·a[:3]`` elementwise. robosuite's OSC is not isotropic (at steady speed,
+    as fitted: Jaco moves 20 % further per unit action along y than along x and 34 % further along z;
+    Baxter 7 % and 9 %), so one scalar gain per arm would send the path level's hands where robosuite's do not go.
     """
 
     gain: tuple[float, float, float]
@@ -144,6 +144,11 @@ class Dynamics:
     def carry_over(self) -> tuple[float, float, float]:
         """damping·dt per axis (in double precision: the factor the models multiply the velocity by)."""
         return tuple(d * self.dt for d in self.damping)
+
+    @property
+    def rotation_carry_over(self) -> float:
+        """The orientation model's damping·dt: the mean over the axes."""
+        return sum(self.carry_over) / 3.0
 
     @property
     def rotation_gain(self) -> float:

@@ -25,7 +25,8 @@ Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
   Actions are clamped to [−1, 1] (the same bounds).
 * **Orientation integrates the angular-velocity action** with the same structure,
   ``Δθ = d̄·dt·ω + ROT_SCALE·ḡ·a[3:6]`` (d̄, ḡ the means of the axes' constants), ``ω' = Δθ / dt``
-  (world frame, q' = exp(Δθ) ⊗ q), ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits (0.5 rad / 5 cm per step). Not
+  (world frame, q' = exp(Δθ) ⊗ q), ``ROT_SCALE`` = 10 rad/m, the ratio of robosuite's OSC limits
+  (0.5 rad / 5 cm per step). Not
   calibrated against robosuite (orientation is in no predicate except the bottle's neck and tilt).
   With ``hold_orientation`` the angular-velocity action is ignored and the gripper keeps its
   orientation (the robosuite world holds it there with a feedback command; see `KitchenWorld`).
@@ -522,8 +523,9 @@ class PathKitchenWorld(BatchedWorld):
 
     def _dynamics_constants(self) -> tuple[torch.Tensor, ...]:
         """Per agent, for the two agents' model as one pass: (2, 1, 3) damping·dt and gain per axis,
-        (2, 1, 1) the orientation's damping·dt and ROT_SCALE·gain (means over the axes) and dt. float32, as `KitchenState.predict` makes them, so the results
-        are its formulas' to the bit; remade if `dynamics` changes."""
+        (2, 1, 1) the orientation's damping·dt and ROT_SCALE·gain (means over the axes) and dt.
+        float32, as `KitchenState.predict` makes them, so the results are its formulas' to the bit;
+        remade if `dynamics` changes."""
         ds = [self.dynamics[a] for a in AGENTS]
         key = tuple((d.damping, d.dt, d.gain) for d in ds)
         if self._constants_key != key:
@@ -531,7 +533,7 @@ class PathKitchenWorld(BatchedWorld):
             self._constants = (
                 rows([d.carry_over for d in ds]),
                 rows([d.gain for d in ds]),
-                rows([sum(d.carry_over) / 3.0 for d in ds]),
+                rows([d.rotation_carry_over for d in ds]),
                 rows([ROT_SCALE * d.rotation_gain for d in ds]),
                 rows([d.dt for d in ds]),
             )
