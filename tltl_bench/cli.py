@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -180,7 +181,8 @@ def cmd_run(args) -> int:
     torch.set_num_threads(args.threads)
     try:
         suite = get_suite(args.suite)
-        run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames)
+        run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames,
+                  eval_workers=args.eval_workers)  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
     if not args.no_leaderboard:
@@ -421,6 +423,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=2,
         help="torch threads (default 2: the large batches of the default methods gain from both cores)",
+    )
+    p.add_argument(
+        "--eval-workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        metavar="K",
+        help="processes for the evaluations that run one world at a time, robosuite's (default: one per "
+        "core; the results do not depend on it)",
     )
     p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
     p.set_defaults(func=cmd_run)

@@ -62,6 +62,7 @@ def evaluate(
     seed: int = 10_000,
     batch: int | None = None,
     partner: str | None = None,
+    workers: int = 1,
     _alone: str | None = None,
 ) -> dict[str, AgentEvaluation]:
     """Run `trials` episodes of at most `steps` steps and score every agent.
@@ -79,6 +80,10 @@ def evaluate(
             its own trials with the other agents played by the environment's scripted expert
             (`tltl_bench.algos.demos.EXPERTS`), so that one agent's score does not hang on another's
             (Baxter can serve only once Jaco has cooked).
+        workers: with ``batch`` < ``trials``, run the batches in this many processes at once (the
+            robosuite kitchen steps one world on one core). Each process builds its own environment and
+            runs whole batches from their own seeds, so the results are those of one process; `policy`
+            must then pickle (a trained policy's ``act`` does).
     """
     if partner not in (None, "expert"):
         raise ValueError(f"partner must be None or 'expert', got {partner!r}")
@@ -95,54 +100,132 @@ def evaluate(
         if close is not None:
             close()
         if len(agents) > 1:
+            if workers > 1 and batch is not None and batch < trials:  # every agent's trials in one pool
+                jobs = [(a, s, limit) for a in agents for s, limit in _batches(trials, batch, seed)]
+                options = _options(env_options, batch, steps)
+                runs = _in_workers(policy, env_id, options, steps, jobs, workers)
+                return {a: _score([r[a] for (b, _, _), r in zip(jobs, runs) if b == a]) for a in agents}
             out = {}
             for agent in agents:
                 res = evaluate(policy, env_id, env_options, trials=trials, steps=steps, seed=seed,
-                               batch=batch, partner=None, _alone=agent)  # fmt: skip
+                               batch=batch, partner=None, workers=workers, _alone=agent)  # fmt: skip
                 out[agent] = res[agent]
             return out
+    batch = trials if batch is None else max(1, min(int(batch), trials))
+    options = _options(env_options, batch, steps)
+    if workers > 1 and batch < trials:
+        jobs = [(_alone, s, limit) for s, limit in _batches(trials, batch, seed)]
+        runs = _in_workers(policy, env_id, options, steps, jobs, workers)
+        agents = tuple(runs[0])
+    else:
+        core, policy = _core_and_policy(env_id, options, policy, _alone)
+        agents = core.agents
+        runs = []
+        try:
+            if batch == trials:
+                runs.append(_episodes(core, policy, steps, seed))
+            else:
+                from tqdm import tqdm
+
+                batches = _batches(trials, batch, seed)
+                for s, limit in tqdm(
+                    batches, desc=f"  evaluate {env_id}", unit="trial", leave=False, disable=None
+                ):
+                    runs.append(_episodes(core, policy, steps, s, limit=limit))
+        finally:
+            _close(core)
+    return {a: _score([r[a] for r in runs]) for a in agents}
+
+
+def _options(env_options: Mapping[str, object] | None, batch: int, steps: int) -> dict:
+    return {**dict(env_options or {}), "num_envs": batch, "batched": True, "horizon": steps}
+
+
+def _batches(trials: int, batch: int, seed: int) -> list[tuple[int, int]]:
+    """(seed, trials) of each batch: batch k·`batch` is reset with ``seed + k·batch``."""
+    return [(seed + k, min(batch, trials - k)) for k in range(0, trials, batch)]
+
+
+def _score(stats: list[dict]) -> AgentEvaluation:
+    """One agent's `AgentEvaluation` from the `_episodes` counters of its batches."""
+    return AgentEvaluation(
+        trials=sum(len(x["rhos"]) for x in stats),
+        successes=sum(sum(r > 0 for r in x["rhos"]) for x in stats),
+        robustness=[r for x in stats for r in x["rhos"]],
+        accepted=sum(x["accepted"] for x in stats),
+        violations=sum(x["violations"] for x in stats),
+        min_cbf=min(x["min_cbf"] for x in stats),
+        shield_interventions=sum(x["interventions"] for x in stats),
+        shield_fallbacks=sum(x["fallbacks"] for x in stats),
+        steps=[n for x in stats for n in x["steps"]],
+    )
+
+
+def _core_and_policy(env_id: str, options: Mapping[str, object], policy: Policy, alone: str | None):
+    """The evaluation's environment, and the policy that plays it: `policy` for every agent, or for
+    `alone` only with the scripted expert playing everyone else."""
     from tltl_bench.envs import make
 
-    batch = trials if batch is None else max(1, min(int(batch), trials))
-    options = {**dict(env_options or {}), "num_envs": batch, "batched": True, "horizon": steps}
     core = make(env_id, **options)
-    if _alone is not None:  # `_alone` runs `policy`, the expert plays everyone else
-        from tltl_bench.algos.demos import EXPERTS
+    if alone is None:
+        return core, policy
+    from tltl_bench.algos.demos import EXPERTS
 
-        expert = EXPERTS[env_id]()[0](core)
-        own = policy
+    expert = EXPERTS[env_id]()[0](core)
 
-        def policy(agent, obs):
-            return own(agent, obs) if agent == _alone else expert.act(agent)
+    def play(agent, obs):
+        return policy(agent, obs) if agent == alone else expert.act(agent)
 
-    runs = []
+    return core, play
+
+
+def _close(core) -> None:
+    close = getattr(core.world, "close", None)
+    if close is not None:
+        close()
+
+
+_WORKER: dict = {}  # in an evaluation worker process: its environments and policies, by `alone`
+
+
+def _worker_init(policy: Policy, env_id: str, options: dict) -> None:
+    torch.set_num_threads(1)  # one world per core
+    _WORKER.update(policy=policy, env_id=env_id, options=options, cores={})
+
+
+def _worker_batch(alone: str | None, steps: int, seed: int, limit: int) -> dict:
+    cores = _WORKER["cores"]
+    if alone not in cores:
+        cores[alone] = _core_and_policy(_WORKER["env_id"], _WORKER["options"], _WORKER["policy"], alone)
+    core, policy = cores[alone]
+    return _episodes(core, policy, steps, seed, limit=limit)
+
+
+def _in_workers(policy: Policy, env_id: str, options: Mapping[str, object], steps: int,
+                jobs: list[tuple[str | None, int, int]], workers: int) -> list[dict]:  # fmt: skip
+    """`_episodes` of each job ``(alone, seed, limit)`` (see `evaluate`), in `workers` spawned
+    processes; the results in the jobs' order."""
+    import multiprocessing
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
     try:
-        if batch == trials:
-            runs.append(_episodes(core, policy, steps, seed))
-        else:
-            from tqdm import tqdm
-
-            starts = range(0, trials, batch)
-            for k in tqdm(starts, desc=f"  evaluate {env_id}", unit="trial", leave=False, disable=None):
-                runs.append(_episodes(core, policy, steps, seed + k, limit=min(batch, trials - k)))
-    finally:
-        close = getattr(core.world, "close", None)
-        if close is not None:
-            close()
-    results = {}
-    for a in core.agents:
-        stats = [r[a] for r in runs]
-        results[a] = AgentEvaluation(
-            trials=trials,
-            successes=sum(sum(r > 0 for r in x["rhos"]) for x in stats),
-            robustness=[r for x in stats for r in x["rhos"]],
-            accepted=sum(x["accepted"] for x in stats),
-            violations=sum(x["violations"] for x in stats),
-            min_cbf=min(x["min_cbf"] for x in stats),
-            shield_interventions=sum(x["interventions"] for x in stats),
-            shield_fallbacks=sum(x["fallbacks"] for x in stats),
-            steps=[n for x in stats for n in x["steps"]],
-        )
+        pickle.dumps(policy)
+    except Exception as exc:  # a lambda or a closure
+        raise ValueError(f"evaluating in {workers} processes needs a policy that pickles: {exc}") from None
+    context = multiprocessing.get_context("spawn")  # no fork of a process that holds torch threads
+    workers = min(workers, len(jobs))
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                             initargs=(policy, env_id, dict(options))) as pool:  # fmt: skip
+        futures = [pool.submit(_worker_batch, alone, steps, s, limit) for alone, s, limit in jobs]
+        results = []
+        with tqdm(total=len(futures), desc=f"  evaluate {env_id} ({workers} processes)", unit="trial",
+                  leave=False, disable=None) as bar:  # fmt: skip
+            for fut in futures:  # in order; the bar advances as each finishes
+                results.append(fut.result())
+                bar.update(1)
     return results
 
 

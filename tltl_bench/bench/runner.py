@@ -96,9 +96,10 @@ def check_method_tasks(method) -> None:
 
 def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
             command: str = "", progress: Callable[[dict], None] | None = None,
-            evals: Iterable[str] | None = None) -> dict:  # fmt: skip
+            evals: Iterable[str] | None = None, eval_workers: int = 1) -> dict:  # fmt: skip
     """Train, evaluate and record one (task, method, seed); resume or skip as the record says. `evals`
-    keeps only the task's evaluations of those labels."""
+    keeps only the task's evaluations of those labels; `eval_workers` processes run the evaluations
+    that simulate one world at a time (`evaluate`'s ``workers``)."""
     from tltl_bench.algos.config import load_method
 
     task = get_task(task_name)
@@ -124,7 +125,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             return record
         result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
                                checkpoint_path=str(checkpoint))  # fmt: skip
-        _evaluations(result.act, missing, task, method, seed, record, rec_path)
+        _evaluations(result.act, missing, task, method, seed, record, rec_path, eval_workers)
         return record
     if record is None or record.get("config") != config:
         record = new_record(task_name, method_name, seed, config, command)
@@ -168,14 +169,14 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
                             "wall_time": result.wall_time}, result.act)  # fmt: skip
     record["train_seconds"] = time.perf_counter() - t0
-    _evaluations(result.act, specs, task, method, seed, record, rec_path)
+    _evaluations(result.act, specs, task, method, seed, record, rec_path, eval_workers)
     record["status"] = "done"
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     write_json_atomic(rec_path, record)
     return record
 
 
-def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path) -> None:
+def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path, workers: int = 1) -> None:
     """Evaluate policy `act` in each of `specs` into ``record["evaluation"]``, writing the record after
     each: a run killed in its evaluations (the robosuite ones take minutes each) keeps those it finished,
     and its resumption makes only the rest (an entry counts if its label and options are the spec's)."""
@@ -194,6 +195,7 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
             seed=10_000 + seed,
             batch=ev.batch,
             partner=ev.partner,
+            workers=workers,
         )
         out[:] = [e for e in out if e.get("label") != ev.label]  # a stale entry of another configuration
         out.append({"label": ev.label, "env": ev.env_id, "options": options,
@@ -210,6 +212,7 @@ def run_suite(
     seeds: Iterable[int] | None = None,
     frames: int | None = None,
     show_progress: bool = True,
+    eval_workers: int = 1,
 ) -> list[dict]:
     """Run every (task, method, seed) of a suite (optionally narrowed), with a progress bar."""
     from tqdm import tqdm
@@ -239,7 +242,7 @@ def run_suite(
 
         budget = frames if frames is not None else suite.frames.get(task_name)
         rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
-                      evals=suite.evals)  # fmt: skip
+                      evals=suite.evals, eval_workers=eval_workers)  # fmt: skip
         inner.close()
         records.append(rec)
         summary = ", ".join(
