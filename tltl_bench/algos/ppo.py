@@ -249,14 +249,7 @@ def fit_obs_norm(env: SpecTorchEnv, agent: str, steps: int) -> tuple[torch.Tenso
 
 def steps_to_acceptance(compiled) -> torch.Tensor:
     """(Q,) the fewest FSPA edges from each state to an accepting state (inf for the trap)."""
-    dist = torch.where(compiled.accepting, 0.0, torch.inf)
-    src, dst = compiled.edge_src, compiled.edge_dst
-    for _ in range(compiled.num_states):  # Bellman–Ford over unit-length edges
-        relaxed = dist.clone().scatter_reduce(0, src, dist[dst] + 1, reduce="amin")
-        if torch.equal(relaxed, dist):
-            break
-        dist = relaxed
-    return dist
+    return compiled.steps_to_acceptance()
 
 
 def progress_shaping(data: TensorDictBase, agent: str, dist: torch.Tensor, bonus: float) -> torch.Tensor:

@@ -4,6 +4,9 @@ The paper's protocol: each final policy runs 30 trials of 400 steps with randomi
 a trial succeeds iff the robustness of its trajectory s_0..s_T against the agent's task specification is
 positive. That is the TLTL robustness of the recorded predicate values, not only FSPA acceptance. An
 agent's trajectory ends where its episode ends (acceptance, the trap, or the last step).
+
+Success is all or nothing; each trial also records how far it got (`tltl_bench.rl.runtime.TaskProgress`):
+the task automaton's stages it passed from the task's start, and the first step it entered each state.
 """
 
 from __future__ import annotations
@@ -32,10 +35,18 @@ class AgentEvaluation:
     shield_interventions: int
     shield_fallbacks: int
     steps: list[int] = field(default_factory=list)
+    progress: list[float] = field(default_factory=list)
+    stage: list[int] = field(default_factory=list)
+    stages: int = 0
+    entered: list[dict[int, int]] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float:
         return self.successes / self.trials if self.trials else 0.0
+
+    @property
+    def mean_progress(self) -> float:
+        return float(np.mean(self.progress)) if self.progress else 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -49,6 +60,11 @@ class AgentEvaluation:
             "shield_interventions": self.shield_interventions,
             "shield_fallbacks": self.shield_fallbacks,
             "steps": self.steps,
+            "progress": self.progress,
+            "mean_progress": self.mean_progress,
+            "stage": self.stage,
+            "stages": self.stages,
+            "entered": [{str(q): t for q, t in e.items()} for e in self.entered],
         }
 
 
@@ -158,6 +174,10 @@ def _score(stats: list[dict]) -> AgentEvaluation:
         shield_interventions=sum(x["interventions"] for x in stats),
         shield_fallbacks=sum(x["fallbacks"] for x in stats),
         steps=[n for x in stats for n in x["steps"]],
+        progress=[p for x in stats for p in x["progress"].progress],
+        stage=[k for x in stats for k in x["progress"].stage],
+        stages=stats[0]["progress"].stages if stats else 0,
+        entered=[e for x in stats for e in x["progress"].entered],
     )
 
 
@@ -268,5 +288,6 @@ def _episodes(core, policy: Policy, steps: int, seed: int, limit: int | None = N
     for a in agents:
         values = torch.stack(traces[a], dim=1)[:limit]  # (limit, T + 1, P)
         stats[a]["rhos"] = core.runtimes[a].trajectory_robustness(values, length[a][:limit])
+        stats[a]["progress"] = core.runtimes[a].task_progress(values, length[a][:limit])
         stats[a]["steps"] = [int(x) for x in length[a][:limit]]
     return stats

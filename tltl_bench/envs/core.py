@@ -262,7 +262,10 @@ class SpecCore:
 
     def _less_margin(self, agent: str, values: torch.Tensor) -> torch.Tensor:
         m = self._margin[agent]
-        return values if m is None else values - m
+        if m is None:
+            return values
+        # values a world computes by column when read (the shield reads its barriers' columns) stay so
+        return values.less_margin(m) if hasattr(values, "less_margin") else values - m
 
     def world_values(self, agent: str) -> torch.Tensor:
         """(N, P) the world's own predicate values at the current state (`values` without the
@@ -299,12 +302,14 @@ class SpecCore:
         parts.append(self.runtimes[agent].one_hot(self.q[agent]))
         return torch.cat(parts, dim=1)
 
-    def _linearize(self, agent: str, state: object, action: torch.Tensor):
+    def _linearize(self, agent: str, state: object, action: torch.Tensor, values: bool = True):
         """(N, P) predicate values at the state predicted under `action` and their (N, P, A) action
-        Jacobian: the world's own `linearize` where it has one, else autograd through `predict`."""
+        Jacobian: the world's own `linearize` where it has one, else autograd through `predict`. With
+        `values` False the world's own pass may leave the values uncomputed (the Jacobian is what
+        `goal` reads): the first item is then None."""
         if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
-            values, jac = self.world.linearize(agent, state, action)
-            return self._less_margin(agent, values), jac
+            vals, jac = self.world.linearize(agent, state, action)
+            return (self._less_margin(agent, vals) if values else None), jac
         return linearize(
             lambda s: self.predicates(agent, s),
             lambda s, u: self.world.predict(agent, s, u),
@@ -356,7 +361,7 @@ class SpecCore:
         valid = torch.isfinite(least)
         picked, picked_sign = cols.gather(1, pos), sign.gather(1, pos)
         task, lookup = self._goal_columns[agent], self._goal_lookup[agent]
-        _, jac = self._linearize(agent, state, torch.zeros(n, k_dim))
+        _, jac = self._linearize(agent, state, torch.zeros(n, k_dim), values=False)
         jac_task = jac.rows(torch.arange(n), task) if hasattr(jac, "rows") else jac.index_select(1, task)
         grad = jac_task.gather(1, lookup[picked][:, :, None].expand(n, k, k_dim)) * picked_sign[:, :, None]
         feats = torch.cat([least.clamp(-GOAL_BOUND, GOAL_BOUND)[:, :, None], grad], dim=2)

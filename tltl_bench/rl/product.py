@@ -257,6 +257,18 @@ class CompiledFSPA:
         return torch.where(sign != 0, lit, torch.full_like(lit, RHO_MAX))
 
     # -- the product MDP ---------------------------------------------------------------------------------
+    def steps_to_acceptance(self) -> torch.Tensor:
+        """(Q,) the fewest edges from each state to an accepting state (inf where none is reachable: the
+        trap)."""
+        dist = torch.where(self.accepting, 0.0, torch.inf)
+        src, dst = self.edge_src, self.edge_dst
+        for _ in range(self.num_states):  # Bellman–Ford over unit-length edges
+            relaxed = dist.clone().scatter_reduce(0, src, dist[dst] + 1, reduce="amin")
+            if torch.equal(relaxed, dist):
+                break
+            dist = relaxed
+        return dist
+
     def initial(self, n: int) -> torch.Tensor:
         """(n,) the initial FSPA state."""
         return torch.full((n,), self.fspa.initial, dtype=torch.long, device=self.device)

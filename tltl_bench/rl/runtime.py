@@ -19,6 +19,30 @@ from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
 
 
 @dataclass
+class TaskProgress:
+    """How far trajectories got through the task's automaton from the task's start.
+
+    The automaton is the task's own (no knowledge base: the same for every method, as success is),
+    run on the trajectory's predicate values from its initial state. A trajectory's *stage* is the
+    number of edges it gained towards acceptance at its deepest (the state nearest to acceptance it
+    reached, in `CompiledFSPA.steps_to_acceptance`; the trap does not count), its *progress* that over
+    the initial state's distance, `stages` (1.0 for an accepted trajectory).
+
+    Attributes:
+        progress: per trajectory, in [0, 1].
+        stage: per trajectory, the edges gained.
+        stages: the initial state's distance to acceptance.
+        entered: per trajectory, each automaton state it entered and the first step t at which it was in
+            it (after reading s_0 … s_t).
+    """
+
+    progress: list[float]
+    stage: list[int]
+    stages: int
+    entered: list[dict[int, int]]
+
+
+@dataclass
 class StepResult(DeferredFields):
     """One batched step of an agent's product MDP.
 
@@ -77,6 +101,7 @@ class AgentRuntime:
         self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device, task=task)
         self.shielded = shield is not None
         self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
+        self._task_compiled: CompiledFSPA | None = None  # the task's own automaton (`task_progress`)
 
     @property
     def num_states(self) -> int:
@@ -111,6 +136,34 @@ class AgentRuntime:
             cbf_values=h,
             cbf_min=cbf_min,
         )
+
+    def task_progress(self, values: torch.Tensor, lengths) -> TaskProgress:
+        """The `TaskProgress` of each trajectory: `values` and `lengths` as in `trajectory_robustness`."""
+        if self._task_compiled is None:
+            task_only = build_fspa(self.spec.task, None)
+            self._task_compiled = CompiledFSPA(task_only, predicates=self.compiled.predicates)
+        c = self._task_compiled
+        dist = c.steps_to_acceptance()
+        n, steps = values.shape[0], values.shape[1]
+        lengths = torch.as_tensor(lengths, dtype=torch.long).reshape(n)
+        q = c.initial(n)
+        total = int(dist[c.fspa.initial])
+        best = torch.full((n,), float(total))
+        first = torch.full((n, c.num_states), -1, dtype=torch.long)
+        rows = torch.arange(n)
+        for t in range(min(steps, int(lengths.max()) + 1) if n else 0):
+            live = lengths >= t
+            q = torch.where(live, c.step(q, values[:, t].to(c.dtype))[0], q)
+            new = live & (first[rows, q] < 0)
+            first[rows[new], q[new]] = t
+            d = dist[q]
+            best = torch.where(live & torch.isfinite(d), torch.minimum(best, d), best)
+        stage = (total - best).to(torch.long)
+        progress = stage.float() / total if total > 0 else torch.ones(n)
+        entered = [
+            {int(k): int(first[i, k]) for k in torch.nonzero(first[i] >= 0).flatten()} for i in range(n)
+        ]
+        return TaskProgress(progress.tolist(), stage.tolist(), total, entered)
 
     def trajectory_robustness(self, values: torch.Tensor, lengths) -> list[float]:
         """The TLTL robustness of each trajectory against the agent's task (the benchmark's success

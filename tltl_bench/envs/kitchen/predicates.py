@@ -338,6 +338,17 @@ class LazyValues(_Deferred):
         """(N, len(cols)) the values of predicate columns `cols`, a plain tensor."""
         return self._full.index_select(1, cols) if self._full is not None else self._compute(cols)
 
+    def less_margin(self, margin: torch.Tensor) -> LazyValues:
+        """These values less `margin` (P,), still computed by column when read (the same numbers as
+        ``values - margin``, entry by entry)."""
+
+        def compute(cols: torch.Tensor | None) -> torch.Tensor:
+            if cols is None:
+                return self.materialize() - margin
+            return self.columns(cols) - margin.index_select(0, cols)
+
+        return LazyValues(self.shape, self.dtype, compute)
+
 
 def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, P) predicate values at a predicted state and (N, P, A) their derivatives by the action.
