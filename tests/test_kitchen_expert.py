@@ -242,6 +242,7 @@ needs_path = pytest.mark.skipif(not _path_backend_available(), reason="the path 
 def test_expert_episodes_on_the_path_backend_complete_both_tasks():
     r = run_expert("cook_serve-v0", episodes=8, backend="path", seed=1)
     assert r["successes"] == {"jaco": 8, "baxter": 8} and r["traps"] == {"jaco": 0, "baxter": 0}
+    assert r["progress"] == {"jaco": [1.0] * 8, "baxter": [1.0] * 8}  # every stage of both tasks
 
 
 @needs_path

@@ -446,13 +446,14 @@ def test_a_held_plate_does_not_slide_on_the_counter_until_it_is_lifted():
     bun = w.get_state().obj("bun")[0].clone()
     go(hand + torch.tensor([0.1, 0.1, 0.0]), 1)  # sideways, along the counter: held fast
     assert torch.equal(w.get_state().obj("red")[0], plate)
-    go(hand + up(0.005), 1)  # lifted by less than SLIDE_LIFT: still held fast sideways
-    go(hand + torch.tensor([0.1, 0.1, 0.005]), 1)
+    go(hand + up(0.003), 1)  # lifted by less than SLIDE_LIFT: still held fast sideways
+    go(hand + torch.tensor([0.1, 0.1, 0.003]), 1)
     assert torch.equal(w.get_state().obj("red")[0, :2], plate[:2])
-    go(hand + up(0.02), 1)  # lifted clear, it moves
-    go(hand + torch.tensor([0.1, 0.1, 0.02]), 1)
+    # lifted past SLIDE_LIFT, still within the height where the tightened On(red, serve) holds: it moves
+    go(hand + up(0.008), 1)
+    go(hand + torch.tensor([0.1, 0.1, 0.008]), 1)
     moved = w.get_state().obj("red")[0] - plate
-    assert torch.allclose(moved, torch.tensor([0.1, 0.1, 0.02]), atol=2e-3)
+    assert torch.allclose(moved, torch.tensor([0.1, 0.1, 0.008]), atol=2e-3)
     assert torch.allclose(w.get_state().obj("bun")[0] - bun, moved, atol=1e-5)  # the plate carries the bun
 
 

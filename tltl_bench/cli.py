@@ -194,9 +194,12 @@ def cmd_leaderboard(args) -> int:
     """Build results/leaderboard.{md,csv} and the comparison figures from the run records."""
     from tltl_bench.bench.leaderboard import write_leaderboard
 
-    rows = write_leaderboard(args.runs, args.out)
+    runs = args.runs if isinstance(args.runs, list) else [args.runs or "runs"]
+    rows = write_leaderboard(runs, args.out)
     if not rows:
-        print(f"no finished runs under {args.runs}: `tltl-bench run --suite quick` makes some")
+        print(
+            f"no finished runs under {', '.join(map(str, runs))}: `tltl-bench run --suite quick` makes some"
+        )
         return 0
     if not args.quiet:
         print((Path(args.out) / "leaderboard.md").read_text())
@@ -213,7 +216,8 @@ def cmd_bench(args) -> int:
     for i, name in enumerate(names):
         last = i == len(names) - 1
         ns = argparse.Namespace(suite=name, runs=args.runs, out=args.out, task=None, method=None, seed=None,
-                                frames=None, threads=args.threads, no_leaderboard=not last)  # fmt: skip
+                                frames=None, threads=args.threads, no_leaderboard=not last,
+                                eval_workers=os.cpu_count() or 1)  # fmt: skip
         status = cmd_run(ns)
         if status:
             return status
@@ -436,10 +440,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("leaderboard", help="build leaderboard tables and figures from run records")
-    p.add_argument("--runs", default="runs")
+    p.add_argument("--runs", action="append", metavar="DIR",
+                   help="a runs directory (repeatable: one table from all of them; default: runs)")  # fmt: skip
     p.add_argument("--out", default="results")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_leaderboard)
+    p.set_defaults(func=cmd_leaderboard, runs=None)
 
     p = sub.add_parser(
         "bench",

@@ -170,6 +170,49 @@ def success_bars(rows: list[dict], out: str | Path) -> None:
     plt.close(fig)
 
 
+def stage_survival(records: list[dict], out: str | Path) -> bool:
+    """Per (evaluation, agent) of one task, the share of trials that passed at least k of the task
+    automaton's stages, for every k, one line per method (all seeds' trials together): a survival curve
+    over the task's stages. Returns False if no record has trial progress."""
+    panels: dict[tuple[str, str], dict[str, list[int]]] = {}
+    total: dict[tuple[str, str], int] = {}
+    for rec in records:
+        for ev in rec.get("evaluation", []):
+            for agent, res in ev["agents"].items():
+                if not res.get("stage"):
+                    continue
+                key = (ev["label"], agent)
+                panels.setdefault(key, {}).setdefault(rec["method"], []).extend(res["stage"])
+                total[key] = max(total.get(key, 0), int(res["stages"]))
+    if not panels:
+        return False
+    plt = _plt()
+    keys = sorted(panels)
+    cols = min(4, len(keys))
+    rows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.4 * rows), squeeze=False)
+    methods = sorted({m for per in panels.values() for m in per})
+    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    for ax, key in zip(axes.flat, keys):
+        ks = np.arange(total[key] + 1)
+        for method, stages in sorted(panels[key].items()):
+            reached = np.asarray(stages)
+            share = [(reached >= k).mean() for k in ks]
+            ax.step(ks, share, where="post", color=colours[method], lw=1.6,
+                    label=f"{method} ({len(reached)} trials)")  # fmt: skip
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("stages passed (of the task automaton's edges to acceptance)")
+        ax.set_ylabel("share of trials")
+        ax.set_title(f"{records[0]['task']} / {key[1]} ({key[0]})", fontsize=10)
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(keys) :]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def cbf_over_training(records: list[dict], out: str | Path) -> None:
     """Smallest CBF value seen per training iteration against training time (paper Fig. 4A/B)."""
     plt = _plt()

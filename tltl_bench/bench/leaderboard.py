@@ -4,6 +4,11 @@
 ci_high`` (success as a fraction in [0, 1]). The 95% interval is over seeds (Student's t on the per-seed
 success rates); with a single seed it is the Wilson score interval of that seed's trials, and says so in
 the `interval` column.
+
+Beside success, how far the trials got (`tltl_bench.rl.runtime.TaskProgress`): ``progress_mean`` and
+``progress_std`` over seeds of each seed's mean progress, its 95% t interval (``progress_ci_low``,
+``progress_ci_high``; over the trials with a single seed), and the median over every trial of the stage
+reached, ``stage_median`` of ``stages``. They are empty for records made before trials recorded it.
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ from tltl_bench.bench.records import load_records
 
 COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
-           "shield_interventions", "commit", "machine"]  # fmt: skip
+           "shield_interventions", "progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
+           "stage_median", "stages", "commit", "machine"]  # fmt: skip
 
 # Two-sided 95% Student t quantiles for 1..30 degrees of freedom (no scipy needed at run time).
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -44,6 +50,27 @@ def wilson(successes: int, trials: int, z: float = 1.959964) -> tuple[float, flo
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _progress(items: list[tuple[dict, dict]]) -> dict:
+    """The progress columns of one row from its (record, agent result) pairs ("" without progress)."""
+    empty = dict.fromkeys(("progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
+                           "stage_median", "stages"), "")  # fmt: skip
+    per_seed = [res["progress"] for _, res in items if res.get("progress")]
+    if len(per_seed) != len(items):
+        return empty
+    means = [float(np.mean(p)) for p in per_seed]
+    sample = means if len(means) >= 2 else per_seed[0]
+    lo, hi = t_interval(sample) if len(sample) >= 2 else (means[0], means[0])
+    stages = [k for _, res in items for k in res["stage"]]
+    return {
+        "progress_mean": round(float(np.mean(means)), 4),
+        "progress_std": round(float(np.std(means, ddof=1)) if len(means) >= 2 else 0.0, 4),
+        "progress_ci_low": round(lo, 4),
+        "progress_ci_high": round(hi, 4),
+        "stage_median": float(np.median(stages)),
+        "stages": max(res["stages"] for _, res in items),
+    }
 
 
 def rows_from_records(records: list[dict]) -> list[dict]:
@@ -84,15 +111,18 @@ def rows_from_records(records: list[dict]) -> list[dict]:
             "min_cbf": round(min(mins), 5) if mins else "",
             "violations": sum(res.get("violations", 0) for _, res in items),
             "shield_interventions": sum(res.get("shield_interventions", 0) for _, res in items),
+            **_progress(items),
             "commit": ",".join(sorted({str(r.get("commit")) for r in recs})),
             "machine": ",".join(sorted({f"{r['machine'].get('machine')}×{r['machine'].get('cpus')}" for r in recs})),
         })  # fmt: skip
     return rows
 
 
-def write_leaderboard(runs: str | Path, out: str | Path, command: str | None = None) -> list[dict]:
-    """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`."""
-    records = load_records(runs)
+def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | None = None) -> list[dict]:
+    """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`
+    (a directory, or a list of them: one table from all)."""
+    dirs = runs if isinstance(runs, (list, tuple)) else [runs]
+    records = [rec for d in dirs for rec in load_records(d)]
     rows = rows_from_records(records)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,10 +132,12 @@ def write_leaderboard(runs: str | Path, out: str | Path, command: str | None = N
         writer.writerows(rows)
     (out / "leaderboard.md").write_text(markdown(rows, records, command))
     if records:
-        from tltl_bench.bench.figures import cbf_over_training, probe_heatmap, success_bars
+        from tltl_bench.bench.figures import cbf_over_training, probe_heatmap, stage_survival, success_bars
 
         success_bars(rows, out / "success.png")
         cbf_over_training(records, out / "min_cbf.png")
+        for task in sorted({r["task"] for r in records}):
+            stage_survival([r for r in records if r["task"] == task], out / f"stages_{task}.png")
         for rec in records:  # the probing heat maps of the first seed of each probed method
             first = min(
                 r["seed"] for r in records if (r["task"], r["method"]) == (rec["task"], rec["method"])
@@ -121,16 +153,23 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None) 
         return "\n".join([*lines, "No finished runs yet: `tltl-bench run --suite quick` makes some.", ""])
     lines += [
         "Success = the trajectory's TLTL robustness against the agent's task is > 0, over the evaluation "
-        "trials; mean ± std and a 95% interval over seeds.",
+        "trials; mean ± std and a 95% interval over seeds. Progress = the share of the task automaton's "
+        "stages a trial passed from the task's start (mean ± std over seeds); median stage = over every "
+        "trial, of the task's stages.",
         "",
-        "| task | eval | agent | method | seeds | success | 95% interval | min CBF | violations | frames | train min |",
-        "|---|---|---|---|---:|---:|---|---:|---:|---:|---:|",
+        "| task | eval | agent | method | seeds | success | 95% interval | progress | median stage "
+        "| min CBF | violations | frames | train min |",
+        "|---|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        progress, stage = "", ""
+        if r["progress_mean"] != "":
+            progress = f"{r['progress_mean']:.0%} ± {r['progress_std']:.0%}"
+            stage = f"{r['stage_median']:g} / {r['stages']}"
         lines.append(
             f"| {r['task']} | {r['eval']} | {r['agent']} | {r['method']} | {r['seeds']} | "
             f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
-            f"| {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
+            f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
     commits = sorted({str(r.get("commit")) for r in records})
     machines = sorted({f"{r['machine'].get('system')} {r['machine'].get('machine')}, {r['machine'].get('cpus')} CPUs"

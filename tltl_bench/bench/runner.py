@@ -117,8 +117,9 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         config["evals"] = [ev.label for ev in specs]
     record = read_json(rec_path) if rec_path.exists() else None
     if record is not None and record.get("status") == "done":
-        # A finished run; evaluations the task has gained since are made from its checkpoint.
-        have = {ev.get("label") for ev in record.get("evaluation", [])}
+        # A finished run; evaluations the task has gained since (or made before trials recorded their
+        # progress) are made from its checkpoint.
+        have = {ev.get("label") for ev in record.get("evaluation", []) if _has_progress(ev)}
         missing = [ev for ev in specs if ev.label not in have]
         checkpoint = run_dir / "checkpoint.pt"
         if not missing or record.get("config") != config or not checkpoint.exists():
@@ -176,15 +177,21 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     return record
 
 
+def _has_progress(entry: dict) -> bool:
+    """An evaluation entry whose trials recorded their progress (`evaluate`); older entries are re-made."""
+    return all("progress" in res for res in entry.get("agents", {}).values())
+
+
 def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path, workers: int = 1) -> None:
     """Evaluate policy `act` in each of `specs` into ``record["evaluation"]``, writing the record after
     each: a run killed in its evaluations (the robosuite ones take minutes each) keeps those it finished,
-    and its resumption makes only the rest (an entry counts if its label and options are the spec's)."""
+    and its resumption makes only the rest (an entry counts if its label and options are the spec's and
+    its trials recorded their progress)."""
     out = record["evaluation"] = list(record.get("evaluation") or [])  # a new record has {}
     for ev in specs:
         options = {**ev.options, **method.env_options()}
         as_saved = json.loads(json.dumps(options, default=_jsonable))  # tuples become lists, as in the file
-        if any(e.get("label") == ev.label and e.get("options") == as_saved for e in out):
+        if any(e.get("label") == ev.label and e.get("options") == as_saved and _has_progress(e) for e in out):
             continue
         results = evaluate(
             act,

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from tltl_bench.automata import build_fspa
+from tltl_bench.logic.kb import KnowledgeBase
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.product import Actionable, CompiledFSPA, RewardInfo
 from tltl_bench.rl.qp import DeferredFields
@@ -22,8 +23,10 @@ from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
 class TaskProgress:
     """How far trajectories got through the task's automaton from the task's start.
 
-    The automaton is the task's own (no knowledge base: the same for every method, as success is),
-    run on the trajectory's predicate values from its initial state. A trajectory's *stage* is the
+    The automaton is the task's with the knowledge base's facts and without its rules (the same for
+    every method, as success is: a fact holds in every world, and without them a task can finish several
+    stages on one edge, e.g. three regions visited in one step), run on the trajectory's predicate
+    values from its initial state. A trajectory's *stage* is the
     number of edges it gained towards acceptance at its deepest (the state nearest to acceptance it
     reached, in `CompiledFSPA.steps_to_acceptance`; the trap does not count), its *progress* that over
     the initial state's distance, `stages` (1.0 for an accepted trajectory).
@@ -101,7 +104,7 @@ class AgentRuntime:
         self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device, task=task)
         self.shielded = shield is not None
         self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
-        self._task_compiled: CompiledFSPA | None = None  # the task's own automaton (`task_progress`)
+        self._task_compiled: CompiledFSPA | None = None  # task ∧ facts (`task_progress`)
 
     @property
     def num_states(self) -> int:
@@ -140,7 +143,9 @@ class AgentRuntime:
     def task_progress(self, values: torch.Tensor, lengths) -> TaskProgress:
         """The `TaskProgress` of each trajectory: `values` and `lengths` as in `trajectory_robustness`."""
         if self._task_compiled is None:
-            task_only = build_fspa(self.spec.task, None)
+            kb = self.spec.knowledge
+            facts = KnowledgeBase(facts=kb.facts) if kb is not None and kb.facts else None
+            task_only = build_fspa(self.spec.task, facts)
             self._task_compiled = CompiledFSPA(task_only, predicates=self.compiled.predicates)
         c = self._task_compiled
         dist = c.steps_to_acceptance()

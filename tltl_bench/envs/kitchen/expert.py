@@ -311,7 +311,8 @@ def run_expert(
 
     Returns:
         ``{"successes": {agent: int}, "traps": {agent: int}, "accepted": {agent: int}, "episodes": int,
-        "robustness": {agent: [float]}, "steps": [int]}``.
+        "robustness": {agent: [float]}, "progress": {agent: [float]}, "steps": [int]}`` (progress: the
+        share of the task automaton's stages each episode passed, `AgentRuntime.task_progress`).
     """
     from tltl_bench.envs import make
 
@@ -332,6 +333,7 @@ def run_expert(
         "traps": dict.fromkeys(agents, 0),
         "accepted": dict.fromkeys(agents, 0),
         "robustness": {a: [] for a in agents},
+        "progress": {a: [] for a in agents},
         "steps": [],
     }
     frames = []
@@ -365,7 +367,9 @@ def run_expert(
                 frames.append(core.world.render())
             for a in agents:
                 rt = core.runtimes[a]
-                rhos = rt.trajectory_robustness(torch.stack(traces[a], dim=1)[:n], length[a][:n])
+                values = torch.stack(traces[a], dim=1)[:n]
+                rhos = rt.trajectory_robustness(values, length[a][:n])
+                out["progress"][a].extend(rt.task_progress(values, length[a][:n]).progress)
                 for k, rho in enumerate(rhos):
                     out["robustness"][a].append(rho)
                     out["successes"][a] += int(rho > 0)

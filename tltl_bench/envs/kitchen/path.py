@@ -55,8 +55,10 @@ README's "Departures from the paper" has the robosuite trials that showed it):
   does not carry. (In robosuite a sausage carried low into the bun's side pushed the bun off its plate
   and jammed the arm there.)
 * **A held object does not slide on the counter** (`_blocked`): with its bottom less than
-  `SLIDE_LIFT` (1 cm) above the counter's top, the hand moves it up or down only. (In robosuite Baxter,
-  dragging the red plate along the counter with small commands, moved it 3 cm in 120 steps.)
+  `SLIDE_LIFT` (5 mm) above the counter's top, the hand moves it up or down only. (In robosuite Baxter,
+  dragging the red plate along the counter with small commands, moved it 3 cm in 120 steps.) The band
+  is thinner than the height within which the tightened `On` holds (1 cm), so that a plate carried
+  low can still be slid onto its spot with `On` already satisfied in height.
 * **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
   (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
   was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
@@ -128,9 +130,12 @@ DROP_LIMIT = 0.015
 ROLL = 0.08
 """How far a dropped sausage rolls across its axis before it comes to rest (metres)."""
 
-SLIDE_LIFT = 0.01
+SLIDE_LIFT = 0.005
 """A held object whose bottom is less than this (metres) above the counter's top does not slide on it:
-the hand moves it horizontally only once it has lifted it this far (`_blocked`)."""
+the hand moves it horizontally only once it has lifted it this far (`_blocked`). At 1 cm, the height
+within which `On` holds tightened by `tighten` (2.5 − 1.5 cm), the tightened `On(red, serve)` could be
+met only inside the band: a plate lowered before it was over its spot stuck there sideways, and Baxter's
+policy of one seed in three never learnt to serve (stage q3 left in 0% of the probes)."""
 GRILL_BODY_HALF = (0.10, 0.12)
 """Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
 _PLATES = (_RED, _BLUE, _GREEN)
