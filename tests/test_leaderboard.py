@@ -16,9 +16,11 @@ def record(method: str, seed: int, successes: int, trials: int = 30, min_cbf: fl
     rec["train_seconds"] = 60.0
     rec["curves"] = [{"frames": 500, "wall_time": 30.0, "agents": {"robot": {"cbf_min": min_cbf}}},
                      {"frames": 1000, "wall_time": 60.0, "agents": {"robot": {"cbf_min": min_cbf}}}]  # fmt: skip
+    stage = [2] * successes + [1] * (trials - successes)
     rec["evaluation"] = [{"label": "default", "env": "nav2d-v0", "agents": {"robot": {
         "trials": trials, "successes": successes, "success_rate": successes / trials, "min_cbf": min_cbf,
-        "violations": 0, "shield_interventions": 3}}}]  # fmt: skip
+        "violations": 0, "shield_interventions": 3, "progress": [k / 2 for k in stage], "stage": stage,
+        "stages": 2}}}]  # fmt: skip
     return rec
 
 
@@ -63,6 +65,8 @@ def test_write_leaderboard_files(tmp_path):
     md = (out / "leaderboard.md").read_text()
     assert "ppo-fspa-cbf-kb" in md and "tltl-bench run --suite test" in md
     assert (out / "success.png").stat().st_size > 0 and (out / "min_cbf.png").stat().st_size > 0
+    assert (out / "stages_nav2d.png").stat().st_size > 0  # the stage-survival curves
+    assert "| 2 / 2 |" in md  # the median stage of ppo-fspa-cbf-kb's trials
 
 
 def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):

@@ -201,7 +201,7 @@ def stage_survival(records: list[dict], out: str | Path) -> bool:
             ax.step(ks, share, where="post", color=colours[method], lw=1.6,
                     label=f"{method} ({len(reached)} trials)")  # fmt: skip
         ax.set_ylim(-0.02, 1.02)
-        ax.set_xlabel("stages passed (of the task automaton's edges to acceptance)")
+        ax.set_xlabel("stages passed from the task's start")
         ax.set_ylabel("share of trials")
         ax.set_title(f"{records[0]['task']} / {key[1]} ({key[0]})", fontsize=10)
         ax.legend(fontsize=7)
