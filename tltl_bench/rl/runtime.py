@@ -26,10 +26,11 @@ class TaskProgress:
     The automaton is the task's with the knowledge base's facts and without its rules (the same for
     every method, as success is: a fact holds in every world, and without them a task can finish several
     stages on one edge, e.g. three regions visited in one step), run on the trajectory's predicate
-    values from its initial state. A trajectory's *stage* is the
-    number of edges it gained towards acceptance at its deepest (the state nearest to acceptance it
-    reached, in `CompiledFSPA.steps_to_acceptance`; the trap does not count), its *progress* that over
-    the initial state's distance, `stages` (1.0 for an accepted trajectory).
+    values from its initial state. A trajectory's *stage* is the number of edges it gained towards
+    acceptance at its deepest (the state nearest to acceptance it reached, by
+    `CompiledFSPA.steps_to_acceptance`; the trap does not count). Its *progress* is the stage over
+    `stages`, the initial state's distance (1.0 for an accepted trajectory, and where that distance is
+    0).
 
     Attributes:
         progress: per trajectory, in [0, 1].
