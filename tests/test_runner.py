@@ -103,3 +103,47 @@ def test_a_finished_run_gains_a_new_evaluation_from_its_checkpoint(tmp_path, mon
         json.loads((runs / "nav2d/ppo-fspa-cbf-kb/seed0/record.json").read_text())["evaluation"]
         == again["evaluation"]
     )
+
+
+def test_a_finished_run_remakes_an_evaluation_whose_options_changed(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from tltl_bench.bench import tasks
+
+    runs = tmp_path / "runs"
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    assert record["evaluation"][0]["commit"] == record["commit"]  # each evaluation names its code
+    nav2d = tasks.TASKS["nav2d"]
+    changed = replace(nav2d.evals[0], options={**nav2d.evals[0].options, "horizon": 50})
+    monkeypatch.setitem(tasks.TASKS, "nav2d", replace(nav2d, evals=(changed,)))
+    again = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    assert [ev["label"] for ev in again["evaluation"]] == [record["evaluation"][0]["label"]]
+    assert again["evaluation"][0]["options"]["horizon"] == 50  # made again under the new options
+    assert again["curves"] == record["curves"] and again["finished"] == record["finished"]
+
+
+def test_a_finished_run_whose_training_options_changed_is_trained_again(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from tltl_bench.bench import tasks
+
+    runs = tmp_path / "runs"
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    assert "horizon" not in record["config"]["env_options"]
+    nav2d = tasks.TASKS["nav2d"]
+    monkeypatch.setitem(tasks.TASKS, "nav2d", replace(nav2d, options={**nav2d.options, "horizon": 150}))
+    again = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)  # the old checkpoint is another run's
+    assert again["config"]["env_options"]["horizon"] == 150
+    assert again["started"] != record["started"] or again["finished"] != record["finished"]
+    assert again["status"] == "done" and again["curves"]
+
+
+def test_evaluations_left_out_now_are_made_later_from_the_checkpoint(tmp_path):
+    runs = tmp_path / "runs"
+    first = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256, evals=[])
+    assert first["status"] == "done" and first["evaluation"] == []
+    later = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)  # the same run, the rest made now
+    assert [e["label"] for e in later["evaluation"]] == ["default"]
+    assert later["curves"] == first["curves"] and later["finished"] == first["finished"]
+    with pytest.raises(KeyError, match="no evaluation robosuit"):
+        run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256, evals=["robosuit"])

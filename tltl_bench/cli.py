@@ -182,7 +182,7 @@ def cmd_run(args) -> int:
     try:
         suite = get_suite(args.suite)
         run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames,
-                  eval_workers=args.eval_workers)  # fmt: skip
+                  eval_workers=args.eval_workers, evals=args.eval)  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
     if not args.no_leaderboard:
@@ -435,6 +435,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="processes for the evaluations that run one world at a time, robosuite's (default: one per "
         "core; the results do not depend on it)",
+    )
+    p.add_argument(
+        "--eval",
+        action="append",
+        metavar="LABEL",
+        help="make only this evaluation now (repeatable; e.g. path): the same command without it makes "
+        "the others later, from the checkpoint",
     )
     p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
     p.set_defaults(func=cmd_run)

@@ -171,7 +171,8 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None) 
             f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
             f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
-    commits = sorted({str(r.get("commit")) for r in records})
+    commits = sorted({str(r.get("commit")) for r in records}  # training, and evaluations made later
+                     | {str(e["commit"]) for r in records for e in r.get("evaluation", []) if e.get("commit")})  # fmt: skip
     machines = sorted({f"{r['machine'].get('system')} {r['machine'].get('machine')}, {r['machine'].get('cpus')} CPUs"
                        for r in records})  # fmt: skip
     cmds = sorted({r.get("command", "") for r in records if r.get("command")})

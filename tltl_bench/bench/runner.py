@@ -3,7 +3,9 @@
 A run lives in ``RUNS/<task>/<method>/seed<k>/``: ``record.json`` (written atomically after every
 training iteration and at the end) and the trainer's checkpoint. Calling the runner again skips finished
 runs and resumes unfinished ones from their checkpoint, so a killed suite loses at most one iteration; a
-finished run whose task has gained an evaluation since is evaluated there from its checkpoint.
+finished run whose task has gained an evaluation since, or changed one's options, is evaluated there
+from its checkpoint. Each evaluation entry names the commit of the code that made it (``commit``), which
+may be later than the record's own (the training's).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tltl_bench.bench.evaluate import evaluate
-from tltl_bench.bench.records import _jsonable, new_record, read_json, write_json_atomic
+from tltl_bench.bench.records import _jsonable, commit, new_record, read_json, write_json_atomic
 from tltl_bench.bench.tasks import get_task
 from tltl_bench.logic.errors import closest
 
@@ -28,8 +30,8 @@ BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 @dataclass(frozen=True)
 class Suite:
     """Tasks × methods × seeds. ``frames`` (task → budget) overrides the methods' budget for a task, and
-    ``evals`` (labels of `EvalSpec`s) keeps only those evaluations: a short suite (`make bench`'s kitchen
-    run) says so in its records' config, so a full run never reuses them."""
+    ``evals`` (labels of `EvalSpec`s) keeps only those evaluations (`make bench`'s kitchen run: path
+    only); a later run of the same configuration without them makes the others from the checkpoint."""
 
     name: str
     description: str
@@ -110,25 +112,31 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     run_dir = Path(runs) / task_name / method_name / f"seed{seed}"
     rec_path = run_dir / "record.json"
     trainer = method.trainer(task_name, frames=frames)
-    config = {"task": task_name, "method": method.to_dict(), **trainer.describe()}
+    train_options = {**task.options, **method.env_options()}
+    config = {"task": task_name, "method": method.to_dict(), **trainer.describe(),
+              "env_options": json.loads(json.dumps(train_options, default=_jsonable))}  # fmt: skip
     specs = task.evals
-    if evals is not None:
+    if evals is not None:  # only these now; a later run without them makes the rest from the checkpoint
+        unknown = sorted(set(evals) - {ev.label for ev in task.evals})
+        if unknown:
+            raise KeyError(f"task {task_name} has no evaluation {', '.join(unknown)}; it has "
+                           f"{', '.join(ev.label for ev in task.evals)}")  # fmt: skip
         specs = tuple(ev for ev in task.evals if ev.label in set(evals))
-        config["evals"] = [ev.label for ev in specs]
     record = read_json(rec_path) if rec_path.exists() else None
-    if record is not None and record.get("status") == "done":
-        # A finished run; evaluations the task has gained since (or made before trials recorded their
-        # progress) are made from its checkpoint.
-        have = {ev.get("label") for ev in record.get("evaluation", []) if _has_progress(ev)}
-        missing = [ev for ev in specs if ev.label not in have]
+    if record is not None and record.get("status") == "done" and record.get("config") == config:
+        # A finished run; evaluations the task has gained since, whose options have changed since, or
+        # made before trials recorded their progress, are made from its checkpoint.
+        done = record.get("evaluation") or []
+        missing = [ev for ev in specs if not any(_current(e, ev, method) for e in done)]
         checkpoint = run_dir / "checkpoint.pt"
-        if not missing or record.get("config") != config or not checkpoint.exists():
+        if not missing or not checkpoint.exists():
             return record
-        result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
-                               checkpoint_path=str(checkpoint))  # fmt: skip
+        result = trainer.train(task.env_id, train_options, seed, checkpoint_path=str(checkpoint))
         _evaluations(result.act, missing, task, method, seed, record, rec_path, eval_workers)
         return record
     if record is None or record.get("config") != config:
+        if record is not None and _but_budget(record.get("config")) != _but_budget(config):
+            (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # another run's: it cannot be resumed
         record = new_record(task_name, method_name, seed, config, command)
     write_json_atomic(rec_path, record)
     t0 = time.perf_counter() - float(record.get("train_seconds", 0.0))
@@ -147,13 +155,12 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         from tltl_bench.bench.probe import probe
 
         every, trials = method.probe["every"], method.probe["trials"]
-        options = {**task.options, **method.env_options()}
 
         def on_policy(metrics: dict, act) -> None:
             done = metrics["frames"] >= trainer.config.frames
             if metrics["iteration"] % every and not done:
                 return
-            rows = probe(act, task.env_id, options, trials=trials, seed=30_000 + seed)
+            rows = probe(act, task.env_id, train_options, trials=trials, seed=30_000 + seed)
             point = {"iteration": metrics["iteration"], "frames": metrics["frames"],
                      "wall_time": metrics["wall_time"], "agents": rows}  # fmt: skip
             record["probes"] = [p for p in record.get("probes", []) if p["frames"] < point["frames"]] + [
@@ -162,7 +169,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             write_json_atomic(rec_path, record)
 
         hooks["on_policy"] = on_policy
-    result = trainer.train(task.env_id, {**task.options, **method.env_options()}, seed,
+    result = trainer.train(task.env_id, train_options, seed,
                            checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration,
                            **hooks)  # fmt: skip
     if hooks and not any(p["frames"] >= result.frames for p in record.get("probes", [])):
@@ -177,6 +184,21 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     return record
 
 
+def _but_budget(config: dict | None) -> dict | None:
+    """A record's configuration less the training budget (a checkpoint resumes under a larger one)."""
+    if not config:
+        return config
+    hyper = {k: v for k, v in (config.get("hyperparameters") or {}).items() if k != "frames"}
+    return {**config, "hyperparameters": hyper}
+
+
+def _current(entry: dict, ev, method) -> bool:
+    """Whether evaluation `entry` of a record is the one `ev` of the task makes now for `method`: the same
+    label and options, with each trial's progress recorded."""
+    options = json.loads(json.dumps({**ev.options, **method.env_options()}, default=_jsonable))
+    return entry.get("label") == ev.label and entry.get("options") == options and _has_progress(entry)
+
+
 def _has_progress(entry: dict) -> bool:
     """An evaluation entry whose trials recorded their progress (`evaluate`); older entries are re-made."""
     return all("progress" in res for res in entry.get("agents", {}).values())
@@ -189,10 +211,10 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
     its trials recorded their progress)."""
     out = record["evaluation"] = list(record.get("evaluation") or [])  # a new record has {}
     for ev in specs:
-        options = {**ev.options, **method.env_options()}
-        as_saved = json.loads(json.dumps(options, default=_jsonable))  # tuples become lists, as in the file
-        if any(e.get("label") == ev.label and e.get("options") == as_saved and _has_progress(e) for e in out):
+        if any(_current(e, ev, method) for e in out):
             continue
+        options = {**ev.options, **method.env_options()}
+        made_by = commit()  # the code as the evaluation starts
         results = evaluate(
             act,
             ev.env_id,
@@ -205,7 +227,7 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
             workers=workers,
         )
         out[:] = [e for e in out if e.get("label") != ev.label]  # a stale entry of another configuration
-        out.append({"label": ev.label, "env": ev.env_id, "options": options,
+        out.append({"label": ev.label, "env": ev.env_id, "options": options, "commit": made_by,
                     "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
         write_json_atomic(rec_path, record)
 
@@ -220,8 +242,10 @@ def run_suite(
     frames: int | None = None,
     show_progress: bool = True,
     eval_workers: int = 1,
+    evals: Iterable[str] | None = None,
 ) -> list[dict]:
-    """Run every (task, method, seed) of a suite (optionally narrowed), with a progress bar."""
+    """Run every (task, method, seed) of a suite (optionally narrowed; `evals`: only the evaluations of
+    these labels, of those the suite makes), with a progress bar."""
     from tqdm import tqdm
 
     from tltl_bench.algos.config import load_method
@@ -248,8 +272,11 @@ def run_suite(
             inner.refresh()
 
         budget = frames if frames is not None else suite.frames.get(task_name)
+        labels = suite.evals
+        if evals is not None:
+            labels = tuple(e for e in (labels or evals) if e in set(evals))
         rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
-                      evals=suite.evals, eval_workers=eval_workers)  # fmt: skip
+                      evals=labels, eval_workers=eval_workers)  # fmt: skip
         inner.close()
         records.append(rec)
         summary = ", ".join(
