@@ -639,3 +639,32 @@ def test_tighten_lowers_reached_on_and_over_where_that_only_makes_the_task_harde
     assert "Reached(red)" in tight.runtimes["baxter"].compiled.predicates
     with pytest.raises(ValueError, match="Onn"):
         SpecCore(tight.world, {a: tight.runtimes[a].spec for a in AGENTS}, tighten={"Onn": 0.01})
+
+
+@pytest.mark.parametrize("k", [0, 10])
+def test_catch_up_takes_the_edge_the_world_has_offered_for_k_steps(k):
+    """``catch_up``: Jaco's tightened automaton, held 2.2 cm from the switch's grasp point (inside
+    Reached's 3 cm, outside the tightened 1.5 cm), takes the edge of Approached(switch) after the world's
+    own predicates have offered it for K steps in a row; without catch-up it waits there for good."""
+    core = path_core(1, randomize=False, tighten=0.015, catch_up=k, stages=None)
+    core.reset(seed=0)
+    dr = Driver(core)
+    col = core.runtimes["jaco"].compiled.predicates.index("Reached(switch)")
+    near = dr.state().knob_pos + torch.tensor([0.022, 0.0, 0.0])
+    dr.grip["jaco"] = -1.0
+    q0, offered = int(core.q["jaco"][0]), 0
+    for _ in range(60):
+        dr.step("jaco", near)
+        if int(core.q["jaco"][0]) != q0:
+            break
+        world = float(core.world_values("jaco")[0, col])
+        offered = offered + 1 if world > 0 else 0
+    assert 0.0 < world < 0.015 and float(core.values["jaco"][0, col]) < 0  # held where only the world's holds
+    if k == 0:
+        assert int(core.q["jaco"][0]) == q0 and offered > 30
+    else:
+        assert int(core.q["jaco"][0]) != q0 and offered == k - 1  # the K-th offer takes the edge
+        assert (
+            core.runtimes["jaco"].compiled.steps_to_acceptance()[core.q["jaco"][0]]
+            < (core.runtimes["jaco"].compiled.steps_to_acceptance()[q0])
+        )

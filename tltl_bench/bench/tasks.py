@@ -62,7 +62,14 @@ The kitchen's grippers also keep their orientation (``hold_orientation``): no ki
 rotation (``ketchup_tilt`` is 0), and in robosuite a rotation command drags the grip site sideways, which
 the path level, where the policies learn, does not model."""
 
-KITCHEN = {"tighten": TIGHTEN, "hold_orientation": True, **OBSERVATION}
+CATCH_UP = 10
+"""In the kitchen an agent's tightened automaton takes an edge the world's own predicates have offered
+for 10 steps in a row (``catch_up``): in robosuite a grasp made while the hand still moves, or an object
+that drops a little off its mark when let go, holds the task's predicate but never the tightened one,
+and the tightened automaton would wait there for the rest of the episode (a departure from the paper,
+with its measured effect in the README)."""
+
+KITCHEN = {"tighten": TIGHTEN, "catch_up": CATCH_UP, "hold_orientation": True, **OBSERVATION}
 """What every kitchen environment of the benchmark has on, in training and in evaluation."""
 
 GAIN_NOISE = 0.25

@@ -18,7 +18,7 @@ Step of one agent (all N environments at once):
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -184,6 +184,11 @@ class SpecCore:
             of the family is tightened for an agent only if no guard into its trap names it and no
             progress guard negates it (tightening would loosen those). The tightened automaton is
             part of what the policy observes; an evaluation scores trajectories on `world_values`.
+        catch_up: with `tighten`, K ≥ 1 steps, or 0 for none: an agent's automaton that has stayed in
+            its state for K consecutive steps in which the world's own values (`world_values`) would
+            have taken it closer to acceptance takes that edge. A margin the world can no longer give
+            (an object gripped or let go a little off its mark: the hand cannot re-centre it without
+            starting over) then stops the task only for K steps, not for the rest of the episode.
     """
 
     def __init__(
@@ -199,7 +204,10 @@ class SpecCore:
         stages=None,
         goal_features: bool = False,
         tighten: Mapping[str, float] | None = None,
+        catch_up: int = 0,
     ) -> None:
+        if int(catch_up) < 0:
+            raise ValueError(f"catch_up must be >= 0 steps, got {catch_up}")
         self.world = world
         self.goal_features = bool(goal_features)
         self._stages = stages
@@ -233,6 +241,9 @@ class SpecCore:
                              f"{', '.join(sorted(known))}")  # fmt: skip
         self._margin = {a: self._margins(a) for a in self.agents}
         n = self.num_envs
+        self.catch_up = int(catch_up)
+        self._lag = {a: torch.zeros(n, dtype=torch.long) for a in self.agents}  # see `catch_up`
+        self._dist = {a: self.runtimes[a].compiled.steps_to_acceptance() for a in self.agents}
         self.q = {a: self.runtimes[a].compiled.initial(n) for a in self.agents}
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
@@ -408,6 +419,7 @@ class SpecCore:
                 start = initial_states[a].to(torch.long).expand(n)
                 q0 = torch.where(start >= 0, start, q0)
             self.q[a] = torch.where(mask, q0, self.q[a])
+            self._lag[a] = self._lag[a].masked_fill(mask, 0)
             self.done[a] = torch.where(mask, torch.zeros_like(self.done[a]), self.done[a])
             h, sel = rt.shield.barrier_values(self.q[a], self.values[a])
             infos[a] = AgentStepInfo(
@@ -523,6 +535,8 @@ class SpecCore:
             values_next = self.predicates(a, new_state).detach()
             q_t = self.q[a]
             res = rt.step(q_t, values_next, executed[a])
+            if self.catch_up and self._margin[a] is not None:
+                res = self._catch_up(a, q_t, values_next, res)
             sh = shield_out.get(a)
             n = self.num_envs
             infos[a] = AgentStepInfo(
@@ -546,6 +560,20 @@ class SpecCore:
             truncated[a] = (self.t >= self.horizon) & ~terminated[a]
             obs[a] = self.observe(a)
         return obs, rewards, terminated, truncated, infos
+
+    def _catch_up(self, agent: str, q_t: torch.Tensor, values_next, res):
+        """`catch_up`: count the steps the agent's automaton stays while the world's values would take
+        it closer to acceptance; where the count reaches K, take the world's edge."""
+        c, dist = self.runtimes[agent].compiled, self._dist[agent]
+        q_world, _ = c.step(q_t, values_next + self._margin[agent])
+        behind = (res.q_next == q_t) & (dist.index_select(0, q_world) < dist.index_select(0, q_t))
+        lag = torch.where(behind, self._lag[agent] + 1, torch.zeros_like(self._lag[agent]))
+        snap = lag >= self.catch_up
+        self._lag[agent] = lag.masked_fill(snap, 0)
+        if not bool(snap.any()):
+            return res
+        q_next = torch.where(snap, q_world, res.q_next)
+        return replace(res, q_next=q_next, accepted=c.accepting.index_select(0, q_next))
 
     def explain(self, agent: str, info: AgentStepInfo, i: int = 0) -> str:
         """The reward of environment i in words."""

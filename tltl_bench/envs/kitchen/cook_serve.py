@@ -135,6 +135,13 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         alike, and scores every trial on the task's own predicates (`SpecCore.world_values`), so that a
         learnt grasp or placement keeps a margin for the physics kitchen (the fingers close and open
         over several steps, and a hand still moving drags the object; see the README).
+    catch_up (int, 0): with ``tighten``, K steps: an automaton that has waited K steps in a row for
+        a margin the world's own predicates no longer need (they would take the edge) takes the edge
+        (`SpecCore` ``catch_up``). In robosuite a hand that is still moving when the fingers close
+        grips the sausage 2–3 cm off its grasp point, and a sausage let go drops a little off the
+        bun's centre: the world's Reached and On hold, the tightened ones cannot without starting
+        over, and without this the automaton waits there for the rest of the episode. The
+        benchmark's kitchen uses 10 steps (see the README).
     hold_orientation (bool, False): the grippers keep their orientation: the angular-velocity action is
         ignored, and in robosuite a feedback command turns each gripper back to its orientation at reset
         (the OSC's delta goals are re-anchored at the achieved pose each step, so a rotation command
@@ -216,6 +223,7 @@ def make_cook_serve(
     tighten: float = 0.0,
     hold_orientation: bool = False,
     gain_noise: float = 0.0,
+    catch_up: int = 0,
 ):
     """Make cook_serve-v0 (see the module docstring for every option)."""
     if gain_noise and backend != "path":
@@ -280,7 +288,8 @@ def make_cook_serve(
                 "randomize": randomize, "cook_steps": cook_steps, "ketchup_steps": ketchup_steps,
                 "customer_steps": customer_steps, "ketchup_tilt": ketchup_tilt, "cook_spec": cook_spec,
                 "serve_spec": serve_spec, "shield_options": shield_options,
-                "tighten": tighten or None, "hold_orientation": hold_orientation or None}  # fmt: skip
+                "tighten": tighten or None, "hold_orientation": hold_orientation or None,
+                "catch_up": (catch_up if tighten else 0) or None}  # fmt: skip
         bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None})
     core = SpecCore(
         world,
@@ -293,6 +302,7 @@ def make_cook_serve(
         stages=bank,
         goal_features=goal_features,
         tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,
+        catch_up=catch_up,
     )
     if batched or num_envs != 1:
         return core

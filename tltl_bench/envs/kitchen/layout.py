@@ -47,7 +47,9 @@ class Layout:
             ((x_lo, x_hi), (y_lo, y_hi)); the bun starts on the red plate, the sausage on the blue one.
         serve_centre, serve_half: the serve region (a rectangle on the counter).
         serve_spot: where the red plate is served; customer_range: where the customer puts the green plate.
-        safe_box: per agent, the end effector's safe region.
+        safe_box: per agent, the end effector's safe region. Jaco's stops 5 cm short of the pedestal
+            its arm stands on (a cylinder of 18 cm radius about its base, up to 14 cm above the
+            counter): in robosuite a hand sent further back jams its palm against it.
         reach_radius, home_radius, grasp_radius: Reached(o) radius, Reached(home) radius, and the radius
             within which closing the gripper grasps an object (≥ reach_radius, so that Gripped implies
             a grasp when the gripper closed there).
@@ -84,7 +86,7 @@ class Layout:
     customer_range: Range = ((0.14, 0.22), (0.50, 0.54))
     safe_box: dict[str, Box] = field(
         default_factory=lambda: {
-            "jaco": Box((-0.45, -0.62, 0.805), (0.25, 0.45, 1.25)),
+            "jaco": Box((-0.35, -0.62, 0.805), (0.25, 0.45, 1.25)),
             "baxter": Box((-0.20, -0.25, 0.805), (0.45, 0.62, 1.30)),
         }
     )
