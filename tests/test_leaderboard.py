@@ -14,8 +14,10 @@ def record(method: str, seed: int, successes: int, trials: int = 30, min_cbf: fl
     rec = new_record("nav2d", method, seed, {"frames": 1000}, "tltl-bench run --suite test")
     rec["status"] = "done"
     rec["train_seconds"] = 60.0
-    rec["curves"] = [{"frames": 500, "wall_time": 30.0, "agents": {"robot": {"cbf_min": min_cbf}}},
-                     {"frames": 1000, "wall_time": 60.0, "agents": {"robot": {"cbf_min": min_cbf}}}]  # fmt: skip
+    rec["curves"] = [{"frames": 500, "wall_time": 30.0, "agents": {"robot": {"cbf_min": min_cbf,
+                      "progress_from_start": 0.4, "success_from_start": 0.0}}},
+                     {"frames": 1000, "wall_time": 60.0, "agents": {"robot": {"cbf_min": min_cbf,
+                      "progress_from_start": 0.7, "success_from_start": 0.5}}}]  # fmt: skip
     stage = [2] * successes + [1] * (trials - successes)
     rec["evaluation"] = [{"label": "default", "env": "nav2d-v0", "agents": {"robot": {
         "trials": trials, "successes": successes, "success_rate": successes / trials, "min_cbf": min_cbf,
@@ -66,6 +68,7 @@ def test_write_leaderboard_files(tmp_path):
     assert "ppo-fspa-cbf-kb" in md and "tltl-bench run --suite test" in md
     assert (out / "success.png").stat().st_size > 0 and (out / "min_cbf.png").stat().st_size > 0
     assert (out / "stages_nav2d.png").stat().st_size > 0  # the stage-survival curves
+    assert (out / "progress_training.png").stat().st_size > 0  # task-start progress during training
     assert "| 2 / 2 |" in md  # the median stage of ppo-fspa-cbf-kb's trials
 
 

@@ -20,7 +20,8 @@ ABLATIONS = {
 }
 AGENT_METRICS = {
     "return", "success", "episodes", "cbf_min", "shield_interventions", "shield_correction", "qp_fallbacks",
-    "violations", "loss_objective", "loss_critic",
+    "violations", "loss_objective", "loss_critic", "episodes_from_start", "success_from_start",
+    "progress_from_start",
 }  # fmt: skip
 
 
@@ -46,6 +47,9 @@ def test_a_tiny_run_completes_and_reports_metrics():
     robot = seen[-1]["agents"]["robot"]
     assert robot["episodes"] > 0 and 0.0 <= robot["success"] <= 1.0 and math.isfinite(robot["return"])
     assert robot["cbf_min"] > 0 and robot["violations"] == 0  # the shield is on
+    # half the starts are the curriculum's (``curriculum = 0.5``); the others count as from the task's start
+    assert 0 < robot["episodes_from_start"] < robot["episodes"]
+    assert 0.0 <= robot["progress_from_start"] <= 1.0
     action = result.act("robot", torch.zeros(5, 14))
     assert action.shape == (5, 2) and bool((action.abs() <= 1).all())
     assert torch.allclose(result.act("robot", torch.zeros(14)), action[0], atol=1e-6)  # deterministic

@@ -161,3 +161,33 @@ def test_the_adaptive_curriculum_favours_the_start_states_episodes_fail_to_leave
 def test_an_unknown_curriculum_mix_is_refused():
     with pytest.raises(ValueError, match="curriculum_mix"):
         make_torch_env("nav2d-v0", num_envs=2, curriculum=0.5, curriculum_mix="greedy")
+
+
+def test_task_start_progress_rises_to_one_at_acceptance_and_is_zero_for_curriculum_starts():
+    """``task_start`` and ``progress``: the expert's episodes from the task's start reach 1.0 when
+    accepted and rise monotonically on the way; curriculum starts are flagged and read 0."""
+    from tltl_bench.envs.nav2d_expert import Nav2dExpert
+
+    env = make_torch_env("nav2d-v0", num_envs=8, seed=3)
+    expert = Nav2dExpert(env.core)
+    td = env.reset()
+    info = td["robot", "info"]
+    assert bool(info["task_start"].all()) and float(info["progress"].max()) < 1.0
+    last = info["progress"].flatten().clone()
+    ended = torch.zeros(8, dtype=torch.bool)
+    for _ in range(200):
+        td["robot", "action"] = expert.act("robot")[:, None]
+        nxt = env.step(td)["next"]
+        progress = nxt["robot", "info", "progress"].flatten()
+        assert bool((progress >= last - 1e-6).all())  # the deepest state so far never gets shallower
+        last = progress.clone()
+        accepted = nxt["robot", "info", "accepted"].flatten()
+        assert torch.equal(progress[accepted], torch.ones(int(accepted.sum())))
+        ended |= nxt["robot", "done"].flatten()
+        if bool(ended.all()):
+            break
+        td = nxt
+    assert bool(ended.all()) and float(last.min()) == 1.0
+
+    drawn = make_torch_env("nav2d-v0", num_envs=64, curriculum=1.0, seed=0).reset()["robot", "info"]
+    assert not bool(drawn["task_start"].any()) and float(drawn["progress"].abs().max()) == 0.0

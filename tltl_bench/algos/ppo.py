@@ -298,6 +298,11 @@ class EpisodeStats:
             intervened = info.get("shield_intervened").reshape(data.shape)[acted]
             correction = info.get("shield_correction").reshape(data.shape)[acted]
             rets = torch.cat(returns) if returns else torch.zeros(0)
+            # the episodes that began at the task's start (not a curriculum draw): how far they got
+            start = ended & info.get("task_start").reshape(data.shape)
+            from_start = int(start.sum())
+            reached = info.get("progress").reshape(data.shape)[start]
+            start_accepted = int((start & info.get("accepted").reshape(data.shape)).sum())
             out[a] = {
                 "episodes": finished,
                 "accepted": accepted,
@@ -309,6 +314,9 @@ class EpisodeStats:
                 "qp_fallbacks": int(info.get("shield_fallback").reshape(data.shape)[acted].sum()),
                 "violations": int(info.get("violated").reshape(data.shape)[acted].sum()),
                 "steps": int(acted.sum()),
+                "episodes_from_start": from_start,
+                "success_from_start": start_accepted / from_start if from_start else None,
+                "progress_from_start": float(reached.mean()) if from_start else None,
             }
         return out
 
@@ -408,8 +416,10 @@ def train_ppo(
             (``agents[name]``): ``return`` (mean over the episodes that ended in the batch, of the
             environment's reward), ``success`` (accepted / ended episodes), ``episodes``, ``cbf_min``
             (the least barrier value in the batch), ``shield_interventions`` (share of steps),
-            ``shield_correction`` (mean ‖ā‖), ``qp_fallbacks``, ``violations`` and the mean loss terms.
-            An exception raised there stops training; the last checkpoint stays.
+            ``shield_correction`` (mean ‖ā‖), ``qp_fallbacks``, ``violations``, the mean loss terms,
+            and of the episodes that began at the task's start rather than a curriculum draw
+            ``episodes_from_start``, ``success_from_start`` and ``progress_from_start`` (their mean
+            task-start progress, `tltl_bench.envs.torchrl`). An exception raised there stops training; the last checkpoint stays.
         on_policy: called after ``on_iteration`` with the same metrics and the current deterministic
             policy (`TrainResult.act`), for measurements of the policy during training (probing).
         reward_model: replaces each batch's rewards before PPO's update (GAIL's discriminator,

@@ -240,6 +240,43 @@ def cbf_over_training(records: list[dict], out: str | Path) -> None:
     plt.close(fig)
 
 
+def progress_over_training(records: list[dict], out: str | Path) -> bool:
+    """Per (task, agent), the mean task-start progress of the training episodes that began at the task's
+    start (solid) and their success (dashed) against frames, one colour per method, one line per seed:
+    learning shows long before the first whole success. Returns False if no curve has it."""
+    have = lambda c, a: c["agents"].get(a, {}).get("progress_from_start") is not None  # noqa: E731
+    panels = sorted({(r["task"], a) for r in records for c in r["curves"] for a in c.get("agents", {})
+                     if have(c, a)})  # fmt: skip
+    if not panels:
+        return False
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    methods = sorted({r["method"] for r in records})
+    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    for ax, (task, agent) in zip(axes[0], panels):
+        labelled = set()
+        for rec in sorted((r for r in records if r["task"] == task), key=lambda r: (r["method"], r["seed"])):
+            pts = [c for c in rec["curves"] if have(c, agent)]
+            if not pts:
+                continue
+            x = [c["frames"] / 1e6 for c in pts]
+            colour, label = colours[rec["method"]], None if rec["method"] in labelled else rec["method"]
+            labelled.add(rec["method"])
+            ax.plot(x, [c["agents"][agent]["progress_from_start"] for c in pts], color=colour, lw=1.3,
+                    alpha=0.85, label=label)  # fmt: skip
+            ok = [c["agents"][agent].get("success_from_start") for c in pts]
+            ax.plot(x, [np.nan if v is None else v for v in ok], color=colour, lw=1.0, ls="--", alpha=0.6)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("training frames (millions)")
+        ax.set_ylabel("from the task's start: progress (—), success (- -)")
+        ax.set_title(f"{task} / {agent}", fontsize=10)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def probe_heatmap(record: dict, out: str | Path) -> bool:
     """The probing heat map of one run (paper Fig. 5): per agent, x training time, y FSPA state with its
     guard in words, colour the mean steps to leave the state, label the success rate of leaving it

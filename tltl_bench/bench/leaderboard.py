@@ -132,12 +132,19 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         writer.writerows(rows)
     (out / "leaderboard.md").write_text(markdown(rows, records, command))
     if records:
-        from tltl_bench.bench.figures import cbf_over_training, probe_heatmap, stage_survival, success_bars
+        from tltl_bench.bench.figures import (
+            cbf_over_training,
+            probe_heatmap,
+            progress_over_training,
+            stage_survival,
+            success_bars,
+        )
 
         success_bars(rows, out / "success.png")
         cbf_over_training(records, out / "min_cbf.png")
         for task in sorted({r["task"] for r in records}):
             stage_survival([r for r in records if r["task"] == task], out / f"stages_{task}.png")
+        progress_over_training(records, out / "progress_training.png")
         for rec in records:  # the probing heat maps of the first seed of each probed method
             first = min(
                 r["seed"] for r in records if (r["task"], r["method"]) == (rec["task"], rec["method"])

@@ -12,11 +12,15 @@ here unchanged. For every agent ``a`` (shapes with the leading N)::
     (a, "mask")           (N, 1) bool         the agent still acts (PettingZoo's ``use_mask``)
     (a, "info", key)      (N, 1)              fspa_state (int64), cbf_min, shield_correction
                                               (float32), shield_intervened, shield_fallback,
-                                              violated, accepted (bool)
+                                              violated, accepted (bool), task_start (bool),
+                                              progress (float32)
 
 and at the root ``"done"``, ``"terminated"``, ``"truncated"`` of shape (N, 1). ``cbf_min`` is the least
 barrier value of the trap guard of q_t at the state reached (+inf where q_t has no trap edge): the step was
-safe iff it is > 0.
+safe iff it is > 0. ``task_start`` says the agent's episode began at the task's start (the state read from
+s_0, not a curriculum draw); ``progress`` is then how far it has got: the fewest edges from the initial FSPA
+state to acceptance less those from the deepest state reached so far, over the former (1 at acceptance;
+the agent's own automaton, with its knowledge base and any tightening), and 0 for a curriculum start.
 
 **Episodes.** An agent's episode ends at acceptance or at the trap (terminated) or at the horizon
 (truncated). With ``done_mode="all"`` (the default) the environment is done when every agent is; a done
@@ -52,7 +56,8 @@ from tltl_bench.envs.core import AgentStepInfo, SpecCore
 
 INFO_FLOAT = ("cbf_min", "shield_correction")
 INFO_BOOL = ("shield_intervened", "shield_fallback", "violated", "accepted")
-INFO_KEYS = ("fspa_state", *INFO_FLOAT, *INFO_BOOL)
+INFO_EPISODE = ("task_start", "progress")  # of the episode so far, kept by this front
+INFO_KEYS = ("fspa_state", *INFO_FLOAT, *INFO_BOOL, *INFO_EPISODE)
 
 
 CURRICULUM_MIXES = ("uniform", "adaptive")
@@ -191,6 +196,12 @@ class SpecTorchEnv(EnvBase):
         self._done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
         self._terminated = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
         self._truncated = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
+        # task-start progress: per agent the fewest edges to acceptance of each FSPA state, of the
+        # initial state, and per environment the least reached this episode and whether it began at the start
+        self._dist = {a: core.runtimes[a].compiled.steps_to_acceptance() for a in self.agents}
+        self._d0 = {a: float(self._dist[a][core.runtimes[a].compiled.initial(1)][0]) for a in self.agents}
+        self._deepest = {a: torch.zeros(n) for a in self.agents}
+        self._task_start = {a: torch.ones(n, dtype=torch.bool) for a in self.agents}
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
@@ -218,6 +229,8 @@ class SpecTorchEnv(EnvBase):
                     "fspa_state": Categorical(n=q, shape=(n, 1), dtype=torch.int64),
                     **{key: Unbounded(shape=(n, 1), dtype=torch.float32) for key in INFO_FLOAT},
                     **{key: Categorical(**flag, shape=(n, 1)) for key in INFO_BOOL},
+                    "task_start": Categorical(**flag, shape=(n, 1)),
+                    "progress": Unbounded(shape=(n, 1), dtype=torch.float32),
                 },
                 shape=(n, 1),
             )
@@ -253,10 +266,14 @@ class SpecTorchEnv(EnvBase):
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         mask = torch.ones(n, dtype=torch.bool) if reset is None else reset.reshape(n).to(torch.bool)
         if bool(mask.any()) or self._last_infos is None:
-            obs, infos = self.core.reset(mask=mask, initial_states=self._curriculum_starts(mask))
+            starts = self._curriculum_starts(mask)
+            obs, infos = self.core.reset(mask=mask, initial_states=starts)
             for a in self.agents:
                 for flags in (self._done, self._terminated, self._truncated):
                     flags[a] = flags[a] & ~mask
+                from_start = mask if starts is None else mask & (starts[a] < 0)
+                self._task_start[a] = torch.where(mask, from_start, self._task_start[a])
+                self._deepest[a] = torch.where(mask, self._dist[a][self.core.q[a]], self._deepest[a])
             if self.adaptive is not None:
                 self.adaptive.began(mask)
         else:  # nothing to reset: report the current state
@@ -272,6 +289,7 @@ class SpecTorchEnv(EnvBase):
         obs, rew, term, trunc, infos = self.core.step(actions)
         rewards = {}
         for a in self.agents:
+            self._deepest[a] = torch.minimum(self._deepest[a], self._dist[a][self.core.q[a]])
             live = ~self._done[a]
             rewards[a] = torch.where(live, rew[a], torch.zeros_like(rew[a]))
             self._terminated[a] = self._terminated[a] | (live & term[a])
@@ -309,6 +327,15 @@ class SpecTorchEnv(EnvBase):
             self._pending_curriculum = state
 
     # -- helpers -------------------------------------------------------------------------------------
+    def _progress(self, agent: str) -> torch.Tensor:
+        """(N,) float32 the task-start progress of each environment's episode so far (0 for a curriculum
+        start; see the module docstring)."""
+        d0 = self._d0[agent]
+        if not 0 < d0 < float("inf"):
+            return torch.zeros(self.core.num_envs)
+        gained = ((d0 - self._deepest[agent]) / d0).clamp(0.0, 1.0)
+        return torch.where(self._task_start[agent], gained, torch.zeros_like(gained)).to(torch.float32)
+
     def _root_done(self) -> torch.Tensor:
         stacked = torch.stack([self._done[a] for a in self.agents])
         return stacked.all(dim=0) if self.done_mode == "all" else stacked.any(dim=0)
@@ -363,6 +390,8 @@ class SpecTorchEnv(EnvBase):
                         "cbf_min": info.cbf_min[:, None].to(torch.float32),
                         "shield_correction": info.shield_correction[:, None].to(torch.float32),
                         **{key: getattr(info, key)[:, None].to(torch.bool) for key in INFO_BOOL},
+                        "task_start": self._task_start[a][:, None].clone(),
+                        "progress": self._progress(a)[:, None],
                     },
                     batch_size=[n, 1],
                 ),
