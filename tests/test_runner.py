@@ -79,7 +79,7 @@ def test_a_per_task_table_for_an_unknown_task_is_refused(tmp_path):
     )
     with pytest.raises(ValueError, match="Did you mean 'cook_serve'"):
         check_method_tasks(load_method("typo", tmp_path))
-    for name in ("ppo-fspa", "ppo-fspa-cbf", "ppo-fspa-kb", "ppo-fspa-cbf-kb", "bc", "gail"):
+    for name in ("ppo-fspa", "ppo-fspa-cbf", "ppo-fspa-kb", "ppo-fspa-cbf-kb", "bc", "gail", "random"):
         check_method_tasks(load_method(name))
 
 

@@ -37,14 +37,15 @@ from typing import ClassVar
 from tltl_bench.algos.bc import BCConfig, train_bc
 from tltl_bench.algos.gail import GAILConfig, train_gail
 from tltl_bench.algos.ppo import PPOConfig, train_ppo
+from tltl_bench.algos.random_policy import RandomConfig, train_random
 from tltl_bench.logic.errors import closest
 
 BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 """The folder of the method files shipped with the project."""
 
-ALGORITHMS: dict[str, type] = {"ppo": PPOConfig, "bc": BCConfig, "gail": GAILConfig}
+ALGORITHMS: dict[str, type] = {"ppo": PPOConfig, "bc": BCConfig, "gail": GAILConfig, "random": RandomConfig}
 """Algorithm name → its hyperparameter dataclass (the file's table of the same name)."""
-TRAINERS = {"ppo": train_ppo, "bc": train_bc, "gail": train_gail}
+TRAINERS = {"ppo": train_ppo, "bc": train_bc, "gail": train_gail, "random": train_random}
 """Algorithm name → its training function, ``f(env_id, env_options, config, seed, *, checkpoint_path,
 on_iteration)`` returning a result with ``act(agent, obs)``."""
 
@@ -62,7 +63,7 @@ class MethodConfig:
 
     Attributes:
         name: the method's name (the file's stem), e.g. ``"ppo-fspa-cbf-kb"``.
-        algorithm: ``"ppo"``, ``"bc"`` or ``"gail"`` (`ALGORITHMS`).
+        algorithm: ``"ppo"``, ``"bc"``, ``"gail"`` or ``"random"`` (`ALGORITHMS`).
         description: one line for leaderboards.
         shield: the CBF shield corrects actions (paper: +CBF).
         knowledge: the knowledge base enters the automaton (paper: +KB).
