@@ -213,15 +213,26 @@ def stage_survival(records: list[dict], out: str | Path) -> bool:
     return True
 
 
+def _curve_figure(plt, records: list[dict], panels: int):
+    """A row of `panels` training-curve panels and one colour per method of `records`."""
+    fig, axes = plt.subplots(1, panels, figsize=(5 * panels, 3.6), squeeze=False)
+    methods = sorted({r["method"] for r in records})
+    return fig, axes, dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+
+
+def _save(plt, fig, out: str | Path) -> None:
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def cbf_over_training(records: list[dict], out: str | Path) -> None:
     """Smallest CBF value seen per training iteration against training time (paper Fig. 4A/B)."""
     plt = _plt()
     panels = sorted({(r["task"], a) for r in records for c in r["curves"][:1] for a in c.get("agents", {})})
     if not panels:
         return
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
-    methods = sorted({r["method"] for r in records})
-    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    fig, axes, colours = _curve_figure(plt, records, len(panels))
     for ax, (task, agent) in zip(axes[0], panels):
         for rec in (r for r in records if r["task"] == task):
             t = [c["wall_time"] / 60 for c in rec["curves"]]
@@ -235,9 +246,7 @@ def cbf_over_training(records: list[dict], out: str | Path) -> None:
         ax.set_ylabel("minimum CBF value")
         ax.set_title(f"{task} / {agent}", fontsize=10)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out)
 
 
 def progress_over_training(records: list[dict], out: str | Path) -> bool:
@@ -250,9 +259,7 @@ def progress_over_training(records: list[dict], out: str | Path) -> bool:
     if not panels:
         return False
     plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
-    methods = sorted({r["method"] for r in records})
-    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    fig, axes, colours = _curve_figure(plt, records, len(panels))
     for ax, (task, agent) in zip(axes[0], panels):
         labelled = set()
         for rec in sorted((r for r in records if r["task"] == task), key=lambda r: (r["method"], r["seed"])):
@@ -271,9 +278,7 @@ def progress_over_training(records: list[dict], out: str | Path) -> bool:
         ax.set_ylabel("from the task's start: progress (—), success (- -)")
         ax.set_title(f"{task} / {agent}", fontsize=10)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out)
     return True
 
 
