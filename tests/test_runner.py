@@ -147,3 +147,17 @@ def test_evaluations_left_out_now_are_made_later_from_the_checkpoint(tmp_path):
     assert later["curves"] == first["curves"] and later["finished"] == first["finished"]
     with pytest.raises(KeyError, match="no evaluation robosuit"):
         run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256, evals=["robosuit"])
+
+
+def test_again_makes_a_finished_runs_evaluations_anew_from_its_checkpoint(tmp_path, monkeypatch):
+    from tltl_bench.bench import runner
+
+    runs = tmp_path / "runs"
+    record = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    monkeypatch.setattr(runner, "commit", lambda: "0123456789")  # the code as it is now
+    assert run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)["evaluation"][0]["commit"] != "0123456789"
+    again = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256, again=True)
+    assert [ev["commit"] for ev in again["evaluation"]] == ["0123456789"]
+    assert again["evaluation"][0]["agents"] == record["evaluation"][0]["agents"]  # a seeded evaluation
+    assert again["curves"] == record["curves"] and again["finished"] == record["finished"]
+    assert again["commit"] == record["commit"]  # the training's commit stays

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -69,7 +71,8 @@ def test_no_correction_when_the_action_is_already_safe():
 def test_infeasible_qp_falls_back_to_holding_and_is_counted(piqp_below):
     c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
     # α = 1 and tiny bounds: from deep inside D, no allowed correction restores the barrier
-    config = ShieldConfig(alpha=1.0, action_low=-0.01, action_high=0.01, piqp_below=piqp_below)
+    config = ShieldConfig(alpha=1.0, action_low=-0.01, action_high=0.01, piqp_below=piqp_below,
+                          fallback="hold")  # fmt: skip
     shield = CBFShield(c, config)
     p = torch.tensor([[0.0, 0.05], [0.9, 0.9], [0.0, 0.3512]])
     a = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, -0.01]])
@@ -78,6 +81,29 @@ def test_infeasible_qp_falls_back_to_holding_and_is_counted(piqp_below):
     assert torch.isfinite(res.action).all()
     assert res.action[0].tolist() == [0.0, 0.0]  # hold: zero commanded velocity
     assert bool(res.intervened[2])  # the third one was feasible and corrected
+
+
+@pytest.mark.parametrize("piqp_below", [0, 100])
+def test_infeasible_qp_recovers_as_hard_as_the_bounds_allow(piqp_below):
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    # As above, from inside D heading further in: the default fallback pushes back out at the bound.
+    config = ShieldConfig(alpha=1.0, action_low=-0.01, action_high=0.01, piqp_below=piqp_below)
+    shield = CBFShield(c, config)
+    p = torch.tensor([[0.0, 0.10], [0.9, 0.9]])  # 5 cm above D's centre
+    a = torch.tensor([[0.0, -0.01], [0.0, 0.0]])
+    res, *_ = shield_step(shield, c.initial(2), p, a)
+    held, *_ = shield_step(CBFShield(c, replace(config, fallback="hold")), c.initial(2), p, a)
+    assert res.fallback.tolist() == [True, False] and held.fallback.tolist() == [True, False]
+    assert (res.action.abs() <= 0.01 + 1e-6).all()
+    # out of D (along +y, away from its centre) at the bound: the barrier h = −In(D) gains all it can
+    assert res.action[0].tolist() == pytest.approx([0.0, 0.01], abs=1e-5)
+    h_next = lambda r: float(-preds(dyn(p, r.action))[0, 3])  # noqa: E731
+    assert h_next(res) > h_next(held) > float(-preds(dyn(p, a))[0, 3])
+
+
+def test_unknown_fallback_is_refused():
+    with pytest.raises(ValueError, match="fallback"):
+        ShieldConfig(fallback="stop")
 
 
 def test_argmax_mode_guards_only_the_most_likely_clause():

@@ -182,7 +182,7 @@ def cmd_run(args) -> int:
     try:
         suite = get_suite(args.suite)
         run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames,
-                  eval_workers=args.eval_workers, evals=args.eval)  # fmt: skip
+                  eval_workers=args.eval_workers, evals=args.eval, again=args.again)  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
     if not args.no_leaderboard:
@@ -442,6 +442,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LABEL",
         help="make only this evaluation now (repeatable; e.g. path): the same command without it makes "
         "the others later, from the checkpoint",
+    )
+    p.add_argument(
+        "--again",
+        action="store_true",
+        help="make finished runs' evaluations (those of --eval, or all) again from their checkpoints, with "
+        "the code as it is now (each evaluation records the commit that made it)",
     )
     p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
     p.set_defaults(func=cmd_run)

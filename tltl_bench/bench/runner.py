@@ -98,10 +98,12 @@ def check_method_tasks(method) -> None:
 
 def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
             command: str = "", progress: Callable[[dict], None] | None = None,
-            evals: Iterable[str] | None = None, eval_workers: int = 1) -> dict:  # fmt: skip
+            evals: Iterable[str] | None = None, eval_workers: int = 1, again: bool = False) -> dict:  # fmt: skip
     """Train, evaluate and record one (task, method, seed); resume or skip as the record says. `evals`
     keeps only the task's evaluations of those labels; `eval_workers` processes run the evaluations
-    that simulate one world at a time (`evaluate`'s ``workers``)."""
+    that simulate one world at a time (`evaluate`'s ``workers``). `again` makes a finished run's
+    evaluations (those of `evals`, or all) again from its checkpoint with the code as it is now, as after
+    a change to the evaluation's code rather than its options; each entry names the commit that made it."""
     from tltl_bench.algos.config import load_method
 
     task = get_task(task_name)
@@ -127,12 +129,14 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         # A finished run; evaluations the task has gained since, whose options have changed since, or
         # made before trials recorded their progress, are made from its checkpoint.
         done = record.get("evaluation") or []
-        missing = [ev for ev in specs if not any(_current(e, ev, method) for e in done)]
+        missing = (
+            list(specs) if again else [ev for ev in specs if not any(_current(e, ev, method) for e in done)]
+        )
         checkpoint = run_dir / "checkpoint.pt"
         if not missing or not checkpoint.exists():
             return record
         result = trainer.train(task.env_id, train_options, seed, checkpoint_path=str(checkpoint))
-        _evaluations(result.act, missing, task, method, seed, record, rec_path, eval_workers)
+        _evaluations(result.act, missing, task, method, seed, record, rec_path, eval_workers, again)
         return record
     if record is None or record.get("config") != config:
         if record is not None and _but_budget(record.get("config")) != _but_budget(config):
@@ -204,14 +208,15 @@ def _has_progress(entry: dict) -> bool:
     return all("progress" in res for res in entry.get("agents", {}).values())
 
 
-def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path, workers: int = 1) -> None:
+def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Path, workers: int = 1,
+                 again: bool = False) -> None:  # fmt: skip
     """Evaluate policy `act` in each of `specs` into ``record["evaluation"]``, writing the record after
     each: a run killed in its evaluations (the robosuite ones take minutes each) keeps those it finished,
     and its resumption makes only the rest (an entry counts if its label and options are the spec's and
-    its trials recorded their progress)."""
+    its trials recorded their progress; with `again`, every one of `specs` is made)."""
     out = record["evaluation"] = list(record.get("evaluation") or [])  # a new record has {}
     for ev in specs:
-        if any(_current(e, ev, method) for e in out):
+        if not again and any(_current(e, ev, method) for e in out):
             continue
         options = {**ev.options, **method.env_options()}
         made_by = commit()  # the code as the evaluation starts
@@ -243,9 +248,11 @@ def run_suite(
     show_progress: bool = True,
     eval_workers: int = 1,
     evals: Iterable[str] | None = None,
+    again: bool = False,
 ) -> list[dict]:
     """Run every (task, method, seed) of a suite (optionally narrowed; `evals`: only the evaluations of
-    these labels, of those the suite makes), with a progress bar."""
+    these labels, of those the suite makes; `again`: make finished runs' evaluations again, `run_one`),
+    with a progress bar."""
     from tqdm import tqdm
 
     from tltl_bench.algos.config import load_method
@@ -276,7 +283,7 @@ def run_suite(
         if evals is not None:
             labels = tuple(e for e in (labels or evals) if e in set(evals))
         rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
-                      evals=labels, eval_workers=eval_workers)  # fmt: skip
+                      evals=labels, eval_workers=eval_workers, again=again)  # fmt: skip
         inner.close()
         records.append(rec)
         summary = ", ".join(

@@ -26,10 +26,20 @@ read the Jacobian; an environment may supply it (and the predicted values) lazil
 (`predicates.LazyJacobian`, `LazyValues`: any object with ``rows(ix)`` / ``columns(cols)``), so that it
 is computed for those rows and the barriers' columns only.
 
-**Fallback.** A QP can be infeasible (a barrier already negative and unable to recover within the
-action bounds). Then the shield *holds*: ā = −a_rl on the shielded dimensions (zero commanded
-end-effector velocity, clipped to the bounds), which under Eq. 15's dynamics keeps h(s_{t+1}) = h(s_t),
-so no barrier gets worse. Every fallback is counted and reported; nothing is raised.
+**Fallback.** A QP can be infeasible (a barrier already below its margin and unable to get back within
+the action bounds in one step, or a model error that has used up the margin). Then the shield
+*recovers* (``fallback="recover"``, the default): it takes the correction that breaks the linearised
+conditions least, the relaxed QP
+
+    min ‖ā‖² + w‖σ‖²   s.t.   ĝ_k ā + σ_k ≥ r̂_k,  σ ≥ 0,  a_min − a_rl ≤ ā ≤ a_max − a_rl
+
+over the conditions' rows normalised to unit length (ĝ_k = g_k / ‖g_k‖, r̂_k = r_k / ‖g_k‖, so σ is in
+action units, w = `RECOVER_WEIGHT`): the action that pushes the barriers back as hard as the bounds
+allow. With a carried-over velocity (the kitchen's model, ``p' = p + damping·dt·v + gain·a``) this is
+braking away from the barrier, where holding still would let the momentum carry the end effector
+across. ``fallback="hold"`` is the earlier rule: ā = −a_rl on the shielded dimensions (zero commanded
+velocity, clipped to the bounds), which keeps h(s_{t+1}) = h(s_t) only for a model without momentum.
+Every fallback is counted and reported; nothing is raised.
 
 The shield sees only predicate values and their gradients with respect to the action: the environment
 supplies them (`linearize` computes them by autograd from torch predicate and dynamics functions).
@@ -59,6 +69,9 @@ class ShieldConfig:
         dims: which action dimensions the shield may correct (default: all).
         clauses: ``"all"`` trap clauses or the paper's ``"argmax"`` clause.
         literals: ``"decisive"`` (one barrier per clause) or ``"all"`` actionable literals of a clause.
+        fallback: what an infeasible QP gets: ``"recover"`` (the correction that breaks the
+            conditions least, pushing the barriers back as hard as the bounds allow) or ``"hold"``
+            (ā = −a_rl: zero commanded velocity); see the module docstring.
         margin: the shield keeps each barrier above this small δ ≥ 0 rather than above 0, i.e. it
             enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
             and, in floating point, reach it exactly (a robot pressed against a wall).
@@ -75,6 +88,7 @@ class ShieldConfig:
     literals: str = "decisive"
     margin: float = 1e-3
     piqp_below: int = 8
+    fallback: str = "recover"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -83,6 +97,8 @@ class ShieldConfig:
             raise ValueError(f"clauses must be 'all' or 'argmax', got {self.clauses!r}")
         if self.literals not in ("decisive", "all"):
             raise ValueError(f"literals must be 'decisive' or 'all', got {self.literals!r}")
+        if self.fallback not in ("recover", "hold"):
+            raise ValueError(f"fallback must be 'recover' or 'hold', got {self.fallback!r}")
 
 
 @dataclass
@@ -96,7 +112,7 @@ class ShieldResult(DeferredFields):
         cbf_values: (N, K) the barrier values h(s_t) (NaN in unused slots); made when first read.
         cbf_min: (N,) the smallest barrier value (+inf where q_t has no trap edge).
         intervened: (N,) the shield changed the action.
-        fallback: (N,) the QP was infeasible and the shield held instead.
+        fallback: (N,) the QP was infeasible and the shield fell back (`ShieldConfig.fallback`).
     """
 
     action: torch.Tensor
@@ -499,7 +515,46 @@ def correct_jointly(calls) -> list[ShieldResult]:
                     stop = start + len(p.ix)
                     out[id(p)] = res.x[start:stop], res.feasible[start:stop]
                     start = stop
+    for p in todo:
+        x, ok = out[id(p)]
+        bad = torch.nonzero(~ok).flatten()
+        if len(bad) and p.shield.config.fallback == "recover":
+            x = x.clone()
+            x[bad] = recover(*(t.index_select(0, bad) for t in (p.G, p.h, p.lb, p.ub, p.sel, p.hold)))
+            out[id(p)] = x, ok
     return [p.shield._finish(p, *out.get(id(p), (None, None))) for p in posed]
+
+
+RECOVER_WEIGHT = 1e4
+"""The weight w of the conditions' violation against the correction's size in the recovering fallback
+(both in action units): large, so that the fallback breaks the conditions as little as it can."""
+
+
+def recover(G, h, lb, ub, mask, hold, weight: float = RECOVER_WEIGHT) -> torch.Tensor:
+    """The recovering fallback of infeasible shield QPs (``G ā ≤ h`` on the rows of `mask`, lb ≤ ā ≤ ub;
+    (B, K, D), (B, K), (B, D), (B, D), (B, K)): per problem the ā of ``min ½‖ā‖² + ½w‖σ‖²`` subject to
+    ``ĝ ā − σ ≤ ĥ``, σ ≥ 0 and the bounds, with each row scaled to unit length (rows with no gradient
+    cannot be helped and are left out). Always feasible; `hold` where the solver still fails."""
+    B, K, D = G.shape
+    norm = torch.linalg.vector_norm(G, dim=2)
+    real = mask & (norm > 1e-12)
+    scale = torch.where(real, norm, torch.ones_like(norm))
+    Gn = G / scale[..., None]
+    hn = torch.where(real, h / scale, torch.zeros_like(h))
+    eye = torch.eye(K, dtype=G.dtype, device=G.device).expand(B, K, K)
+    zeros = torch.zeros(B, K, dtype=G.dtype, device=G.device)
+    P = torch.cat([torch.ones(D, dtype=G.dtype), torch.full((K,), float(weight), dtype=G.dtype)])
+    res = solve_batch(
+        torch.cat([Gn, -eye], dim=2),
+        hn,
+        torch.cat([lb, zeros], dim=1),
+        torch.cat([ub, torch.full_like(zeros, torch.inf)], dim=1),
+        mask=real,
+        P_diag=P,
+        fallback=torch.cat([hold, zeros], dim=1),
+    )
+    x = res.x[:, :D].to(hold.dtype)
+    return torch.where(res.feasible[:, None], x, hold)
 
 
 def _solve_each(G, h, lb, ub, mask, hold, tol: float = 1e-6):
