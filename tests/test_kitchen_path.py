@@ -400,6 +400,24 @@ def test_a_held_sausage_cannot_pass_into_the_grills_body():
     assert float(s[2] - lay.sausage_radius) >= lay.grill_top - 1e-4
 
 
+def test_a_hand_stops_above_the_grills_hot_plate_where_the_fingertips_touch_it():
+    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF, HAND_CLEARANCE
+
+    core = path_core(1, randomize=False)
+    core.reset(seed=0)
+    dr, lay = Driver(core), core.world.layout
+    centre = torch.tensor([lay.grill_pos[0], lay.grill_pos[1], lay.grill_top + 0.08])
+    dr.go("jaco", centre, -1)
+    dr.go("jaco", centre - up(0.078), -1, limit=60)  # down towards the plate itself
+    z = float(dr.state().eef_pos["jaco"][0, 2])
+    assert z == pytest.approx(lay.grill_top + HAND_CLEARANCE, abs=1e-4)
+    beside = centre.clone()  # beside the grill the hand goes lower
+    beside[0] = lay.grill_pos[0] + GRILL_BODY_HALF[0] + 0.06  # past the grill ellipsoid too (the shield)
+    dr.go("jaco", beside, -1)
+    dr.go("jaco", beside - up(0.1), -1, limit=60)
+    assert float(dr.state().eef_pos["jaco"][0, 2]) < lay.grill_top
+
+
 def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
     """Carried low into the bun's side, the sausage stops there (in robosuite it pushed the bun off its
     plate); brought down from above, it stops on the bun's top, and lies on it when let go."""

@@ -20,8 +20,8 @@ Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
 
 * **Position** follows exactly the model of `KitchenState.predict`:
   ``Δp = damping·dt·v + gain·a[:3]`` (per axis), ``p' = p + Δp``, ``v' = Δp / dt``; the shield's model is
-  exact here, except where a held object meets the grill's body, the bun, the bottle or the counter
-  (below), and under ``gain_noise`` (each episode's gains drawn about the fitted ones, for training).
+  exact here, except where a held object meets the grill's body, the bun, the bottle or the counter,
+  or a hand the grill's hot plate (below), and under ``gain_noise`` (each episode's gains drawn about the fitted ones, for training).
   Actions are clamped to [−1, 1] (the same bounds).
 * **Orientation integrates the angular-velocity action** with the same structure,
   ``Δθ = d̄·dt·ω + ROT_SCALE·ḡ·a[3:6]`` (d̄, ḡ the means of the axes' constants), ``ω' = Δθ / dt``
@@ -45,7 +45,7 @@ centre (the knob) stays put. Cooking and ketchup timers, the hot-dog detector (l
 (the green plate appears at the spot drawn at reset on the drawn step) follow rules 5–8, evaluated on the
 state after the move as in `KitchenWorld.step`.
 
-Three contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
+Four contacts of the physics kitchen are kept, because a policy learnt without them fails there (the
 README's "Departures from the paper" has the robosuite trials that showed it):
 
 * **A held object cannot pass into the grill's body, the bun or the ketchup bottle, nor below the
@@ -59,6 +59,10 @@ README's "Departures from the paper" has the robosuite trials that showed it):
   dragging the red plate along the counter with small commands, moved it 3 cm in 120 steps.) The band
   is thinner than the height within which the tightened `On` holds (1 cm), so that a plate carried
   low can still be slid onto its spot with `On` already satisfied in height.
+* **A hand cannot go down into the grill's hot plate** (`_hand_on_grill`): over the grill's body the grip
+  site stays `HAND_CLEARANCE` (1.1 cm) above the plate, where robosuite's fingertips touch it. (Without
+  it a sausage gripped on the grill rode 1.1 cm higher in the hand than in robosuite, and the policy,
+  carrying it at the same hand height, pushed the bun off its plate there.)
 * **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
   (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
   was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
@@ -136,6 +140,12 @@ the hand moves it horizontally only once it has lifted it this far (`_blocked`).
 within which `On` holds tightened by `tighten` (2.5 − 1.5 cm), the tightened `On(red, serve)` could be
 met only inside the band: a plate lowered before it was over its spot stuck there sideways, and Baxter's
 policy of one seed in three never learnt to serve (stage q3 left in 0% of the probes)."""
+HAND_CLEARANCE = 0.011
+"""The grip site stays this far (metres) above the grill's hot plate over its body (`_hand_on_grill`):
+in robosuite Jaco's fingertips touch the plate with the grip site 1.1 cm above it (the lowest it went in
+the traced trials). Without it the path-level hand went down to the plate itself, so a sausage gripped
+on the grill rode 1.1 cm above the grip site, where in robosuite it rode level with it: carried at the
+same hand height, it was 1.1–1.7 cm lower there and pushed the bun off its plate."""
 GRILL_BODY_HALF = (0.10, 0.12)
 """Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
 _PLATES = (_RED, _BLUE, _GREEN)
@@ -480,7 +490,9 @@ class PathKitchenWorld(BatchedWorld):
             gain = gain * self._gain_scale
         delta = carry_over * self._stacked("eef_vel", s.eef_vel) + gain * act[..., :3]
         delta = self._blocked(delta, obj_pos, obj_quat, held, attached, carrying)
-        eef_pos = self._stacked("eef_pos", s.eef_pos) + delta
+        eef_pos = self._stacked("eef_pos", s.eef_pos)
+        delta = self._hand_on_grill(delta, eef_pos)
+        eef_pos = eef_pos + delta
         eef_vel = delta / dt
         dtheta = rot_carry * self._stacked("ang_vel", self._ang_vel) + rot_gain * act[..., 3:6]
         ang_vel = dtheta / dt
@@ -611,6 +623,19 @@ class PathKitchenWorld(BatchedWorld):
                 out = delta.clone()
             out[i].index_copy_(0, rows, d)
         return out
+
+    def _hand_on_grill(self, delta: torch.Tensor, eef_pos: torch.Tensor) -> torch.Tensor:
+        """`delta` (2, N, 3) with the hands kept `HAND_CLEARANCE` above the grill's hot plate over its
+        body: a hand coming down there stops at that height (one already below, from the side or a
+        snapshot, is left alone)."""
+        floor = self._grill_top + HAND_CLEARANCE
+        q = eef_pos + delta
+        over = ((q[..., :2] - self._grill_xy).abs() < self._grill_body_half).all(dim=-1)
+        stop = over & (eef_pos[..., 2] >= floor - 1e-4) & (q[..., 2] < floor)
+        if not bool(stop.any()):
+            return delta
+        dz = torch.where(stop, floor - eef_pos[..., 2], delta[..., 2])
+        return torch.cat([delta[..., :2], dz[..., None]], dim=-1)
 
     def _follow(self, obj_pos, obj_quat, attached, carrying, delta, rot):
         """Attached objects translate with their gripper (`delta`, (2, N, 3)) and turn with its rotation
