@@ -161,3 +161,17 @@ def test_again_makes_a_finished_runs_evaluations_anew_from_its_checkpoint(tmp_pa
     assert again["evaluation"][0]["agents"] == record["evaluation"][0]["agents"]  # a seeded evaluation
     assert again["curves"] == record["curves"] and again["finished"] == record["finished"]
     assert again["commit"] == record["commit"]  # the training's commit stays
+
+
+def test_a_larger_budget_goes_on_from_the_checkpoint_and_keeps_the_runs_history(tmp_path):
+    runs = tmp_path / "runs"
+    first = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    batch = first["curves"][-1]["frames"]  # a budget of 256 trains one batch
+    longer = run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=2 * batch)
+    assert longer["status"] == "done" and longer["started"] == first["started"]
+    assert longer["curves"][: len(first["curves"])] == first["curves"]  # the first part is kept
+    assert longer["curves"][-1]["frames"] == 2 * batch
+    assert longer["train_seconds"] > first["train_seconds"]
+    assert [(b["from_frames"], b["frames"]) for b in longer["budgets"]] == [(batch, 2 * batch)]
+    assert [e["label"] for e in longer["evaluation"]] == ["default"]  # made again, of the longer policy
+    assert longer["config"]["hyperparameters"]["frames"] == 2 * batch

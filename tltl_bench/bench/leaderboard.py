@@ -179,7 +179,8 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None) 
             f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
     commits = sorted({str(r.get("commit")) for r in records}  # training, and evaluations made later
-                     | {str(e["commit"]) for r in records for e in r.get("evaluation", []) if e.get("commit")})  # fmt: skip
+                     | {str(e["commit"]) for r in records for e in r.get("evaluation", []) if e.get("commit")}
+                     | {str(b["commit"]) for r in records for b in r.get("budgets", []) if b.get("commit")})  # fmt: skip
     machines = sorted({f"{r['machine'].get('system')} {r['machine'].get('machine')}, {r['machine'].get('cpus')} CPUs"
                        for r in records})  # fmt: skip
     cmds = sorted({r.get("command", "") for r in records if r.get("command")})

@@ -139,9 +139,13 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         _evaluations(result.act, missing, task, method, seed, record, rec_path, eval_workers, again)
         return record
     if record is None or record.get("config") != config:
-        if record is not None and _but_budget(record.get("config")) != _but_budget(config):
-            (run_dir / "checkpoint.pt").unlink(missing_ok=True)  # another run's: it cannot be resumed
-        record = new_record(task_name, method_name, seed, config, command)
+        checkpoint = run_dir / "checkpoint.pt"
+        if record is not None and _but_budget(record.get("config")) == _but_budget(config) and checkpoint.exists():
+            record = _rebudgeted(record, config, command)  # the same run under another budget: it goes on
+        else:
+            if record is not None:
+                checkpoint.unlink(missing_ok=True)  # another run's: it cannot be resumed
+            record = new_record(task_name, method_name, seed, config, command)
     write_json_atomic(rec_path, record)
     t0 = time.perf_counter() - float(record.get("train_seconds", 0.0))
 
@@ -186,6 +190,18 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     write_json_atomic(rec_path, record)
     return record
+
+
+def _rebudgeted(record: dict, config: dict, command: str) -> dict:
+    """A run's record under another training budget: its training resumes from the checkpoint, so its
+    curves, probes and training time carry on; its evaluations, of the policy at the old budget, are made
+    again at the end. ``budgets`` lists each change (the frames trained by then, the new budget, the
+    commit and command that went on), so the code of every part of the training is on record."""
+    trained = max((c["frames"] for c in record.get("curves", [])), default=0)
+    change = {"from_frames": trained, "frames": (config.get("hyperparameters") or {}).get("frames"),
+              "commit": commit(), "command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+    return {**record, "config": config, "status": "running", "finished": None, "evaluation": [],
+            "budgets": [*record.get("budgets", []), change]}  # fmt: skip
 
 
 def _but_budget(config: dict | None) -> dict | None:
