@@ -140,7 +140,8 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         return record
     if record is None or record.get("config") != config:
         checkpoint = run_dir / "checkpoint.pt"
-        if record is not None and _but_budget(record.get("config")) == _but_budget(config) and checkpoint.exists():
+        same_run = record is not None and _but_budget(record.get("config")) == _but_budget(config)
+        if same_run and checkpoint.exists():
             record = _rebudgeted(record, config, command)  # the same run under another budget: it goes on
         else:
             if record is not None:
