@@ -418,6 +418,32 @@ def test_a_hand_stops_above_the_grills_hot_plate_where_the_fingertips_touch_it()
     assert float(dr.state().eef_pos["jaco"][0, 2]) < lay.grill_top
 
 
+def test_a_hand_on_the_grills_plate_moves_only_up_or_down_until_it_is_lifted():
+    """Within `SLIDE_LIFT` of its floor over the grill the hand does not slide (robosuite's fingertips
+    catch on the plate), nor does a hand that low come in over the body from the side; lifted, it moves."""
+    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF, HAND_CLEARANCE, SLIDE_LIFT
+
+    core = path_core(1, randomize=False)
+    core.reset(seed=0)
+    dr, lay = Driver(core), core.world.layout
+    floor = lay.grill_top + HAND_CLEARANCE
+    centre = torch.tensor([lay.grill_pos[0], lay.grill_pos[1], floor + 0.05])
+    dr.go("jaco", centre, -1)
+    dr.go("jaco", centre - up(0.06), -1, limit=60)  # pressed down on the plate
+    pressed = dr.state().eef_pos["jaco"][0].clone()
+    assert float(pressed[2]) == pytest.approx(floor, abs=1e-4)
+    dr.go("jaco", pressed + torch.tensor([0.05, 0.03, 0.0]), -1, limit=20)  # across, still pressed
+    assert torch.allclose(dr.state().eef_pos["jaco"][0, :2], pressed[:2], atol=1e-6)
+    dr.go("jaco", pressed + up(SLIDE_LIFT + 0.005), -1)  # lifted, it moves across
+    dr.go("jaco", pressed + torch.tensor([0.05, 0.03, SLIDE_LIFT + 0.005]), -1)
+    assert float((dr.state().eef_pos["jaco"][0, :2] - pressed[:2] - torch.tensor([0.05, 0.03])).norm()) < 0.01
+    beside = torch.tensor([lay.grill_pos[0] + GRILL_BODY_HALF[0] + 0.04, lay.grill_pos[1], floor])
+    dr.go("jaco", beside + up(0.05), -1)
+    dr.go("jaco", beside, -1)
+    dr.go("jaco", beside - torch.tensor([0.08, 0.0, 0.0]), -1, limit=30)  # in from the side, low
+    assert float(dr.state().eef_pos["jaco"][0, 0]) >= lay.grill_pos[0] + GRILL_BODY_HALF[0] - 1e-4
+
+
 def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
     """Carried low into the bun's side, the sausage stops there (in robosuite it pushed the bun off its
     plate); brought down from above, it stops on the bun's top, and lies on it when let go."""

@@ -59,10 +59,13 @@ README's "Departures from the paper" has the robosuite trials that showed it):
   dragging the red plate along the counter with small commands, moved it 3 cm in 120 steps.) The band
   is thinner than the height within which the tightened `On` holds (1 cm), so that a plate carried
   low can still be slid onto its spot with `On` already satisfied in height.
-* **A hand cannot go down into the grill's hot plate** (`_hand_on_grill`): over the grill's body the grip
-  site stays `HAND_CLEARANCE` (1.1 cm) above the plate, where robosuite's fingertips touch it. (Without
-  it a sausage gripped on the grill rode 1.1 cm higher in the hand than in robosuite, and the policy,
-  carrying it at the same hand height, pushed the bun off its plate there.)
+* **A hand cannot go down into the grill's hot plate, nor slide on it** (`_hand_on_grill`): over the
+  grill's body the grip site stays `HAND_CLEARANCE` (1.1 cm) above the plate, where robosuite's
+  fingertips touch it, and less than `SLIDE_LIFT` above that height it moves only up or down over the
+  body, or into it from the side. (Without the first a sausage gripped on the grill rode 1.1 cm higher
+  in the hand than in robosuite, and the policy, carrying it at the same hand height, pushed the bun off
+  its plate there. Without the second a policy pressed the hand down on the plate while it moved it
+  across: in robosuite the fingertips caught on the plate and its edge, and the hand stayed there.)
 * **A sausage dropped from high rolls** (`_roll`): let go with its bottom more than `DROP_LIMIT`
   (1.5 cm) above the surface under it, it rolls `ROLL` (8 cm) across its axis, towards where the hand
   was moving, before it comes to rest (in robosuite it bounces and rolls off the hot plate or the bun).
@@ -145,7 +148,10 @@ HAND_CLEARANCE = 0.011
 in robosuite Jaco's fingertips touch the plate with the grip site 1.1 cm above it (the lowest it went in
 the traced trials). Without it the path-level hand went down to the plate itself, so a sausage gripped
 on the grill rode 1.1 cm above the grip site, where in robosuite it rode level with it: carried at the
-same hand height, it was 1.1–1.7 cm lower there and pushed the bun off its plate."""
+same hand height, it was 1.1–1.7 cm lower there and pushed the bun off its plate. Less than `SLIDE_LIFT`
+above this height the hand moves only up or down over the grill's body (and not into it from the side):
+in robosuite a hand pressed down on the plate while it moved across caught its fingertips on the plate
+and its edge, and the grip site was dragged 14 cm the other way and stayed at the edge (traced)."""
 GRILL_BODY_HALF = (0.10, 0.12)
 """Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
 _PLATES = (_RED, _BLUE, _GREEN)
@@ -626,12 +632,21 @@ class PathKitchenWorld(BatchedWorld):
 
     def _hand_on_grill(self, delta: torch.Tensor, eef_pos: torch.Tensor) -> torch.Tensor:
         """`delta` (2, N, 3) with the hands kept `HAND_CLEARANCE` above the grill's hot plate over its
-        body: a hand coming down there stops at that height (one already below, from the side or a
-        snapshot, is left alone)."""
+        body: a hand coming down there stops at that height (one already below, from a snapshot, is
+        left alone), and a hand less than `SLIDE_LIFT` above that height (or below it) moves only up or
+        down over the body or into it from the side: its fingertips catch on the plate."""
         floor = self._grill_top + HAND_CLEARANCE
+
+        def over_body(p: torch.Tensor) -> torch.Tensor:
+            return ((p[..., :2] - self._grill_xy).abs() < self._grill_body_half).all(dim=-1)
+
         q = eef_pos + delta
-        over = ((q[..., :2] - self._grill_xy).abs() < self._grill_body_half).all(dim=-1)
-        stop = over & (eef_pos[..., 2] >= floor - 1e-4) & (q[..., 2] < floor)
+        low = eef_pos[..., 2] < floor + SLIDE_LIFT
+        stuck = low & (over_body(eef_pos) | over_body(q))
+        if bool(stuck.any()):
+            delta = torch.cat([delta[..., :2].masked_fill(stuck[..., None], 0.0), delta[..., 2:]], dim=-1)
+            q = eef_pos + delta
+        stop = over_body(q) & (eef_pos[..., 2] >= floor - 1e-4) & (q[..., 2] < floor)
         if not bool(stop.any()):
             return delta
         dz = torch.where(stop, floor - eef_pos[..., 2], delta[..., 2])
