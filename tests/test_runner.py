@@ -175,3 +175,12 @@ def test_a_larger_budget_goes_on_from_the_checkpoint_and_keeps_the_runs_history(
     assert [(b["from_frames"], b["frames"]) for b in longer["budgets"]] == [(batch, 2 * batch)]
     assert [e["label"] for e in longer["evaluation"]] == ["default"]  # made again, of the longer policy
     assert longer["config"]["hyperparameters"]["frames"] == 2 * batch
+
+
+def test_the_kitchen_trains_without_catch_up_and_is_evaluated_with_it():
+    """Catch-up is for robosuite's drift: trained with it, a path-level policy let go at the task's edge."""
+    from tltl_bench.bench.tasks import CATCH_UP, get_task
+
+    task = get_task("cook_serve")
+    assert task.options["catch_up"] == 0 and task.options["tighten"] > 0
+    assert task.evals and all(ev.options["catch_up"] == CATCH_UP > 0 for ev in task.evals)

@@ -67,10 +67,17 @@ CATCH_UP = 10
 for 10 steps in a row (``catch_up``): in robosuite a grasp made while the hand still moves, or an object
 that drops a little off its mark when let go, holds the task's predicate but never the tightened one,
 and the tightened automaton would wait there for the rest of the episode (a departure from the paper,
-with its measured effect in the README)."""
+with its measured effect in the README).
+
+In evaluation only: the kitchen trains with none (``catch_up = 0`` in the task's training options). At
+the path level the world does what the model says, so there catch-up fires only where a placement met
+the task's predicate but not the tightened one, and a policy trained with it learnt to let go at the
+task's edge (the ketchup bottle dropped 3.7 cm from the stand's centre, 3 mm inside `On`) and failed in
+robosuite, where a released object drifts on by about a centimetre."""
 
 KITCHEN = {"tighten": TIGHTEN, "catch_up": CATCH_UP, "hold_orientation": True, **OBSERVATION}
-"""What every kitchen environment of the benchmark has on, in training and in evaluation."""
+"""What every kitchen environment of the benchmark has on, in training and in evaluation (catch-up in
+evaluation only: `CATCH_UP`)."""
 
 GAIN_NOISE = 0.25
 """In training (not in evaluation), each path-kitchen episode draws each arm's end-effector gains, per
@@ -103,7 +110,7 @@ TASKS: dict[str, BenchTask] = {
     "cook_serve": BenchTask(
         "cook_serve",
         "cook_serve-v0",
-        options={"backend": "path", "horizon": 200, "gain_noise": GAIN_NOISE, **KITCHEN},
+        options={"backend": "path", "horizon": 200, "gain_noise": GAIN_NOISE, **KITCHEN, "catch_up": 0},
         evals=(
             EvalSpec("path", "cook_serve-v0", {"backend": "path", **KITCHEN}, partner="expert"),
             EvalSpec(
