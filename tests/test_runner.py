@@ -184,3 +184,22 @@ def test_the_kitchen_trains_without_catch_up_and_is_evaluated_with_it():
     task = get_task("cook_serve")
     assert task.options["catch_up"] == 0 and task.options["tighten"] > 0
     assert task.evals and all(ev.options["catch_up"] == CATCH_UP > 0 for ev in task.evals)
+
+
+def test_a_change_to_the_results_or_the_docs_does_not_mark_the_code_dirty():
+    """Re-making a committed suite rewrites its records as it goes: they must not mark later records'
+    code as changed (`records.commit`)."""
+    from pathlib import Path
+
+    from tltl_bench.bench.records import commit
+
+    before = commit()
+    if before is None:
+        pytest.skip("not a git checkout")
+    path = Path(__file__).resolve().parent.parent / "results" / "leaderboard.md"
+    text = path.read_text()
+    try:
+        path.write_text(text + "\n")
+        assert commit() == before
+    finally:
+        path.write_text(text)

@@ -69,14 +69,20 @@ def machine() -> dict[str, object]:
     }
 
 
+NOT_CODE = (":(exclude)results", ":(exclude)*.md")
+"""What `commit` does not count as a change to the code: the results (a suite re-made in place rewrites
+its committed records and leaderboards as it goes) and the documentation."""
+
+
 def commit() -> str | None:
-    """The git commit of the working tree (with `+dirty` if it has changes), or None outside git."""
+    """The git commit of the working tree (with `+dirty` if its code has changes: tracked files other
+    than `NOT_CODE`), or None outside git."""
     root = Path(__file__).resolve().parent.parent.parent
     try:
         sha = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], cwd=root, capture_output=True,
                              text=True, check=True, timeout=5).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *NOT_CODE],
+                               cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return None
