@@ -188,18 +188,24 @@ def test_the_kitchen_trains_without_catch_up_and_is_evaluated_with_it():
 
 def test_a_change_to_the_results_or_the_docs_does_not_mark_the_code_dirty():
     """Re-making a committed suite rewrites its records as it goes: they must not mark later records'
-    code as changed (`records.commit`)."""
+    code as changed (`records.commit`), in any working tree."""
+    import subprocess
     from pathlib import Path
 
-    from tltl_bench.bench.records import commit
+    from tltl_bench.bench.records import code_changes
 
-    before = commit()
-    if before is None:
-        pytest.skip("not a git checkout")
-    path = Path(__file__).resolve().parent.parent / "results" / "leaderboard.md"
-    text = path.read_text()
+    root = Path(__file__).resolve().parent.parent
     try:
-        path.write_text(text + "\n")
-        assert commit() == before
+        code_changes()
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("not a git checkout")
+    touched = [root / "results" / "leaderboard.md", root / "README.md"]
+    texts = [p.read_text() for p in touched]
+    try:
+        for p, text in zip(touched, texts):
+            p.write_text(text + "\n")
+        changed = code_changes()
+        assert not any(line.endswith(("results/leaderboard.md", "README.md")) for line in changed), changed
     finally:
-        path.write_text(text)
+        for p, text in zip(touched, texts):
+            p.write_text(text)

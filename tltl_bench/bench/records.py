@@ -74,16 +74,24 @@ NOT_CODE = (":(exclude)results", ":(exclude)*.md")
 its committed records and leaderboards as it goes) and the documentation."""
 
 
+_ROOT = Path(__file__).resolve().parent.parent.parent
+
+
+def code_changes() -> list[str]:
+    """The tracked files whose changes `commit` counts (all but `NOT_CODE`), as ``git status --porcelain``
+    lines; raises OSError or SubprocessError outside git."""
+    out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *NOT_CODE],
+                         cwd=_ROOT, capture_output=True, text=True, check=True, timeout=5).stdout  # fmt: skip
+    return [line for line in out.splitlines() if line.strip()]
+
+
 def commit() -> str | None:
-    """The git commit of the working tree (with `+dirty` if its code has changes: tracked files other
-    than `NOT_CODE`), or None outside git."""
-    root = Path(__file__).resolve().parent.parent.parent
+    """The git commit of the working tree (with `+dirty` if its code has changes: `code_changes`), or
+    None outside git."""
     try:
-        sha = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], cwd=root, capture_output=True,
+        sha = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], cwd=_ROOT, capture_output=True,
                              text=True, check=True, timeout=5).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *NOT_CODE],
-                               cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
-        return sha + ("+dirty" if dirty else "")
+        return sha + ("+dirty" if code_changes() else "")
     except (OSError, subprocess.SubprocessError):
         return None
 
