@@ -182,11 +182,12 @@ def cmd_run(args) -> int:
     try:
         suite = get_suite(args.suite)
         run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames,
-                  eval_workers=args.eval_workers, evals=args.eval, again=args.again)  # fmt: skip
+                  eval_workers=args.eval_workers, evals=args.eval, again=args.again,
+                  keep_stale=getattr(args, "keep_stale", False))  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
     if not args.no_leaderboard:
-        return cmd_leaderboard(argparse.Namespace(runs=args.runs, out=args.out, quiet=False))
+        return cmd_leaderboard(argparse.Namespace(runs=args.runs, out=args.out, quiet=False, strict=False))
     return 0
 
 
@@ -195,7 +196,7 @@ def cmd_leaderboard(args) -> int:
     from tltl_bench.bench.leaderboard import write_leaderboard
 
     runs = args.runs if isinstance(args.runs, list) else [args.runs or "runs"]
-    rows = write_leaderboard(runs, args.out)
+    rows = write_leaderboard(runs, args.out, strict=getattr(args, "strict", False))
     if not rows:
         print(
             f"no finished runs under {', '.join(map(str, runs))}: `tltl-bench run --suite quick` makes some"
@@ -449,6 +450,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="make finished runs' evaluations (those of --eval, or all) again from their checkpoints, with "
         "the code as it is now (each evaluation records the commit that made it)",
     )
+    p.add_argument(
+        "--keep-stale",
+        action="store_true",
+        help="keep records made by other code than the checkout's (a changed package, task or method "
+        "file) instead of making them again; the leaderboard marks them",
+    )
     p.add_argument("--no-leaderboard", action="store_true", help="do not rebuild the leaderboard")
     p.set_defaults(func=cmd_run)
 
@@ -457,6 +464,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a runs directory (repeatable: one table from all of them; default: runs)")  # fmt: skip
     p.add_argument("--out", default="results")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="leave out records made by other code than the checkout's (listed under the table)",
+    )
     p.set_defaults(func=cmd_leaderboard, runs=None)
 
     p = sub.add_parser(

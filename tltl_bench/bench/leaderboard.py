@@ -9,6 +9,10 @@ Beside success, how far the trials got (`tltl_bench.rl.runtime.TaskProgress`): `
 ``progress_std`` over seeds of each seed's mean progress, its 95% t interval (``progress_ci_low``,
 ``progress_ci_high``; over the trials with a single seed), and the median over every trial of the stage
 reached, ``stage_median`` of ``stages``. They are empty for records made before trials recorded it.
+
+``stale`` counts the seeds of a row whose record was made, in part, by other code than the checkout's
+(`tltl_bench.bench.records.stale_parts`); the markdown marks those rows. With ``strict`` such records are
+left out, and the markdown lists them with the reason.
 """
 
 from __future__ import annotations
@@ -20,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tltl_bench.bench.records import load_records
+from tltl_bench.bench.records import fingerprint, load_records, stale_reason
 
 COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
            "shield_interventions", "progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
-           "stage_median", "stages", "commit", "machine"]  # fmt: skip
+           "stage_median", "stages", "stale", "commit", "machine"]  # fmt: skip
 
 # Two-sided 95% Student t quantiles for 1..30 degrees of freedom (no scipy needed at run time).
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -112,17 +116,34 @@ def rows_from_records(records: list[dict]) -> list[dict]:
             "violations": sum(res.get("violations", 0) for _, res in items),
             "shield_interventions": sum(res.get("shield_interventions", 0) for _, res in items),
             **_progress(items),
+            "stale": sum(1 for r in recs if r.get("_stale")),
             "commit": ",".join(sorted({str(r.get("commit")) for r in recs})),
             "machine": ",".join(sorted({f"{r['machine'].get('machine')}×{r['machine'].get('cpus')}" for r in recs})),
         })  # fmt: skip
     return rows
 
 
-def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | None = None) -> list[dict]:
+def mark_stale(records: list[dict]) -> list[dict]:
+    """Set ``_stale`` on each record: why it was made, in part, by other code than the checkout's, or
+    None (`tltl_bench.bench.records.stale_reason`)."""
+    current: dict[str, dict] = {}
+    for rec in records:
+        method = rec.get("method", "")
+        if method not in current:
+            current[method] = fingerprint(method)
+        rec["_stale"] = stale_reason(rec, current[method])
+    return records
+
+
+def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | None = None,
+                      strict: bool = False) -> list[dict]:  # fmt: skip
     """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`
-    (a directory, or a list of them: one table from all)."""
+    (a directory, or a list of them: one table from all). With `strict` the records made by other code
+    than the checkout's are left out (`mark_stale`), and the markdown lists them."""
     dirs = runs if isinstance(runs, (list, tuple)) else [runs]
-    records = [rec for d in dirs for rec in load_records(d)]
+    records = mark_stale([rec for d in dirs for rec in load_records(d)])
+    left_out = [rec for rec in records if strict and rec["_stale"]]
+    records = [rec for rec in records if not (strict and rec["_stale"])]
     rows = rows_from_records(records)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -130,7 +151,7 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    (out / "leaderboard.md").write_text(markdown(rows, records, command))
+    (out / "leaderboard.md").write_text(markdown(rows, records, command, left_out))
     if records:
         from tltl_bench.bench.figures import (
             cbf_over_training,
@@ -154,10 +175,16 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
     return rows
 
 
-def markdown(rows: list[dict], records: list[dict], command: str | None = None) -> str:
+def markdown(rows: list[dict], records: list[dict], command: str | None = None,
+             left_out: list[dict] | None = None) -> str:  # fmt: skip
     lines = ["# Leaderboard", ""]
+    dropped = [f"- `{r.get('_path', r['task'] + '/' + r['method'])}`: {r['_stale']}" for r in left_out or []]
+    if dropped:
+        dropped = ["", f"Left out, made by other code than this checkout's ({len(dropped)}):", "", *dropped]
     if not rows:
-        return "\n".join([*lines, "No finished runs yet: `tltl-bench run --suite quick` makes some.", ""])
+        return "\n".join(
+            [*lines, "No finished runs yet: `tltl-bench run --suite quick` makes some.", *dropped, ""]
+        )
     lines += [
         "Success = the trajectory's TLTL robustness against the agent's task is > 0, over the evaluation "
         "trials; mean ± std and a 95% interval over seeds. Progress = the share of the task automaton's "
@@ -173,8 +200,9 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None) 
         if r["progress_mean"] != "":
             progress = f"{r['progress_mean']:.0%} ± {r['progress_std']:.0%}"
             stage = f"{r['stage_median']:g} / {r['stages']}"
+        method = r["method"] + (f" (stale: {r['stale']})" if r["stale"] else "")
         lines.append(
-            f"| {r['task']} | {r['eval']} | {r['agent']} | {r['method']} | {r['seeds']} | "
+            f"| {r['task']} | {r['eval']} | {r['agent']} | {method} | {r['seeds']} | "
             f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
             f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
@@ -188,4 +216,8 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None) 
     lines += ["Made by:", "", *[f"    {c}" for c in cmds]]
     if command:
         lines += [f"    {command}"]
+    if any(r["stale"] for r in rows):
+        lines += ["", "(stale: K): K of the row's seeds were made, in part, by other code than this checkout's; "
+                  "`tltl-bench run` makes them again, `tltl-bench leaderboard --strict` leaves them out."]  # fmt: skip
+    lines += dropped
     return "\n".join(lines) + "\n"

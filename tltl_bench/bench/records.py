@@ -1,13 +1,16 @@
 """Run records: one JSON file per (task, method, seed), written atomically.
 
 A record holds everything a leaderboard needs and everything needed to trust it: the configuration,
-package versions, machine, commit, seed, training curves (return, success, minimum CBF value, shield
+package versions, machine, commit, the fingerprint of the code behind its numbers (`fingerprint`), seed,
+training curves (return, success, minimum CBF value, shield
 interventions and correction, QP fallbacks, violations) and the final evaluation. Leaderboards and
 figures are computed from records only.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 import platform
@@ -96,6 +99,134 @@ def commit() -> str | None:
         return None
 
 
+# -- the code behind a record's numbers ------------------------------------------------------------------
+NOT_NUMBERS = (
+    "tltl_bench/cli.py",
+    "tltl_bench/bench/runner.py",
+    "tltl_bench/bench/records.py",
+    "tltl_bench/bench/leaderboard.py",
+    "tltl_bench/bench/figures.py",
+)
+"""The package's files that make no number of a record: the command line, the runner (it chooses what
+runs; the seeds and options it passes are in each record), the records, the leaderboard and the
+figures. A change to them leaves every record current."""
+
+
+def _is_numbers_code(path: str) -> bool:
+    return path.startswith("tltl_bench/") and path not in NOT_NUMBERS and "__pycache__" not in path
+
+
+def _blob(data: bytes) -> str:
+    """git's id of a file's content (``git hash-object``), so that a working tree and a commit compare."""
+    return hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest()
+
+
+def _digest(blobs: dict[str, str]) -> str | None:
+    if not blobs:
+        return None
+    h = hashlib.sha256()
+    for path in sorted(blobs):
+        h.update(f"{path} {blobs[path]}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def _fingerprint(blobs: dict[str, str], method: str) -> dict[str, str | None]:
+    return {
+        "package": _digest({p: b for p, b in blobs.items() if _is_numbers_code(p)}),
+        "tasks": _digest({p: b for p, b in blobs.items() if p.startswith("tasks/")}),
+        "method": blobs.get(f"baselines/{method}.toml"),
+    }
+
+
+def _tree_blobs(root: Path) -> dict[str, str]:
+    out = {}
+    for top in ("tltl_bench", "tasks"):
+        for path in sorted((root / top).rglob("*")):
+            rel = path.relative_to(root).as_posix()
+            if path.is_file() and "__pycache__" not in rel and not rel.endswith(".pyc"):
+                out[rel] = _blob(path.read_bytes())
+    return out
+
+
+def fingerprint(method: str, root: Path | None = None) -> dict[str, str | None]:
+    """The fingerprint of the code a run of `method` gets its numbers from, in the working tree: content
+    hashes of the package (less `NOT_NUMBERS`), of the task files (``tasks/``) and of the method's file
+    (``baselines/<method>.toml``; None for a method without one)."""
+    root = _ROOT if root is None else root
+    blobs = _tree_blobs(root)
+    method_file = root / "baselines" / f"{method}.toml"
+    if method_file.is_file():
+        blobs[f"baselines/{method}.toml"] = _blob(method_file.read_bytes())
+    return _fingerprint(blobs, method)
+
+
+@functools.lru_cache(maxsize=64)
+def _commit_blobs(sha: str, root: Path) -> tuple[tuple[str, str], ...] | None:
+    try:
+        out = subprocess.run(["git", "ls-tree", "-r", sha, "--", "tltl_bench", "tasks", "baselines"],
+                             cwd=root, capture_output=True, text=True, check=True, timeout=10).stdout  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    pairs = []
+    for line in out.splitlines():
+        meta, path = line.split("\t", 1)
+        pairs.append((path, meta.split()[2]))
+    return tuple(pairs)
+
+
+def fingerprint_at(
+    commit_id: str | None, method: str, root: Path | None = None
+) -> dict[str, str | None] | None:
+    """`fingerprint` of a clean commit (as `commit` writes it), from git; None for a commit with
+    uncommitted changes (``+dirty``), None, or one this clone does not have."""
+    if not commit_id or commit_id.endswith("+dirty"):
+        return None
+    blobs = _commit_blobs(commit_id, _ROOT if root is None else Path(root))
+    return None if blobs is None else _fingerprint(dict(blobs), method)
+
+
+def made_by(record: dict) -> list[tuple[str | None, str, str | None, dict | None]]:
+    """Every part of a record: its evaluation label (None for the training and each change of budget,
+    `runner`'s ``budgets``), a name, its commit, and the fingerprint of the code that made it. A part
+    written before records carried fingerprints gets its commit's (`fingerprint_at`); None where neither
+    is known."""
+    method = record.get("method", "")
+    parts = [(None, "training", record)]
+    parts += [
+        (None, f"training resumed at {b.get('from_frames', 0):,} frames", b)
+        for b in record.get("budgets", [])
+    ]
+    parts += [(e.get("label"), f"evaluation {e.get('label')}", e) for e in record.get("evaluation") or []]
+    return [(label, name, part.get("commit"), part.get("code") or fingerprint_at(part.get("commit"), method))
+            for label, name, part in parts]  # fmt: skip
+
+
+_PARTS = {"package": "the package", "tasks": "the task files", "method": "the method file"}
+
+
+def stale_parts(record: dict, current: dict | None = None) -> list[tuple[str | None, str]]:
+    """The parts of `record` (`made_by`) not made by the code of `current` (default: the working tree's
+    `fingerprint`), as (evaluation label or None for the training, why)."""
+    current = fingerprint(record.get("method", "")) if current is None else current
+    out = []
+    for label, part, sha, fp in made_by(record):
+        if fp is None:
+            out.append((label, f"{part} made at {sha}, with no fingerprint of its code"))
+            continue
+        differs = [_PARTS[k] for k in _PARTS if fp.get(k) != current.get(k)]
+        if differs:
+            changed = ", ".join(differs[:-1]) + " and " + differs[-1] if len(differs) > 1 else differs[0]
+            out.append((label, f"{part} made at {sha}; {changed} changed since"))
+    return out
+
+
+def stale_reason(record: dict, current: dict | None = None) -> str | None:
+    """None if every part of `record` was made by the code of `current` (`stale_parts`), else why not
+    (the first part that was not)."""
+    stale = stale_parts(record, current)
+    return stale[0][1] if stale else None
+
+
 def new_record(task: str, method: str, seed: int, config: dict, command: str) -> dict:
     """A fresh record (status "running") for one run."""
     return {
@@ -109,6 +240,7 @@ def new_record(task: str, method: str, seed: int, config: dict, command: str) ->
         "versions": versions(),
         "machine": machine(),
         "commit": commit(),
+        "code": fingerprint(method),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "finished": None,
         "train_seconds": 0.0,

@@ -5,7 +5,12 @@ training iteration and at the end) and the trainer's checkpoint. Calling the run
 runs and resumes unfinished ones from their checkpoint, so a killed suite loses at most one iteration; a
 finished run whose task has gained an evaluation since, or changed one's options, is evaluated there
 from its checkpoint. Each evaluation entry names the commit of the code that made it (``commit``), which
-may be later than the record's own (the training's).
+may be later than the record's own (the training's), and that code's fingerprint
+(`tltl_bench.bench.records.fingerprint`).
+
+A record is reused only while every part of it was made by the code of the checkout (`stale_reason`):
+a record made by other code (a changed package, task file or method file) is made again from the start,
+or, with ``keep_stale``, kept as it is (the leaderboard marks it).
 """
 
 from __future__ import annotations
@@ -20,7 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tltl_bench.bench.evaluate import evaluate
-from tltl_bench.bench.records import _jsonable, commit, new_record, read_json, write_json_atomic
+from tltl_bench.bench.records import (
+    _jsonable,
+    commit,
+    fingerprint,
+    new_record,
+    read_json,
+    stale_parts,
+    write_json_atomic,
+)
 from tltl_bench.bench.tasks import get_task
 from tltl_bench.logic.errors import closest
 
@@ -98,8 +111,10 @@ def check_method_tasks(method) -> None:
 
 def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None = None,
             command: str = "", progress: Callable[[dict], None] | None = None,
-            evals: Iterable[str] | None = None, eval_workers: int = 1, again: bool = False) -> dict:  # fmt: skip
-    """Train, evaluate and record one (task, method, seed); resume or skip as the record says. `evals`
+            evals: Iterable[str] | None = None, eval_workers: int = 1, again: bool = False,
+            keep_stale: bool = False, notice: Callable[[str], None] | None = None) -> dict:  # fmt: skip
+    """Train, evaluate and record one (task, method, seed); resume or skip as the record says, and start
+    over where the record was made by other code (`keep_stale`: keep it; `notice` hears which). `evals`
     keeps only the task's evaluations of those labels; `eval_workers` processes run the evaluations
     that simulate one world at a time (`evaluate`'s ``workers``). `again` makes a finished run's
     evaluations (those of `evals`, or all) again from its checkpoint with the code as it is now, as after
@@ -125,6 +140,25 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
                            f"{', '.join(ev.label for ev in task.evals)}")  # fmt: skip
         specs = tuple(ev for ev in task.evals if ev.label in set(evals))
     record = read_json(rec_path) if rec_path.exists() else None
+    stale = stale_parts(record) if record is not None else []
+    if stale:
+        say = notice or (lambda text: print(text, file=sys.stderr))
+        run, why = f"{task_name} / {method_name} / seed {seed}", stale[0][1]
+        trained_by_other_code = any(label is None for label, _ in stale)
+        again_labels = {label for label, _ in stale} & {ev.label for ev in specs}
+        if keep_stale:
+            say(f"{run}: kept, though made by other code ({why})")
+        elif trained_by_other_code or (again_labels and not (run_dir / "checkpoint.pt").exists()):
+            say(f"{run}: made again from the start ({why}; --keep-stale keeps it)")
+            (run_dir / "checkpoint.pt").unlink(missing_ok=True)
+            record = None
+        elif again_labels:  # trained by this code: the evaluations made by other code, from the checkpoint
+            say(f"{run}: evaluation(s) {', '.join(sorted(again_labels))} made again ({why})")
+            record["evaluation"] = [
+                e for e in record.get("evaluation") or [] if e.get("label") not in again_labels
+            ]
+        else:
+            say(f"{run}: {why} (a run that makes that evaluation makes it again)")
     if record is not None and record.get("status") == "done" and record.get("config") == config:
         # A finished run; evaluations the task has gained since, whose options have changed since, or
         # made before trials recorded their progress, are made from its checkpoint.
@@ -200,7 +234,7 @@ def _rebudgeted(record: dict, config: dict, command: str) -> dict:
     commit and command that went on), so the code of every part of the training is on record."""
     trained = max((c["frames"] for c in record.get("curves", [])), default=0)
     change = {"from_frames": trained, "frames": (config.get("hyperparameters") or {}).get("frames"),
-              "commit": commit(), "command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+              "commit": commit(), "code": fingerprint(record.get("method", "")), "command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
     return {**record, "config": config, "status": "running", "finished": None, "evaluation": [],
             "budgets": [*record.get("budgets", []), change]}  # fmt: skip
 
@@ -236,7 +270,7 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
         if not again and any(_current(e, ev, method) for e in out):
             continue
         options = {**ev.options, **method.env_options()}
-        made_by = commit()  # the code as the evaluation starts
+        made_at, code = commit(), fingerprint(method.name)  # the code as the evaluation starts
         results = evaluate(
             act,
             ev.env_id,
@@ -249,7 +283,7 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
             workers=workers,
         )
         out[:] = [e for e in out if e.get("label") != ev.label]  # a stale entry of another configuration
-        out.append({"label": ev.label, "env": ev.env_id, "options": options, "commit": made_by,
+        out.append({"label": ev.label, "env": ev.env_id, "options": options, "commit": made_at, "code": code,
                     "agents": {a: r.to_dict() for a, r in results.items()}})  # fmt: skip
         write_json_atomic(rec_path, record)
 
@@ -266,10 +300,11 @@ def run_suite(
     eval_workers: int = 1,
     evals: Iterable[str] | None = None,
     again: bool = False,
+    keep_stale: bool = False,
 ) -> list[dict]:
     """Run every (task, method, seed) of a suite (optionally narrowed; `evals`: only the evaluations of
-    these labels, of those the suite makes; `again`: make finished runs' evaluations again, `run_one`),
-    with a progress bar."""
+    these labels, of those the suite makes; `again`: make finished runs' evaluations again; `keep_stale`:
+    keep records made by other code, `run_one`), with a progress bar."""
     from tqdm import tqdm
 
     from tltl_bench.algos.config import load_method
@@ -300,7 +335,8 @@ def run_suite(
         if evals is not None:
             labels = tuple(e for e in (labels or evals) if e in set(evals))
         rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
-                      evals=labels, eval_workers=eval_workers, again=again)  # fmt: skip
+                      evals=labels, eval_workers=eval_workers, again=again, keep_stale=keep_stale,
+                      notice=bar.write)  # fmt: skip
         inner.close()
         records.append(rec)
         summary = ", ".join(
