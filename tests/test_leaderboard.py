@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import json
 
+import numpy as np
 import pytest
 
 from tltl_bench.bench.leaderboard import COLUMNS, rows_from_records, t_interval, wilson, write_leaderboard
@@ -70,6 +72,14 @@ def test_write_leaderboard_files(tmp_path):
     assert (out / "stages_nav2d.png").stat().st_size > 0  # the stage-survival curves
     assert (out / "progress_training.png").stat().st_size > 0  # task-start progress during training
     assert "| 2 / 2 |" in md  # the median stage of ppo-fspa-cbf-kb's trials
+    assert "Safety and cost" in md and "IQM" in md
+    with open(out / "aggregate.csv") as f:
+        assert [r["method"] for r in csv.DictReader(f)] == ["ppo-fspa", "ppo-fspa-cbf-kb"]
+    assert (out / "profile_nav2d.png").stat().st_size > 0
+    assert set(json.loads((out / "marl_eval.json").read_text())["nav2d"]["default-robot"]) == {
+        "ppo-fspa",
+        "ppo-fspa-cbf-kb",
+    }
 
 
 def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
@@ -79,3 +89,58 @@ def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
         write_json_atomic(path, {"a": float("nan")})  # not JSON: the write fails before the rename
     assert read_json(path) == {"a": 1}
     assert list(tmp_path.iterdir()) == [path]
+
+
+def test_the_safety_and_cost_columns_come_from_the_trials_and_the_training():
+    recs = [record("ppo-fspa-cbf-kb", s, 20) for s in range(2)]
+    for rec in recs:
+        res = rec["evaluation"][0]["agents"]["robot"]
+        res.update(violations=3, shield_interventions=40, shield_fallbacks=2, steps=[100] * 30,
+                   robustness=[0.1] * 20 + [-0.5] * 10)  # fmt: skip
+        rec["curves"] = [{**c, "agents": {"robot": {**c["agents"]["robot"], "return": r}}}
+                         for c, r in zip(rec["curves"], (-9.0, -1.0))]  # fmt: skip
+    (row,) = rows_from_records(recs)
+    assert row["violations_per_trial"] == pytest.approx(6 / 60)
+    assert row["intervention_rate"] == pytest.approx(80 / 6000, abs=1e-6)
+    assert row["qp_fallback_rate"] == pytest.approx(4 / 6000, abs=1e-6)
+    assert row["robustness_median"] == pytest.approx(0.1)
+    assert row["train_return"] == pytest.approx(-1.0)  # the last tenth of the iterations: the last one
+    assert row["train_fps"] == round(1000 / 60.0)
+
+
+def test_the_aggregate_is_rliables_interquartile_mean_with_a_bootstrap_interval():
+    from scipy import stats
+
+    from tltl_bench.bench.aggregate import aggregate_rows, score_matrices
+
+    recs = [record("ppo-fspa-cbf-kb", s, k) for s, k in enumerate([30, 27, 3, 24])]
+    recs += [record("ppo-fspa", s, k) for s, k in enumerate([0, 6, 15])]
+    shared, matrices = score_matrices(recs, "nav2d")
+    assert shared == [("default", "robot")] and matrices["ppo-fspa-cbf-kb"].shape == (4, 1)
+    rows = {r["method"]: r for r in aggregate_rows(recs, reps=500)}
+    rates = np.array([30, 27, 3, 24]) / 30
+    assert rows["ppo-fspa-cbf-kb"]["iqm"] == pytest.approx(stats.trim_mean(rates, 0.25), abs=1e-4)  # 0.85
+    assert rows["ppo-fspa-cbf-kb"]["mean"] == pytest.approx(rates.mean(), abs=1e-4)
+    for r in rows.values():
+        assert r["iqm_low"] <= r["iqm"] <= r["iqm_high"] and r["mean_low"] <= r["mean"] <= r["mean_high"]
+    assert rows["ppo-fspa"]["runs"] == 3
+    assert aggregate_rows(recs, reps=500) == aggregate_rows(recs, reps=500)  # seeded
+
+
+def test_the_marl_eval_export_has_its_layout():
+    from tltl_bench.bench.aggregate import marl_eval
+
+    rec = record("ppo-fspa", 1, 15)
+    rec["evaluation"][0]["agents"]["robot"]["robustness"] = [0.2] * 15 + [-0.1] * 15
+    run = marl_eval([rec])["nav2d"]["default-robot"]["ppo-fspa"]["seed_1"]
+    assert [run[f"step_{i}"]["step_count"] for i in range(2)] == [500, 1000]
+    assert run["step_1"]["success_from_start"] == [0.5]
+    assert run["absolute_metrics"]["success"] == [1.0] * 15 + [0.0] * 15
+    assert len(run["absolute_metrics"]["progress"]) == 30
+
+
+def test_a_run_recorded_twice_is_refused(tmp_path):
+    for d in ("a", "b"):
+        write_json_atomic(tmp_path / d / "r" / "record.json", record("ppo-fspa", 0, 10))
+    with pytest.raises(ValueError, match="two records of nav2d / ppo-fspa / seed 0"):
+        write_leaderboard([tmp_path / "a", tmp_path / "b"], tmp_path / "out")

@@ -196,7 +196,10 @@ def cmd_leaderboard(args) -> int:
     from tltl_bench.bench.leaderboard import write_leaderboard
 
     runs = args.runs if isinstance(args.runs, list) else [args.runs or "runs"]
-    rows = write_leaderboard(runs, args.out, strict=getattr(args, "strict", False))
+    try:
+        rows = write_leaderboard(runs, args.out, strict=getattr(args, "strict", False))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if not rows:
         print(
             f"no finished runs under {', '.join(map(str, runs))}: `tltl-bench run --suite quick` makes some"

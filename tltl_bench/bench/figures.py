@@ -226,6 +226,31 @@ def _save(plt, fig, out: str | Path) -> None:
     plt.close(fig)
 
 
+def performance_profile(records: list[dict], task: str, out: str | Path) -> bool:
+    """The performance profiles of one task's methods (`tltl_bench.bench.aggregate`): the share of runs ×
+    evaluations with success > τ, with 95% stratified bootstrap bands. Returns False without scores."""
+    from tltl_bench.bench.aggregate import TAUS, performance_profiles, score_matrices
+
+    shared, matrices = score_matrices(records, task)
+    if not matrices:
+        return False
+    profiles, bands = performance_profiles(matrices)
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    colours = dict(zip(sorted(matrices), plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    for method in sorted(matrices):
+        runs = matrices[method].shape[0]
+        ax.plot(TAUS, profiles[method], color=colours[method], lw=1.8, label=f"{method} ({runs} seeds)")
+        ax.fill_between(TAUS, bands[method][0], bands[method][1], color=colours[method], alpha=0.15)
+    ax.set_xlabel("success rate τ")
+    ax.set_ylabel("share of runs × evaluations with success > τ")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{task}: " + ", ".join(f"{label} {agent}" for label, agent in shared), fontsize=8)
+    ax.legend(fontsize=7)
+    _save(plt, fig, out)
+    return True
+
+
 def cbf_over_training(records: list[dict], out: str | Path) -> None:
     """Smallest CBF value seen per training iteration against training time (paper Fig. 4A/B)."""
     plt = _plt()

@@ -10,6 +10,14 @@ Beside success, how far the trials got (`tltl_bench.rl.runtime.TaskProgress`): `
 ``progress_ci_high``; over the trials with a single seed), and the median over every trial of the stage
 reached, ``stage_median`` of ``stages``. They are empty for records made before trials recorded it.
 
+Safety and cost, per row: ``violations_per_trial``, the shield's ``intervention_rate`` and the QP's
+``qp_fallback_rate`` (per step acted, over every trial), the median trajectory robustness
+``robustness_median``, and of the training ``train_return`` (the mean episode return of the environment's
+reward over the last tenth of the training iterations; empty for methods that collect no episodes) and
+``train_fps`` (frames per second of wall time). `tltl_bench.bench.aggregate` adds the interquartile mean
+over seeds with stratified bootstrap intervals (``aggregate.csv``), performance profiles
+(``profile_<task>.png``) and an export for marl-eval (``marl_eval.json``).
+
 ``stale`` counts the seeds of a row whose record was made, in part, by other code than the checkout's
 (`tltl_bench.bench.records.stale_parts`); the markdown marks those rows. With ``strict`` such records are
 left out, and the markdown lists them with the reason.
@@ -18,6 +26,7 @@ left out, and the markdown lists them with the reason.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -29,7 +38,10 @@ from tltl_bench.bench.records import fingerprint, load_records, stale_reason
 COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
            "shield_interventions", "progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
-           "stage_median", "stages", "stale", "commit", "machine"]  # fmt: skip
+           "stage_median", "stages", "violations_per_trial", "intervention_rate", "qp_fallback_rate",
+           "robustness_median", "train_return", "train_fps", "stale", "commit", "machine"]  # fmt: skip
+AGGREGATE_COLUMNS = ["task", "method", "runs", "evaluations", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
+                     "mean_high"]  # fmt: skip
 
 # Two-sided 95% Student t quantiles for 1..30 degrees of freedom (no scipy needed at run time).
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -116,6 +128,7 @@ def rows_from_records(records: list[dict]) -> list[dict]:
             "violations": sum(res.get("violations", 0) for _, res in items),
             "shield_interventions": sum(res.get("shield_interventions", 0) for _, res in items),
             **_progress(items),
+            **_safety(items, agent),
             "stale": sum(1 for r in recs if r.get("_stale")),
             "commit": ",".join(sorted({str(r.get("commit")) for r in recs})),
             "machine": ",".join(sorted({f"{r['machine'].get('machine')}×{r['machine'].get('cpus')}" for r in recs})),
@@ -135,6 +148,30 @@ def mark_stale(records: list[dict]) -> list[dict]:
     return records
 
 
+def _safety(items: list[tuple[dict, dict]], agent: str) -> dict:
+    """The safety and cost columns of one row (the module's docstring)."""
+    trials = sum(res["trials"] for _, res in items)
+    steps = sum(sum(res.get("steps", [])) for _, res in items)
+    robustness = [x for _, res in items for x in res.get("robustness", [])]
+    returns, fps = [], []
+    for rec, _ in items:
+        curve = [c["agents"].get(agent, {}).get("return") for c in rec.get("curves", [])]
+        curve = [x for x in curve if x is not None]
+        if curve:
+            returns.append(float(np.mean(curve[-max(1, len(curve) // 10) :])))
+        frames = rec["curves"][-1]["frames"] if rec.get("curves") else 0
+        if frames and rec.get("train_seconds"):
+            fps.append(frames / rec["train_seconds"])
+    return {
+        "violations_per_trial": round(sum(res.get("violations", 0) for _, res in items) / trials, 4) if trials else "",
+        "intervention_rate": round(sum(res.get("shield_interventions", 0) for _, res in items) / steps, 6) if steps else "",
+        "qp_fallback_rate": round(sum(res.get("shield_fallbacks", 0) for _, res in items) / steps, 6) if steps else "",
+        "robustness_median": round(float(np.median(robustness)), 4) if robustness else "",
+        "train_return": round(float(np.mean(returns)), 2) if returns else "",
+        "train_fps": round(float(np.mean(fps))) if fps else "",
+    }  # fmt: skip
+
+
 def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | None = None,
                       strict: bool = False) -> list[dict]:  # fmt: skip
     """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`
@@ -142,6 +179,13 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
     than the checkout's are left out (`mark_stale`), and the markdown lists them."""
     dirs = runs if isinstance(runs, (list, tuple)) else [runs]
     records = mark_stale([rec for d in dirs for rec in load_records(d)])
+    seen: dict[tuple, str] = {}
+    for rec in records:
+        key = (rec["task"], rec["method"], rec["seed"])
+        if key in seen:
+            raise ValueError(f"two records of {key[0]} / {key[1]} / seed {key[2]}: {seen[key]} and "
+                             f"{rec.get('_path')}; a leaderboard counts each run once")  # fmt: skip
+        seen[key] = rec.get("_path", "")
     left_out = [rec for rec in records if strict and rec["_stale"]]
     records = [rec for rec in records if not (strict and rec["_stale"])]
     rows = rows_from_records(records)
@@ -151,10 +195,19 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    (out / "leaderboard.md").write_text(markdown(rows, records, command, left_out))
+    from tltl_bench.bench.aggregate import aggregate_rows, marl_eval
+
+    aggregate = aggregate_rows(records)
+    with open(out / "aggregate.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=AGGREGATE_COLUMNS)
+        writer.writeheader()
+        writer.writerows(aggregate)
+    (out / "marl_eval.json").write_text(json.dumps(marl_eval(records), indent=1) + "\n")
+    (out / "leaderboard.md").write_text(markdown(rows, records, command, left_out, aggregate))
     if records:
         from tltl_bench.bench.figures import (
             cbf_over_training,
+            performance_profile,
             probe_heatmap,
             progress_over_training,
             stage_survival,
@@ -166,6 +219,8 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         for task in sorted({r["task"] for r in records}):
             stage_survival([r for r in records if r["task"] == task], out / f"stages_{task}.png")
         progress_over_training(records, out / "progress_training.png")
+        for task in sorted({r["task"] for r in records}):
+            performance_profile(records, task, out / f"profile_{task}.png")
         for rec in records:  # the probing heat maps of the first seed of each probed method
             first = min(
                 r["seed"] for r in records if (r["task"], r["method"]) == (rec["task"], rec["method"])
@@ -176,7 +231,7 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
 
 
 def markdown(rows: list[dict], records: list[dict], command: str | None = None,
-             left_out: list[dict] | None = None) -> str:  # fmt: skip
+             left_out: list[dict] | None = None, aggregate: list[dict] | None = None) -> str:  # fmt: skip
     lines = ["# Leaderboard", ""]
     dropped = [f"- `{r.get('_path', r['task'] + '/' + r['method'])}`: {r['_stale']}" for r in left_out or []]
     if dropped:
@@ -206,6 +261,38 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None,
             f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
             f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
+    lines += [
+        "",
+        "Safety and cost: violations per trial; the shield's interventions and the QP's fallbacks per step "
+        "acted; the median trajectory robustness; the training's mean episode return (its last tenth of "
+        "iterations) and frames per second of its wall time (probes and checkpoints included).",
+        "",
+        "| task | eval | agent | method | violations / trial | interventions / step | QP fallbacks / step "
+        "| median robustness | training return | training frames/s |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['eval']} | {r['agent']} | {r['method']} | {r['violations_per_trial']} | "
+            f"{r['intervention_rate']} | {r['qp_fallback_rate']} | {r['robustness_median']} | "
+            f"{r['train_return']} | {r['train_fps']} |"
+        )
+    if aggregate:
+        lines += [
+            "",
+            "Over seeds and evaluations (rliable): per task, each method's success over its seeds × the "
+            "evaluations every method of the task has; interquartile mean and mean with 95% stratified "
+            "bootstrap intervals. `profile_<task>.png` draws the performance profiles.",
+            "",
+            "| task | method | seeds | evaluations | IQM | 95% interval | mean | 95% interval |",
+            "|---|---|---:|---|---:|---|---:|---|",
+        ]
+        for a in aggregate:
+            lines.append(
+                f"| {a['task']} | {a['method']} | {a['runs']} | {a['evaluations']} | {a['iqm']:.0%} | "
+                f"[{a['iqm_low']:.0%}, {a['iqm_high']:.0%}] | {a['mean']:.0%} | [{a['mean_low']:.0%}, "
+                f"{a['mean_high']:.0%}] |"
+            )
     commits = sorted({str(r.get("commit")) for r in records}  # training, and evaluations made later
                      | {str(e["commit"]) for r in records for e in r.get("evaluation", []) if e.get("commit")}
                      | {str(b["commit"]) for r in records for b in r.get("budgets", []) if b.get("commit")})  # fmt: skip

@@ -105,11 +105,12 @@ NOT_NUMBERS = (
     "tltl_bench/bench/runner.py",
     "tltl_bench/bench/records.py",
     "tltl_bench/bench/leaderboard.py",
+    "tltl_bench/bench/aggregate.py",
     "tltl_bench/bench/figures.py",
 )
 """The package's files that make no number of a record: the command line, the runner (it chooses what
-runs; the seeds and options it passes are in each record), the records, the leaderboard and the
-figures. A change to them leaves every record current."""
+runs; the seeds and options it passes are in each record), the records, the leaderboard, its
+aggregate statistics and the figures. A change to them leaves every record current."""
 
 
 def _is_numbers_code(path: str) -> bool:
