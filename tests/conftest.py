@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -10,6 +12,17 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ROOT / "tasks"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # `from strategies import ...`
+
+
+def require_system(tool: str, package: str) -> None:
+    """Skip a test whose system tool is missing, but fail it under ``CI=true``: CI installs the tool
+    (`make system-deps`), and a skip there would hide a failed install behind a green run."""
+    if shutil.which(tool) is not None:
+        return
+    message = f"{tool} is not installed (`make system-deps` installs {package})"
+    if os.environ.get("CI", "").lower() in ("true", "1"):
+        pytest.fail(f"{message}; under CI=true a missing system dependency fails the run")
+    pytest.skip(message)
 
 
 def pytest_addoption(parser):

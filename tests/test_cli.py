@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 
 from tltl_bench.cli import main
 
-from conftest import TASKS
+from conftest import TASKS, require_system
 
 NAV = str(TASKS / "nav2d.tltl")
 
@@ -106,8 +105,8 @@ def test_fspa_dot_and_text(capsys):
     assert code == 0 and "FSPA: 4 states" in out and "q0" in out
 
 
-@pytest.mark.skipif(shutil.which("dot") is None, reason="Graphviz is not installed")
 def test_fspa_svg(capsys, tmp_path):
+    require_system("dot", "graphviz")
     out_file = tmp_path / "nav.svg"
     code, _out, _ = run(capsys, "fspa", NAV, "--svg", str(out_file))
     assert code == 0 and out_file.read_text().lstrip().startswith("<?xml")

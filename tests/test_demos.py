@@ -84,11 +84,15 @@ def test_the_kitchen_expert_records_both_robots_on_the_path_backend():
     demos = record_demos("cook_serve-v0", 1, seed=0, num_envs=2, max_tries=2)
     assert set(demos.agents) == {"jaco", "baxter"}
     for a in demos.agents:
-        # tried counts the episodes examined until the agent had enough: 1 if the first succeeded
-        assert 1 <= demos.meta["agents"][a]["tried"] <= 2 and demos.meta["env_options"]["backend"] == "path"
-        assert demos.meta["agents"][a]["kept"] == 1 or demos.meta["agents"][a]["tried"] == 2
-        if demos.kept(a):
-            assert demos.data[a]["action"].shape[-1] == 7
+        # tried counts the episodes examined until the agent had enough: the path-level expert succeeds
+        # (64/64 on both tasks, tests/test_kitchen_expert.py), so one episode is kept of at most two
+        meta = demos.meta["agents"][a]
+        assert (
+            meta["kept"] == 1 and 1 <= meta["tried"] <= 2 and demos.meta["env_options"]["backend"] == "path"
+        )
+        assert demos.kept(a) and all(r > 0 for r in meta["robustness"])
+        data = demos.data[a]
+        assert data["action"].shape[-1] == 7 and int(data["next", "done"].sum()) == 1
 
 
 def test_the_demos_command_records_and_reports(capsys, tmp_path):

@@ -27,7 +27,7 @@ from tltl_bench.logic.robustness import robustness
 from tltl_bench.logic.spec import load_spec
 
 import strategies
-from conftest import TASKS
+from conftest import TASKS, require_system
 
 NAV2D = "(F A | F B) & F C & (!C U (A | B)) & G !D"
 GRASPED = "F(Reached & Open) & F Closed & (!Closed U (Reached & Open))"
@@ -364,8 +364,8 @@ def test_render_without_graphviz_says_how_to_install(monkeypatch, tmp_path):
     assert "apt-get install graphviz" in str(err.value) and "brew install graphviz" in str(err.value)
 
 
-@pytest.mark.skipif(fspa_module.shutil.which("dot") is None, reason="Graphviz is not installed")
 def test_render_svg(tmp_path):
+    require_system("dot", "graphviz")
     out = render(build_fspa(NAV2D), tmp_path / "nav2d.svg")
     assert out.read_text().lstrip().startswith("<")
 

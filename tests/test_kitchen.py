@@ -138,6 +138,10 @@ def test_fast_linearisation_matches_autograd_through_the_plain_graph(library):
 
 
 # -- specs ---------------------------------------------------------------------------------------------
+SIZES = {"cook.tltl": ((23, 45), (24, 69)), "serve.tltl": ((8, 16), (8, 22))}
+"""(states, edges) of each kitchen automaton, of the task alone and with the knowledge base (README)."""
+
+
 @pytest.mark.parametrize("name", ["cook.tltl", "serve.tltl"])
 def test_specs_are_feasible_and_use_only_kitchen_predicates(name, library):
     spec = load_spec(TASKS / name, require_task=True)
@@ -146,7 +150,8 @@ def test_specs_are_feasible_and_use_only_kitchen_predicates(name, library):
     library.plan(keys)  # every instance exists
     assert all(is_actionable(k) == (k.split("(")[0] not in NON_ACTIONABLE) for k in keys)
     plain, full = build_fspa(spec.task), build_fspa(spec.task, spec.knowledge)
-    assert len(full.states) >= len(plain.states) > 2
+    sizes = tuple((len(f.states), len(f.edges)) for f in (plain, full))
+    assert sizes == SIZES[name], sizes
 
 
 # -- the environment ------------------------------------------------------------------------------------

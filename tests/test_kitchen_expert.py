@@ -227,27 +227,14 @@ def test_one_expert_episode_in_the_robosuite_kitchen_completes_both_tasks_with_t
     assert r["traps"] == {"jaco": 0, "baxter": 0}
 
 
-def _path_backend_available() -> bool:
-    try:
-        import tltl_bench.envs.kitchen.path  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-needs_path = pytest.mark.skipif(not _path_backend_available(), reason="the path backend does not exist yet")
-
-
-@needs_path
 def test_expert_episodes_on_the_path_backend_complete_both_tasks():
     r = run_expert("cook_serve-v0", episodes=8, backend="path", seed=1)
     assert r["successes"] == {"jaco": 8, "baxter": 8} and r["traps"] == {"jaco": 0, "baxter": 0}
     assert r["progress"] == {"jaco": [1.0] * 8, "baxter": [1.0] * 8}  # every stage of both tasks
 
 
-@needs_path
 @pytest.mark.slow
 def test_many_expert_episodes_on_the_path_backend():
     r = run_expert("cook_serve-v0", episodes=64, backend="path", seed=0)
-    assert all(r["successes"][a] >= 62 for a in AGENTS), r["successes"]
+    assert all(r["successes"][a] == 64 for a in AGENTS), r["successes"]  # README: 64/64 both tasks
     assert all(r["traps"][a] == 0 for a in AGENTS)

@@ -96,8 +96,23 @@ def test_render_rgb_array():
 
 
 def test_batched_core_matches_the_pettingzoo_front():
-    core = make("nav2d-v0", num_envs=4)
-    obs, _ = core.reset(seed=5)
-    assert obs["robot"].shape == (4, core.obs_dim("robot"))
-    _o, rew, term, _trunc, _info = core.step({"robot": torch.zeros(4, 2)})
-    assert rew["robot"].shape == (4,) and term["robot"].dtype == torch.bool
+    """The PettingZoo front is the batched core with one environment: the same seed gives the same
+    observations, rewards, terminations and FSPA states, step by step."""
+    front = make("nav2d-v0")
+    core = make("nav2d-v0").core  # another front's batched core, stepped directly
+    obs_front, _ = front.reset(seed=5)
+    obs_core, _ = core.reset(seed=5)
+    assert obs_core["robot"].shape == (1, core.obs_dim("robot"))
+    np.testing.assert_array_equal(obs_front["robot"], obs_core["robot"][0].numpy())
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        action = rng.uniform(-1, 1, 2).astype(np.float32)
+        o1, r1, t1, tr1, i1 = front.step({"robot": action})
+        o2, r2, t2, tr2, _ = core.step({"robot": torch.as_tensor(action)[None]})
+        assert r2["robot"].shape == (1,) and t2["robot"].dtype == torch.bool
+        np.testing.assert_array_equal(o1["robot"], o2["robot"][0].numpy())
+        assert r1["robot"] == pytest.approx(float(r2["robot"][0]), abs=1e-6)
+        assert (t1["robot"], tr1["robot"]) == (bool(t2["robot"][0]), bool(tr2["robot"][0]))
+        assert i1["robot"]["fspa_state"] == int(core.q["robot"][0])
+        if t1["robot"] or tr1["robot"]:
+            break

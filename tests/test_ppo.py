@@ -80,6 +80,18 @@ def test_without_the_shield_nothing_is_corrected_and_violations_end_episodes():
         robot = m["agents"]["robot"]
         assert robot["shield_interventions"] == 0.0 and robot["shield_correction"] == 0.0
         assert robot["qp_fallbacks"] == 0 and robot["episodes"] >= robot["violations"]
+    # each violation ends its episode there: the step that enters the trap is done and terminated,
+    # and the environment starts anew from the task's start
+    env = make_torch_env("nav2d-v0", num_envs=64, shield=False, knowledge=True, horizon=50, seed=0)
+    data = env.rollout(50, break_when_any_done=False)
+    nxt = data["next", "robot"]
+    violated = nxt["info", "violated"].reshape(-1)
+    assert int(violated.sum()) > 0  # random actions do hit an obstacle
+    assert bool(nxt["done"].reshape(-1)[violated].all()) and bool(
+        nxt["terminated"].reshape(-1)[violated].all()
+    )
+    dist = steps_to_acceptance(env.core.runtimes["robot"].compiled)  # inf: the trap
+    assert bool(torch.isinf(dist[nxt["info", "fspa_state"].reshape(-1)[violated]]).all())
 
 
 def test_the_progress_bonus_pays_per_fspa_edge_gained_towards_acceptance():

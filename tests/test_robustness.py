@@ -128,15 +128,26 @@ def test_signal_of_an_atom_is_a_copy():
     assert values[0] == A[0]
 
 
+def _until(a: np.ndarray, b: np.ndarray) -> float:
+    """ρ(a U b) at t = 0 of two predicate signals, in closed form and O(n): the max over t' of
+    min(b_t', min of a over [0, t')) (METHOD.md's semantics)."""
+    before = np.concatenate([[np.inf], np.minimum.accumulate(a)[:-1]])
+    return float(np.max(np.minimum(b, before)))
+
+
+@pytest.mark.timeout(60)  # a quadratic evaluator takes hours on 200,000 steps
 def test_long_trace_is_linear_time():
-    # 200,000 steps through U, F, G and X: a quadratic evaluator could not finish this.
+    # 200,000 steps through U, F, G and X, against closed forms computed independently
     rng = np.random.default_rng(1)
     trace = {k: rng.uniform(-1, 1, 200_000) for k in "abc"}
     f = parse("(a U b) & G F c & X (b U (a | c))")
     r = robustness(f, trace)
     short = {k: v[:50] for k, v in trace.items()}
     assert robustness(f, short) == robustness_direct(f, short)
-    assert -1.0 <= r <= 1.0
+    assert _until(short["a"], short["b"]) == robustness_direct(parse("a U b"), short)  # the closed form holds
+    a, b, c = trace["a"], trace["b"], trace["c"]
+    # G F c is the least suffix maximum of c: its last value; X shifts by one step; & is min, | is max
+    assert r == min(_until(a, b), c[-1], _until(b[1:], np.maximum(a, c)[1:]))
 
 
 # -- batches -----------------------------------------------------------------------------------------

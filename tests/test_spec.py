@@ -142,12 +142,8 @@ def test_malformed_specs_give_clear_errors(text, message, hint, line, column):
     # the rendering names the file and position, and shows the line with a caret under the column
     assert rendered.startswith(f"bad.tltl:{line}:{column}: error: ")
     shown, caret = rendered.splitlines()[1:3]
-    assert shown.strip() == text.splitlines()[line - 1].strip() or line > len(text.splitlines())
+    assert shown.strip() == text.splitlines()[line - 1].strip()
     assert caret.index("^") - 4 == column - 1
-
-
-def test_there_are_at_least_fifteen_malformed_cases():
-    assert len(MALFORMED) >= 15
 
 
 def test_error_in_included_file_names_that_file(tmp_path):
