@@ -1,13 +1,15 @@
 """Training speed: env only, collection (env + policy) and full PPO training, in frames per second.
 
 Run: ``.venv/bin/python benchmarks/bench_train.py [--task cook_serve|nav2d|all] [--repeats R]
-[--baseline DIR] [--threads T]``; prints a markdown table.
+[--rounds K] [--baseline DIR] [--threads T]``; prints a markdown table and writes
+``results/perf/bench_train.json`` (`perf`).
 
 Each task is measured at its default configuration: the `ppo-fspa-cbf-kb` method file's budget, batch
 shape and networks for the task (``baselines/ppo-fspa-cbf-kb.toml`` of the checkout being timed) and the
 benchmark task's environment options (`tltl_bench.bench.tasks`: for the kitchen the path backend, both
-agents, the FSPA reward and the CBF shield on). Three figures, each the median of ``--repeats`` timings
-after one untimed warm-up:
+agents, the FSPA reward and the CBF shield on). Three figures, each the median of its repeats (``--repeats``
+in each of ``--rounds`` fresh processes, after one untimed warm-up; each env-only and collection repeat
+runs for at least a second, each training repeat is one iteration of about a second):
 
 * **env only**: `step_and_maybe_reset` of the TorchRL front with random actions, N environments a step;
 * **collection**: one batch (``frames_per_batch``) of TorchRL's `Collector` with the method's policies
@@ -16,8 +18,9 @@ after one untimed warm-up:
   GAE and the PPO update of every agent), the trainer's own ``fps``.
 
 ``--baseline DIR`` measures another checkout (``git worktree add /tmp/prev <rev>``) with the same code
-in a subprocess, at *its* default configuration, in the same run, and prints both side by side with
-their ratio. The machine's speed drifts, so only figures of one run compare.
+in a subprocess, at *its* default configuration, the two in alternation (this, baseline, this, ...: one
+process each per round), and prints both side by side with the ratio of their medians and the range of
+the rounds' paired ratios. The machine's speed drifts, so only figures of one run compare.
 """
 
 from __future__ import annotations
@@ -27,11 +30,11 @@ import json
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("cook_serve", "nav2d")
+FIGURES = {"env": "env only", "collect": "collection", "train": "full training"}
 
 
 def measure(task_name: str, repeats: int, threads: int) -> dict:
@@ -53,14 +56,12 @@ def measure(task_name: str, repeats: int, threads: int) -> dict:
     n = config.num_envs
     env = make_torch_env(task.env_id, num_envs=n, curriculum=config.curriculum, seed=0, **options)
 
-    def timed(fn, frames: int) -> float:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from perf import rate
+
+    def timed(fn, frames: int) -> list[float]:
         fn()  # warm-up: compilation, caches, the stage bank
-        rates = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            rates.append(frames / (time.perf_counter() - start))
-        return statistics.median(rates)
+        return [rate(lambda: (fn(), frames)[1]) for _ in range(repeats)]
 
     steps = max(1, min(32, config.frames_per_batch // n))
     state = {"td": env.reset()}
@@ -78,10 +79,9 @@ def measure(task_name: str, repeats: int, threads: int) -> dict:
     collector.shutdown()
     env_rate = timed(env_only, steps * n)
 
-    iterations = repeats + 1
-    config.frames = config.frames_per_batch * iterations
+    config.frames = config.frames_per_batch * (repeats + 1)
     history = train_ppo(task.env_id, options, config, 0).history
-    train = statistics.median(h["fps"] for h in history[1:])  # the first iteration compiles and warms up
+    train = [h["fps"] for h in history[1:]]  # the first iteration compiles and warms up
     return {
         "config": f"N={n}, batch={config.frames_per_batch:,}, hidden={'-'.join(map(str, config.hidden))}, "
         f"epochs={config.epochs}, minibatch={config.minibatch:,}",
@@ -107,30 +107,68 @@ def _run_checkout(root: Path, task: str, repeats: int, threads: int) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", choices=(*TASKS, "all"), default="all")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=1, help="repeats of each figure per round")
+    parser.add_argument("--rounds", type=int, default=5, help="fresh processes per checkout, in alternation")
     parser.add_argument(
         "--threads", type=int, default=2, help="torch threads (default 2: this machine's cores)"
     )
     parser.add_argument("--baseline", type=Path, default=None, help="another checkout, timed in the same run")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="the JSON record (default results/perf/bench_train.json)"
+    )
     args = parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import perf
+
     tasks = TASKS if args.task == "all" else (args.task,)
-    cols = ["env only", "collection", "full training"]
-    print(f"frames/s, median of {args.repeats}, {args.threads} torch threads\n")
+    print(f"frames/s: median over {args.rounds} rounds × {args.repeats} repeats, {args.threads} torch threads"
+          + (", this checkout and the baseline in alternation" if args.baseline else "") + "\n")  # fmt: skip
+    cols = " | ".join(FIGURES.values())
     if args.baseline is None:
-        print("| task | configuration | " + " | ".join(cols) + " |\n|---|---|---:|---:|---:|")
+        print(f"| task | configuration | {cols} |\n|---|---|---:|---:|---:|")
     else:
-        print("| task | checkout | configuration | " + " | ".join(cols) + " |\n|---|---|---|---:|---:|---:|")
+        print(f"| task | checkout | configuration | {cols} |\n|---|---|---|---:|---:|---:|")
+    figures: dict[str, dict] = {}
     for task in tasks:
-        this = _run_checkout(ROOT, task, args.repeats, args.threads)
-        figs = lambda r: " | ".join(f"{r[k]:,.0f}" for k in ("env", "collect", "train"))  # noqa: E731
+        sides = {"this": [], "baseline": []}
+        for _ in range(args.rounds):
+            sides["this"].append(_run_checkout(ROOT, task, args.repeats, args.threads))
+            if args.baseline is not None:
+                sides["baseline"].append(
+                    _run_checkout(args.baseline.resolve(), task, args.repeats, args.threads)
+                )
+        for side, runs in sides.items():
+            if not runs:
+                continue
+            for key in FIGURES:
+                samples = [x for r in runs for x in r[key]]
+                figures[f"{task}/{side}/{key}"] = perf.figure(
+                    samples, "frames/s", quoted=side == "this" or key == "train", config=runs[0]["config"]
+                )
+        if sides["baseline"]:
+            for key in FIGURES:
+                paired = [statistics.median(t[key]) / statistics.median(b[key])
+                          for t, b in zip(sides["this"], sides["baseline"])]  # fmt: skip
+                figures[f"{task}/ratio/{key}"] = perf.figure(paired, "ratio", quoted=key == "train")
+
+        def figs(side: str, task: str = task) -> str:
+            return " | ".join(f"{figures[f'{task}/{side}/{k}']['median']:,.0f}" for k in FIGURES)
+
+        config = sides["this"][0]["config"]
         if args.baseline is None:
-            print(f"| {task} | {this['config']} | {figs(this)} |", flush=True)
+            print(f"| {task} | {config} | {figs('this')} |", flush=True)
             continue
-        base = _run_checkout(args.baseline.resolve(), task, args.repeats, args.threads)
-        ratio = " | ".join(f"{this[k] / base[k]:.2f}×" for k in ("env", "collect", "train"))
-        print(f"| {task} | this | {this['config']} | {figs(this)} |")
-        print(f"| {task} | baseline | {base['config']} | {figs(base)} |")
+        ratio = " | ".join(
+            f"{figures[f'{task}/this/{k}']['median'] / figures[f'{task}/baseline/{k}']['median']:.2f}× "
+            f"(rounds {figures[f'{task}/ratio/{k}']['min']:.2f}–{figures[f'{task}/ratio/{k}']['max']:.2f})"
+            for k in FIGURES
+        )
+        print(f"| {task} | this | {config} | {figs('this')} |")
+        print(f"| {task} | baseline | {sides['baseline'][0]['config']} | {figs('baseline')} |")
         print(f"| {task} | ratio | | {ratio} |", flush=True)
+    notes = f"baseline: {args.baseline}" if args.baseline else ""
+    path = perf.write("bench_train", figures, args.threads, notes=notes, out=args.out)
+    print(f"\nwrote {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
 
 
 if __name__ == "__main__":
