@@ -19,8 +19,8 @@ runs for at least a second, each training repeat is one iteration of about a sec
 
 ``--baseline DIR`` measures another checkout (``git worktree add /tmp/prev <rev>``) with the same code
 in a subprocess, at *its* default configuration, the two in alternation (this, baseline, this, ...: one
-process each per round), and prints both side by side with the ratio of their medians and the range of
-the rounds' paired ratios. The machine's speed drifts, so only figures of one run compare.
+process each per round), and prints both side by side with the median and the range of the rounds'
+paired ratios (this round's median over the baseline's). The machine's speed drifts, so only figures of one run compare.
 """
 
 from __future__ import annotations
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"| {task} | {config} | {figs('this')} |", flush=True)
             continue
         ratio = " | ".join(
-            f"{figures[f'{task}/this/{k}']['median'] / figures[f'{task}/baseline/{k}']['median']:.2f}× "
+            f"{figures[f'{task}/ratio/{k}']['median']:.2f}× "
             f"(rounds {figures[f'{task}/ratio/{k}']['min']:.2f}–{figures[f'{task}/ratio/{k}']['max']:.2f})"
             for k in FIGURES
         )
