@@ -209,3 +209,21 @@ def test_a_change_to_the_results_or_the_docs_does_not_mark_the_code_dirty():
     finally:
         for p, text in zip(touched, texts):
             p.write_text(text)
+
+
+def test_the_random_policy_is_probed_once_and_is_the_probe_maps_floor(tmp_path, monkeypatch):
+    from tltl_bench.bench import figures
+
+    runs = tmp_path / "runs"
+    floor = run_one("nav2d", "random", 0, runs)
+    (point,) = floor["probes"]  # nothing is trained: one probe, of the policy as it is
+    assert point["frames"] == 0 and [r["state"] for r in point["agents"]["robot"]] == [0, 1]
+    assert all(0.0 <= r["success"] <= 1.0 for r in point["agents"]["robot"])
+    run_one("nav2d", "ppo-fspa-cbf-kb", 0, runs, frames=256)
+    drawn = {}
+    real = figures.probe_heatmap
+    monkeypatch.setattr(figures, "probe_heatmap", lambda rec, out, reference=None: drawn.update(
+        {rec["method"]: reference}) or real(rec, out, reference))  # fmt: skip
+    write_leaderboard(runs, tmp_path / "results")
+    assert drawn["ppo-fspa-cbf-kb"]["method"] == "random" and drawn["random"] is None
+    assert (tmp_path / "results" / "probe_nav2d_ppo-fspa-cbf-kb.png").stat().st_size > 5_000

@@ -307,13 +307,19 @@ def progress_over_training(records: list[dict], out: str | Path) -> bool:
     return True
 
 
-def probe_heatmap(record: dict, out: str | Path) -> bool:
+def probe_heatmap(record: dict, out: str | Path, reference: dict | None = None) -> bool:
     """The probing heat map of one run (paper Fig. 5): per agent, x training time, y FSPA state with its
     guard in words, colour the mean steps to leave the state, label the success rate of leaving it
-    (``still`` share for waiting states in brackets). Returns False if the record has no probes."""
-    probes = record.get("probes") or []
+    (``still`` share for waiting states in brackets). With `reference` (the random policy's record of
+    the task) its probe is the last column, "random": what leaving each state takes without learning.
+    Returns False if the record has no probes."""
+    probes = list(record.get("probes") or [])
     if not probes:
         return False
+    labels_x = [f"{p['wall_time'] / 60:.1f}" for p in probes]
+    if reference is not None and reference.get("probes"):
+        probes.append(reference["probes"][-1])
+        labels_x.append("random")
     plt = _plt()
     agents = list(probes[0]["agents"])
     heights = [max(2.5, 0.32 * len(probes[0]["agents"][a]) + 1.2) for a in agents]
@@ -345,8 +351,10 @@ def probe_heatmap(record: dict, out: str | Path) -> bool:
         ax.set_yticks(range(len(states)))
         ax.set_yticklabels(labels, fontsize=6.5)
         ax.set_xticks(range(len(probes)))
-        ax.set_xticklabels([f"{p['wall_time'] / 60:.1f}" for p in probes], fontsize=7)
-        ax.set_xlabel("training time (min)")
+        ax.set_xticklabels(labels_x, fontsize=7)
+        ax.set_xlabel(
+            "training time (min)" + (" · the random policy, last" if labels_x[-1] == "random" else "")
+        )
         ax.set_title(f"{record['task']} / {agent} / {record['method']} seed {record['seed']}\n"
                      "colour: mean steps to leave · label: success [share holding still]", fontsize=8)  # fmt: skip
         fig.colorbar(im, ax=ax, fraction=0.03, pad=0.01)

@@ -226,7 +226,10 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
                 r["seed"] for r in records if (r["task"], r["method"]) == (rec["task"], rec["method"])
             )
             if rec["seed"] == first and rec.get("probes"):
-                probe_heatmap(rec, out / f"probe_{rec['task']}_{rec['method']}.png")
+                floor = [r for r in records if r["task"] == rec["task"] and r["method"] == "random"
+                         and r.get("probes") and rec["method"] != "random"]  # fmt: skip
+                reference = min(floor, key=lambda r: r["seed"]) if floor else None
+                probe_heatmap(rec, out / f"probe_{rec['task']}_{rec['method']}.png", reference)
     return rows
 
 

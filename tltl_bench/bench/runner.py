@@ -15,6 +15,7 @@ or, with ``keep_stale``, kept as it is (the leaderboard marks it).
 
 from __future__ import annotations
 
+import inspect
 import json
 import shlex
 import sys
@@ -38,6 +39,7 @@ from tltl_bench.bench.tasks import get_task
 from tltl_bench.logic.errors import closest
 
 BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
+UNTRAINED_PROBE_TRIALS = 30
 
 
 @dataclass(frozen=True)
@@ -193,11 +195,17 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         if progress:
             progress(point)
 
+    from tltl_bench.algos.config import TRAINERS
+
+    # A method that trains nothing (the random policy) takes no probe hook; it is probed once, at the end,
+    # with `UNTRAINED_PROBE_TRIALS` trials a state, so that the probe heat maps have a floor to compare with.
+    takes_hooks = "on_policy" in inspect.signature(TRAINERS[method.algorithm]).parameters
     hooks = {}
-    if method.probe.get("every"):
+    if method.probe.get("every") or not takes_hooks:
         from tltl_bench.bench.probe import probe
 
-        every, trials = method.probe["every"], method.probe["trials"]
+        every = method.probe.get("every", 1)
+        trials = method.probe.get("trials", UNTRAINED_PROBE_TRIALS)
 
         def on_policy(metrics: dict, act) -> None:
             done = metrics["frames"] >= trainer.config.frames
@@ -214,7 +222,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
         hooks["on_policy"] = on_policy
     result = trainer.train(task.env_id, train_options, seed,
                            checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration,
-                           **hooks)  # fmt: skip
+                           **(hooks if takes_hooks else {}))  # fmt: skip
     if hooks and not any(p["frames"] >= result.frames for p in record.get("probes", [])):
         # a run resumed after its last checkpoint returns at once: the probe at the end is still owed
         hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
