@@ -1,7 +1,9 @@
 """FSPA build time and size for the paper's examples and for larger template-style specs.
 
-Run: ``.venv/bin/python benchmarks/bench_fspa.py [--repeats N]``; prints a markdown table. Build time is
-the median wall-clock time of `build_fspa` over N runs (parsing excluded: formulas are parsed once).
+Run: ``.venv/bin/python benchmarks/bench_fspa.py [--repeats N]``; prints a markdown table and writes
+``results/perf/bench_fspa.json`` (`perf`). Build time is the median over N repeats (default 5) of the
+mean time of `build_fspa` in each repeat, a repeat building the spec again for at least a second
+(parsing excluded: formulas are parsed once).
 """
 
 from __future__ import annotations
@@ -10,12 +12,13 @@ import argparse
 import platform
 import statistics
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+QUOTED = ("nav2d spec file, facts + rule", "21-step `then` chain")  # the README's Performance table
 
 from tltl_bench.automata import build_fspa  # noqa: E402
 from tltl_bench.automata._bdd import BACKEND  # noqa: E402
@@ -86,11 +89,10 @@ def cases() -> list[Case]:
 
 
 def measure(case: Case, repeats: int) -> dict:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fspa = build_fspa(case.task, case.knowledge)
-        times.append(time.perf_counter() - start)
+    from perf import rate
+
+    fspa = build_fspa(case.task, case.knowledge)
+    times = [1.0 / rate(lambda: (build_fspa(case.task, case.knowledge), 1)[1]) for _ in range(repeats)]
     return {
         "spec": case.name,
         "predicates": len(fspa.predicates),
@@ -98,6 +100,7 @@ def measure(case: Case, repeats: int) -> dict:
         "edges": len(fspa.edges),
         "trap": "yes" if fspa.trap else "no",
         "median_ms": 1000 * statistics.median(times),
+        "samples_ms": [1000 * t for t in times],
         "repeats": repeats,
     }
 
@@ -117,12 +120,25 @@ def table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Print the FSPA benchmark table (markdown)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3, help="runs per spec (the median is reported)")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats per spec (the median is reported)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="the JSON record (default results/perf/bench_fspa.json)"
+    )
     args = parser.parse_args(argv)
-    build_fspa("F a")  # warm up imports and the BDD library outside the timings
+    import perf
+
+    build_fspa(parse("F a"))  # warm up imports and the BDD library outside the timings
     rows = [measure(c, args.repeats) for c in cases()]
     print(f"FSPA build ({BACKEND} BDDs, Python {platform.python_version()}, {platform.machine()}):\n")
     print(table(rows))
+    figures = {
+        r["spec"]: perf.figure(
+            r["samples_ms"], "ms", quoted=r["spec"] in QUOTED, states=r["states"], edges=r["edges"]
+        )
+        for r in rows
+    }
+    path = perf.write("bench_fspa", figures, threads=1, out=args.out)
+    print(f"\nwrote {path}")
     return 0
 
 

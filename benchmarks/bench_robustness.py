@@ -1,7 +1,9 @@
 """Benchmark: parsing the nav2d task, and its robustness by DP, batched DP and the direct recursive evaluator.
 
-Run with ``.venv/bin/python benchmarks/bench_robustness.py``; it prints a markdown table and takes well
-under a minute. The direct evaluator is quadratic here (the task has a top-level U), so it runs under a
+Run with ``.venv/bin/python benchmarks/bench_robustness.py``; it prints a markdown table, takes about
+two minutes, and writes ``results/perf/bench_robustness.json`` (`perf`): the README's figures, each over
+5 repeats of at least a second (the DP on one 100,000-step trace, the numpy batch of 1024 × 400, and the
+direct evaluator at 2,000 steps, one call a repeat). The direct evaluator is quadratic here (the task has a top-level U), so it runs under a
 time budget: each length is tried only if the fit of the previous timings says it fits in what is left of
 the budget, and the others are reported as extrapolated.
 """
@@ -204,6 +206,35 @@ def main() -> None:
         f"{BATCH} × direct = {BATCH} × its {SHORT}-step time. Python {platform.python_version()}, "
         f"numpy {np.__version__}, {platform.machine()}, {sys.platform}."
     )
+    _record(formula, keys)
+
+
+def _record(formula: ast.Formula, keys: tuple[str, ...], repeats: int = 5) -> None:
+    """The README's figures, 5 repeats of at least a second each, into results/perf/ (`perf`)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import perf
+
+    long = _random_traces(keys, (LONG,), seed=LONG)
+    batch = _random_traces(keys, (BATCH, SHORT), seed=7)
+    short = {k: v.tolist() for k, v in _random_traces(keys, (2_000,), seed=2_000).items()}
+
+    def ms(fn) -> list[float]:
+        fn()
+        return [1000.0 / perf.rate(lambda: (fn(), 1)[1]) for _ in range(repeats)]
+
+    figures = {
+        f"DP, one trace of {LONG:,} steps": perf.figure(
+            ms(lambda: robustness(formula, long)), "ms", quoted=True
+        ),
+        f"batched DP, numpy, {BATCH} × {SHORT}": perf.figure(
+            ms(lambda: batch_robustness(formula, batch)), "ms", quoted=True
+        ),
+        "direct recursive, 2,000 steps": perf.figure(
+            [_once(lambda: robustness_direct(formula, short))[0] for _ in range(repeats)], "s", quoted=True
+        ),
+    }
+    path = perf.write("bench_robustness", figures, threads=1)
+    print(f"\nwrote {path}")
 
 
 def _exponent(measured: dict[int, float]) -> float:

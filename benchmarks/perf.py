@@ -63,6 +63,10 @@ def quoted_text(fig: dict) -> str:
     ``3.4×`` for a ratio)."""
     if fig["unit"] == "ratio":
         return f"{fig['median']:.2f}×"
+    if fig["unit"] == "ms":
+        return f"{fig['median']:.2f} ms"
+    if fig["unit"] == "s":
+        return f"{fig['median']:.2f} s"
     return f"{fig['median']:,.0f}"
 
 
