@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's package
 from tltl_bench.logic import ast, parse, to_string
 from tltl_bench.logic.reference import robustness_direct
 from tltl_bench.logic.robustness import batch_robustness, robustness
