@@ -6,7 +6,9 @@ Run: ``.venv/bin/python benchmarks/bench_kitchen.py [--steps N] [--rounds R]``; 
 controllers), stepped with the same random actions through ``scene.step`` and nothing else. The
 environment adds the modelling rules, the state read-out, the predicates, the FSPA reward and (when on)
 the CBF shield, and the PettingZoo front. Both are timed in alternating rounds in one run, so that the
-ratio holds on a shared, noisy machine; each figure is the median over the rounds.
+ratio holds on a shared, noisy machine; each figure is the median over the rounds (5, each block of 60
+steps a second or more), and ``results/perf/bench_kitchen.json`` holds them with the rounds' paired
+ratios (`perf`).
 """
 
 from __future__ import annotations
@@ -117,7 +119,7 @@ def part_costs(env, reps: int = 200) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=60, help="steps per timed block")
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args(argv if argv is not None else [])
     build = time.perf_counter()
     env = make("cook_serve-v0")
@@ -146,6 +148,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {sec * 1e3:.2f} | {sec * 1e3 / step_ms:.0%} |")
     print(f"| robosuite step (1 / bare rate) | {1e3 / b:.2f} | {1e3 / b / step_ms:.0%} |")
     env.close()
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import perf
+
+    figures = {
+        "bare robosuite": perf.figure(bare, "steps/s"),
+        "cook_serve-v0, shield on": perf.figure(shielded, "steps/s"),
+        "cook_serve-v0, shield off": perf.figure(plain, "steps/s"),
+        "shield on over bare": perf.figure([x / y for x, y in zip(shielded, bare)], "ratio", quoted=True),
+        "shield off over bare": perf.figure([x / y for x, y in zip(plain, bare)], "ratio", quoted=True),
+    }
+    print(f"\nwrote {perf.write('bench_kitchen', figures, threads=torch.get_num_threads())}")
     return 0
 
 

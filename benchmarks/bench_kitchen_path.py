@@ -23,6 +23,10 @@ corrected rows) and the shield's QP (selecting barriers, the feasibility test of
 both agents' rows that need it). Each part is the median over the steps of its wall-clock time;
 "other" is the rest of the median `SpecCore.step` (observations, bookkeeping). ``--breakdown-only``
 prints just that table.
+
+``--record`` instead writes ``results/perf/bench_kitchen_path.json`` (`perf`): for each N and for the
+robosuite backend, in this checkout, 5 repeats of at least a second each of whole steps after the
+warm-up.
 """
 
 from __future__ import annotations
@@ -175,6 +179,38 @@ def print_pairs(n: int, baseline: Path, pairs: int, steps: int, warm: int, threa
     print(f"| paired ratio | {min(ratios):.2f} | {statistics.median(ratios):.2f} | {max(ratios):.2f} |")
 
 
+def record(warm: int, repeats: int = 5) -> None:
+    """Env steps/s at each N and of the robosuite backend, `repeats` repeats of at least a second each
+    after `warm` random steps, into results/perf/ (`perf`)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import perf
+
+    def stepping(core) -> list[float]:
+        acts, i = _actions(core.num_envs, 8), [0]
+        warm_up(core, warm if core.world.__class__.__name__ == "PathKitchenWorld" else 1, acts)
+
+        def step() -> int:
+            core.step(acts[i[0] % len(acts)])
+            i[0] += 1
+            return core.num_envs
+
+        return [perf.rate(step) for _ in range(repeats)]
+
+    figures = {}
+    for n in SIZES:
+        core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
+        figures[f"path, N = {n}"] = perf.figure(stepping(core), "env steps/s", quoted=True)
+        del core
+    core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
+    try:
+        figures["robosuite, N = 1"] = perf.figure(stepping(core), "env steps/s")
+    finally:
+        core.world.close()
+    for name, fig in figures.items():
+        print(f"{name}: {fig['median']:,.0f} env steps/s ({fig['min']:,.0f}–{fig['max']:,.0f})")
+    print(f"wrote {perf.write('bench_kitchen_path', figures, threads=torch.get_num_threads())}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="steps per size (default: by size)")
@@ -208,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         help="torch threads, which the compiled loops follow (default 1: the machine is shared)",
     )
     parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
+    parser.add_argument("--record", action="store_true", help="write results/perf/bench_kitchen_path.json")
     args = parser.parse_args(argv if argv is not None else [])
     torch.set_num_threads(args.threads)
     _load(args.root)
@@ -215,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
         n, steps, warm = args.worker
         core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
         print(json.dumps(time_core(core, steps, warm)))
+        return 0
+    if args.record:
+        record(args.warmup)
         return 0
     big = SIZES[-1]
     if args.pairs:

@@ -12,16 +12,24 @@ PIQP is timed with its default settings, one ``qpsolvers.solve_qp`` call per pro
 runs. The accuracy column compares the
 batched solution with :func:`tltl_bench.rl.qp.solve_piqp` (PIQP with tight tolerances) on those
 problems. torch's thread count is left at its default.
+
+It also writes ``results/perf/bench_qp.json`` (`perf`): per N, the time per problem of each solver over
+5 rounds in which the three alternate, each timing at least a second of repeated solves, and the
+rounds' paired ratios (PIQP over auto, ipm over auto).
 """
 
 from __future__ import annotations
 
+import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import qpsolvers
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's package
 from tltl_bench.rl.qp import QPResult, solve_batch, solve_piqp
 
 N_VARS = 4
@@ -84,7 +92,7 @@ def fmt_time(seconds: float) -> str:
 
 
 def main() -> None:
-    """Run the benchmark and print the markdown table."""
+    """Run the benchmark and print the markdown table (then `record` writes the JSON record)."""
     rng = np.random.default_rng(0)
     print(
         f"Batched QP solver (torch {torch.__version__}, {torch.get_num_threads()} threads, float64, CPU)"
@@ -124,5 +132,53 @@ def _piqp_version() -> str:
     return getattr(piqp, "__version__", "?")
 
 
+def _alternated(N: int, p: dict[str, np.ndarray], rounds: int) -> dict[str, list[float]]:
+    """µs per problem of auto, ipm and a PIQP loop on one batch, the three alternating in each round."""
+    import perf
+
+    t = {key: torch.as_tensor(v) for key, v in p.items()}
+    args, k, P = (t["G"], t["h"], t["lb"], t["ub"]), min(N, PIQP_SUBSET), np.eye(N_VARS)
+
+    def batched(method: str) -> int:
+        solve_batch(*args, P_diag=t["P_diag"], q=t["q"], method=method)
+        return N
+
+    def piqp_loop() -> int:
+        for i in range(k):
+            qpsolvers.solve_qp(
+                P, p["q"][i], p["G"][i], p["h"][i], lb=p["lb"][i], ub=p["ub"][i], solver="piqp"
+            )
+        return k
+
+    batched("auto"), batched("ipm"), piqp_loop()  # warm-up
+    times: dict[str, list[float]] = {"auto": [], "ipm": [], "piqp": []}
+    for _ in range(rounds):
+        times["auto"].append(1e6 / perf.rate(lambda: batched("auto")))
+        times["ipm"].append(1e6 / perf.rate(lambda: batched("ipm")))
+        times["piqp"].append(1e6 / perf.rate(piqp_loop))
+    return times
+
+
+def record(rounds: int = 5) -> None:
+    """The per-problem times and ratios, the solvers in alternation, into results/perf/ (`perf`)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import perf
+
+    rng = np.random.default_rng(0)
+    figures = {}
+    for N in BATCH_SIZES:
+        times = _alternated(N, make_problems(rng, N, N_VARS, N_ROWS), rounds)
+        for name, samples in times.items():
+            figures[f"N={N}/{name} per problem"] = perf.figure(samples, "µs", quoted=True)
+        for name in ("piqp", "ipm"):
+            paired = [b / a for a, b in zip(times["auto"], times[name])]
+            figures[f"N={N}/{name} over auto"] = perf.figure(paired, "ratio", quoted=True)
+        print(f"N = {N}: auto {statistics.median(times['auto']):.1f} µs, ipm {statistics.median(times['ipm']):.1f} µs, "
+              f"PIQP {statistics.median(times['piqp']):.1f} µs a problem")  # fmt: skip
+    path = perf.write("bench_qp", figures, threads=torch.get_num_threads())
+    print(f"wrote {path}")
+
+
 if __name__ == "__main__":
     main()
+    record()

@@ -3,27 +3,33 @@
 Rows: the FSPA transition + Eq. 11 reward (`CompiledFSPA`), the barrier linearisation (autograd), the CBF
 shield with its QPs (the batched solver, piqp below `piqp_below`), and a whole `SpecCore.step`
 (world, reward, shield, bookkeeping). Random positions over the arena, random actions, so that a share
-of the environments need a correction. Times are medians of repeated runs, in µs per environment-step.
+of the environments need a correction. Times are medians of 5 repeats, each of at least a second, in µs
+per environment-step; ``results/perf/bench_shield.json`` holds them with their spread (`perf`).
 """
 
 from __future__ import annotations
 
 import statistics
-import time
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's package
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import perf
 
 from tltl_bench.envs import make
 from tltl_bench.rl.shield import linearize
 
+FIGURES: dict[str, dict] = {}
 
-def _time(fn, repeat: int) -> float:
+
+def _time(fn, repeat: int, name: str, n: int) -> float:
+    """Seconds per call: the median of `repeat` repeats of at least a second; records µs per env-step."""
     fn()  # warm-up
-    samples = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t0)
+    samples = [1.0 / perf.rate(lambda: (fn(), 1)[1]) for _ in range(repeat)]
+    FIGURES[f"N={n}/{name}"] = perf.figure([1e6 * x / n for x in samples], "µs")
     return statistics.median(samples)
 
 
@@ -62,16 +68,17 @@ def main() -> None:
             core.step({"robot": action})
             core.reset(seed=1)
 
-        repeat = 20 if n < 4096 else 5
-        t_reward = _time(reward, repeat)
-        t_lin = _time(lin, repeat)
-        t_shield = _time(shield, repeat)
+        repeat = 5
+        t_reward = _time(reward, repeat, "reward + transition", n)
+        t_lin = _time(lin, repeat, "linearise", n)
+        t_shield = _time(shield, repeat, "shield QP", n)
         corrected = float(shield().intervened.float().mean())
-        t_env = _time(env_step, repeat)
+        t_env = _time(env_step, repeat, "whole env step", n)
         per = 1e6 / n
         print(f"| {n} | {t_reward * per:.2f} µs | {t_lin * per:.2f} µs | {t_shield * per:.2f} µs | "
               f"{t_env * per:.2f} µs | {corrected:.0%} |")  # fmt: skip
     print(f"\ntorch threads: {torch.get_num_threads()}")
+    print(f"wrote {perf.write('bench_shield', FIGURES, threads=torch.get_num_threads())}")
 
 
 if __name__ == "__main__":

@@ -67,6 +67,8 @@ def quoted_text(fig: dict) -> str:
         return f"{fig['median']:.2f} ms"
     if fig["unit"] == "s":
         return f"{fig['median']:.2f} s"
+    if fig["unit"] == "µs":
+        return f"{fig['median']:.1f} µs"
     return f"{fig['median']:,.0f}"
 
 
