@@ -179,13 +179,14 @@ def print_pairs(n: int, baseline: Path, pairs: int, steps: int, warm: int, threa
     print(f"| paired ratio | {min(ratios):.2f} | {statistics.median(ratios):.2f} | {max(ratios):.2f} |")
 
 
-def record(warm: int, repeats: int = 5) -> None:
+def record(warm: int, threads: int, repeats: int = 5) -> None:
     """Env steps/s at each N and of the robosuite backend, `repeats` repeats of at least a second each
     after `warm` random steps, into results/perf/ (`perf`)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import perf
 
     def stepping(core) -> list[float]:
+        torch.set_num_threads(threads)  # building a world may leave torch's count as it found it
         acts, i = _actions(core.num_envs, 8), [0]
         warm_up(core, warm if core.world.__class__.__name__ == "PathKitchenWorld" else 1, acts)
 
@@ -208,7 +209,7 @@ def record(warm: int, repeats: int = 5) -> None:
         core.world.close()
     for name, fig in figures.items():
         print(f"{name}: {fig['median']:,.0f} env steps/s ({fig['min']:,.0f}–{fig['max']:,.0f})")
-    print(f"wrote {perf.write('bench_kitchen_path', figures, threads=torch.get_num_threads())}")
+    print(f"wrote {perf.write('bench_kitchen_path', figures, threads=threads)}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(time_core(core, steps, warm)))
         return 0
     if args.record:
-        record(args.warmup)
+        record(args.warmup, args.threads)
         return 0
     big = SIZES[-1]
     if args.pairs:
