@@ -183,9 +183,20 @@ def cmd_run(args) -> int:
         suite = get_suite(args.suite)
         run_suite(suite, args.runs, tasks=args.task, methods=args.method, seeds=args.seed, frames=args.frames,
                   eval_workers=args.eval_workers, evals=args.eval, again=args.again,
-                  keep_stale=getattr(args, "keep_stale", False))  # fmt: skip
+                  keep_stale=getattr(args, "keep_stale", False), executor=getattr(args, "executor", "local"),
+                  address=getattr(args, "address", None), max_parallel=getattr(args, "max_parallel", None),
+                  cpus_per_run=getattr(args, "cpus_per_run", 1))  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
+    except RuntimeError as err:
+        from tltl_bench.bench.ray_executor import SuiteFailed
+
+        if isinstance(err, SuiteFailed):
+            print(str(err), file=sys.stderr)
+            return 1
+        if "needs Ray" in str(err):
+            raise UsageError(str(err)) from None
+        raise
     if not args.no_leaderboard:
         return cmd_leaderboard(argparse.Namespace(runs=args.runs, out=args.out, quiet=False, strict=False))
     return 0
@@ -452,6 +463,24 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="make finished runs' evaluations (those of --eval, or all) again from their checkpoints, with "
         "the code as it is now (each evaluation records the commit that made it)",
+    )
+    p.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: the runs one after another in this process (default); ray: each run a Ray task, on a "
+        "local Ray instance or the cluster at --address (needs the ray extra)",
+    )
+    p.add_argument("--address", default=None, help="with --executor ray: a running Ray cluster to join")
+    p.add_argument(
+        "--max-parallel", type=int, default=None, metavar="K", help="with --executor ray: runs at once"
+    )
+    p.add_argument(
+        "--cpus-per-run",
+        type=int,
+        default=1,
+        metavar="K",
+        help="with --executor ray: CPUs (torch threads) a run",
     )
     p.add_argument(
         "--keep-stale",

@@ -103,13 +103,14 @@ def commit() -> str | None:
 NOT_NUMBERS = (
     "tltl_bench/cli.py",
     "tltl_bench/bench/runner.py",
+    "tltl_bench/bench/ray_executor.py",
     "tltl_bench/bench/records.py",
     "tltl_bench/bench/leaderboard.py",
     "tltl_bench/bench/aggregate.py",
     "tltl_bench/bench/figures.py",
 )
-"""The package's files that make no number of a record: the command line, the runner (it chooses what
-runs; the seeds and options it passes are in each record), the records, the leaderboard, its
+"""The package's files that make no number of a record: the command line, the runner and its Ray
+executor (they choose what runs, and where; the seeds and options they pass are in each record), the records, the leaderboard, its
 aggregate statistics and the figures. A change to them leaves every record current."""
 
 

@@ -40,6 +40,7 @@ from tltl_bench.logic.errors import closest
 
 BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 UNTRAINED_PROBE_TRIALS = 30
+EXECUTORS = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -309,10 +310,16 @@ def run_suite(
     evals: Iterable[str] | None = None,
     again: bool = False,
     keep_stale: bool = False,
+    executor: str = "local",
+    address: str | None = None,
+    max_parallel: int | None = None,
+    cpus_per_run: int = 1,
 ) -> list[dict]:
     """Run every (task, method, seed) of a suite (optionally narrowed; `evals`: only the evaluations of
     these labels, of those the suite makes; `again`: make finished runs' evaluations again; `keep_stale`:
-    keep records made by other code, `run_one`), with a progress bar."""
+    keep records made by other code, `run_one`), with a progress bar: one after another in this process
+    (``executor="local"``), or as Ray tasks (``"ray"``: `tltl_bench.bench.ray_executor`, on the cluster at
+    `address` or a local instance, `max_parallel` at once, `cpus_per_run` CPUs each)."""
     from tqdm import tqdm
 
     from tltl_bench.algos.config import load_method
@@ -326,6 +333,23 @@ def run_suite(
         check_method_tasks(load_method(m))
     command = "tltl-bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
     jobs = [(t, m, s) for t in tasks for m in methods for s in seeds]
+    if executor not in EXECUTORS:
+        raise KeyError(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
+
+    def labels_of() -> tuple[str, ...] | None:
+        labels = suite.evals
+        if evals is not None:
+            labels = tuple(e for e in (labels or evals) if e in set(evals))
+        return labels
+
+    if executor == "ray":
+        from tltl_bench.bench.ray_executor import run_on_ray
+
+        work = [((t, m, s), {"frames": frames if frames is not None else suite.frames.get(t), "command": command,
+                             "evals": labels_of(), "eval_workers": min(eval_workers, cpus_per_run), "again": again,
+                             "keep_stale": keep_stale}) for t, m, s in jobs]  # fmt: skip
+        return run_on_ray(work, runs, address=address, max_parallel=max_parallel, cpus_per_run=cpus_per_run,
+                          show_progress=show_progress)  # fmt: skip
     records = []
     bar = tqdm(jobs, desc=f"suite {suite.name}", unit="run", disable=not show_progress, dynamic_ncols=True)
     for task_name, method_name, seed in bar:
@@ -339,11 +363,8 @@ def run_suite(
             inner.refresh()
 
         budget = frames if frames is not None else suite.frames.get(task_name)
-        labels = suite.evals
-        if evals is not None:
-            labels = tuple(e for e in (labels or evals) if e in set(evals))
         rec = run_one(task_name, method_name, seed, runs, frames=budget, command=command, progress=progress,
-                      evals=labels, eval_workers=eval_workers, again=again, keep_stale=keep_stale,
+                      evals=labels_of(), eval_workers=eval_workers, again=again, keep_stale=keep_stale,
                       notice=bar.write)  # fmt: skip
         inner.close()
         records.append(rec)
