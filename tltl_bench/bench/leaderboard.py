@@ -202,7 +202,7 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         writer = csv.DictWriter(f, fieldnames=AGGREGATE_COLUMNS)
         writer.writeheader()
         writer.writerows(aggregate)
-    (out / "marl_eval.json").write_text(json.dumps(marl_eval(records), indent=1) + "\n")
+    (out / "marl_eval.json").write_text(json.dumps(marl_eval(records), separators=(",", ":")) + "\n")
     (out / "leaderboard.md").write_text(markdown(rows, records, command, left_out, aggregate))
     if records:
         from tltl_bench.bench.figures import (
