@@ -227,3 +227,11 @@ def test_the_random_policy_is_probed_once_and_is_the_probe_maps_floor(tmp_path, 
     write_leaderboard(runs, tmp_path / "results")
     assert drawn["ppo-fspa-cbf-kb"]["method"] == "random" and drawn["random"] is None
     assert (tmp_path / "results" / "probe_nav2d_ppo-fspa-cbf-kb.png").stat().st_size > 5_000
+
+
+def test_a_recorded_command_names_paths_inside_the_checkout_relatively(tmp_path, monkeypatch):
+    from tltl_bench.bench.runner import _portable
+
+    monkeypatch.chdir(tmp_path)
+    assert _portable(str(tmp_path / "results" / "kitchen")) == "results/kitchen"
+    assert _portable("/elsewhere/runs") == "/elsewhere/runs" and _portable("--seed") == "--seed"

@@ -236,6 +236,18 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     return record
 
 
+def _portable(arg: str) -> str:
+    """A command-line argument as a record keeps it: an absolute path inside the working directory
+    relative to it, so that the recorded command runs from any checkout."""
+    path = Path(arg)
+    if path.is_absolute():
+        try:
+            return str(path.relative_to(Path.cwd()))
+        except ValueError:
+            return arg
+    return arg
+
+
 def _rebudgeted(record: dict, config: dict, command: str) -> dict:
     """A run's record under another training budget: its training resumes from the checkpoint, so its
     curves, probes and training time carry on; its evaluations, of the policy at the old budget, are made
@@ -331,7 +343,9 @@ def run_suite(
         get_task(t)  # unknown names fail before anything runs
     for m in methods:
         check_method_tasks(load_method(m))
-    command = "tltl-bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
+    command = (
+        "tltl-bench " + " ".join(shlex.quote(_portable(a)) for a in sys.argv[1:]) if sys.argv[1:] else ""
+    )
     jobs = [(t, m, s) for t in tasks for m in methods for s in seeds]
     if executor not in EXECUTORS:
         raise KeyError(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
