@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[dev,ray]"
+	$(PY) -m pip install -q -e ".[dev,ray,clients]"
 	$(PY) -c "import torch; print('torch', torch.__version__)"
 	touch $(STAMP)
 
@@ -42,12 +42,12 @@ perf: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check tltl_bench tests benchmarks
-	$(VENV)/bin/ruff format --check tltl_bench tests benchmarks
+	$(VENV)/bin/ruff check tltl_bench tests benchmarks examples
+	$(VENV)/bin/ruff format --check tltl_bench tests benchmarks examples
 
 format: $(STAMP)
-	$(VENV)/bin/ruff format tltl_bench tests benchmarks
-	$(VENV)/bin/ruff check --fix tltl_bench tests benchmarks
+	$(VENV)/bin/ruff format tltl_bench tests benchmarks examples
+	$(VENV)/bin/ruff check --fix tltl_bench tests benchmarks examples
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
