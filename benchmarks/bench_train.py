@@ -1,8 +1,8 @@
 """Training speed: env only, collection (env + policy) and full PPO training, in frames per second.
 
 Run: ``.venv/bin/python benchmarks/bench_train.py [--task cook_serve|nav2d|all] [--repeats R]
-[--rounds K] [--baseline DIR] [--threads T]``; prints a markdown table and writes
-``results/perf/bench_train.json`` (`perf`).
+[--rounds K] [--baseline DIR | --baseline-set KEY=VALUE ...] [--threads T] [--out FILE]``; prints a
+markdown table and writes ``results/perf/bench_train.json`` (`perf`).
 
 Each task is measured at its default configuration: the `ppo-fspa-cbf-kb` method file's budget, batch
 shape and networks for the task (``baselines/ppo-fspa-cbf-kb.toml`` of the checkout being timed) and the
@@ -20,7 +20,10 @@ runs for at least a second, each training repeat is one iteration of about a sec
 ``--baseline DIR`` measures another checkout (``git worktree add /tmp/prev <rev>``) with the same code
 in a subprocess, at *its* default configuration, the two in alternation (this, baseline, this, ...: one
 process each per round), and prints both side by side with the median and the range of the rounds'
-paired ratios (this round's median over the baseline's). The machine's speed drifts, so only figures of one run compare.
+paired ratios (this round's median over the baseline's). ``--baseline-set KEY=VALUE`` (repeatable) makes
+the baseline this checkout with those values of the method's configuration for the task instead
+(``--baseline-set epochs=2 --baseline-set minibatch=8192``: a lever, timed against the default in the
+same way). The machine's speed drifts, so only figures of one run compare.
 """
 
 from __future__ import annotations
@@ -37,8 +40,9 @@ TASKS = ("cook_serve", "nav2d")
 FIGURES = {"env": "env only", "collect": "collection", "train": "full training"}
 
 
-def measure(task_name: str, repeats: int, threads: int) -> dict:
-    """The three figures for one task, in the checkout on ``sys.path`` (this one or a baseline)."""
+def measure(task_name: str, repeats: int, threads: int, overrides: dict | None = None) -> dict:
+    """The three figures for one task, in the checkout on ``sys.path`` (this one or a baseline), with
+    `overrides` of the method's configuration for the task."""
     import torch
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
@@ -52,6 +56,10 @@ def measure(task_name: str, repeats: int, threads: int) -> dict:
     method = load_method("ppo-fspa-cbf-kb")
     task = get_task(task_name)
     config = method.config(task_name)
+    for key, value in (overrides or {}).items():
+        if not hasattr(config, key):
+            raise SystemExit(f"--baseline-set: the configuration has no {key!r}")
+        setattr(config, key, value)
     options = {**task.options, **method.env_options()}
     n = config.num_envs
     env = make_torch_env(task.env_id, num_envs=n, curriculum=config.curriculum, seed=0, **options)
@@ -91,11 +99,12 @@ def measure(task_name: str, repeats: int, threads: int) -> dict:
     }
 
 
-def _run_checkout(root: Path, task: str, repeats: int, threads: int) -> dict:
+def _run_checkout(root: Path, task: str, repeats: int, threads: int, overrides: dict | None = None) -> dict:
     """`measure` in a fresh process importing the checkout at `root`."""
     code = (
         f"import sys, json; sys.path.insert(0, {str(root)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
-        f"import bench_train; print('RESULT', json.dumps(bench_train.measure({task!r}, {repeats}, {threads})))"
+        f"import bench_train; print('RESULT', json.dumps(bench_train.measure({task!r}, {repeats}, {threads}, "
+        f"{overrides!r})))"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=False)
     for line in out.stdout.splitlines():
@@ -113,12 +122,25 @@ def main(argv: list[str] | None = None) -> None:
         "--threads", type=int, default=2, help="torch threads (default 2: this machine's cores)"
     )
     parser.add_argument("--baseline", type=Path, default=None, help="another checkout, timed in the same run")
+    parser.add_argument("--baseline-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="the baseline is this checkout with KEY=VALUE in the task's configuration")  # fmt: skip
     parser.add_argument(
         "--out", type=Path, default=None, help="the JSON record (default results/perf/bench_train.json)"
     )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import perf
+
+    overrides = {}
+    for item in args.baseline_set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--baseline-set takes KEY=VALUE, got {item!r}")
+        overrides[key.strip()] = json.loads(value)
+    if overrides and args.baseline is not None:
+        parser.error("--baseline-set times this checkout against itself; leave out --baseline")
+    if overrides:
+        args.baseline = ROOT
 
     tasks = TASKS if args.task == "all" else (args.task,)
     print(f"frames/s: median over {args.rounds} rounds × {args.repeats} repeats, {args.threads} torch threads"
@@ -135,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
             sides["this"].append(_run_checkout(ROOT, task, args.repeats, args.threads))
             if args.baseline is not None:
                 sides["baseline"].append(
-                    _run_checkout(args.baseline.resolve(), task, args.repeats, args.threads)
+                    _run_checkout(args.baseline.resolve(), task, args.repeats, args.threads, overrides)
                 )
         for side, runs in sides.items():
             if not runs:
@@ -167,6 +189,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {task} | baseline | {sides['baseline'][0]['config']} | {figs('baseline')} |")
         print(f"| {task} | ratio | | {ratio} |", flush=True)
     notes = f"baseline: {args.baseline}" if args.baseline else ""
+    if overrides:
+        notes = "baseline: this checkout with " + ", ".join(f"{k}={v}" for k, v in overrides.items())
     path = perf.write("bench_train", figures, args.threads, notes=notes, out=args.out)
     print(f"\nwrote {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
 
