@@ -108,10 +108,12 @@ NOT_NUMBERS = (
     "tltl_bench/bench/leaderboard.py",
     "tltl_bench/bench/aggregate.py",
     "tltl_bench/bench/figures.py",
+    "tltl_bench/gym.py",
 )
 """The package's files that make no number of a record: the command line, the runner and its Ray
 executor (they choose what runs, and where; the seeds and options they pass are in each record), the records, the leaderboard, its
-aggregate statistics and the figures. A change to them leaves every record current."""
+aggregate statistics and the figures; and the Gymnasium registrations, which no run imports
+(`tests/test_gym.py`). A change to them leaves every record current."""
 
 
 def _is_numbers_code(path: str) -> bool:
