@@ -74,4 +74,9 @@ def test_a_saved_policy_runs_in_both_backends(tmp_path, capsys):
     assert main(argv) == 0
     report = json.loads(out.read_text())
     assert report["policy"] == str(tmp_path) and report["episodes"][0]["robosuite"]["jaco"]["steps"] == 5
+    # the report names the code that made it, as a run's record does
+    from tltl_bench.bench.records import fingerprint
+
+    assert report["command"].startswith("tltl-bench transfer cook_serve-v0 --episodes 1")
+    assert report["commit"] and report["code"]["package"] == fingerprint("")["package"] and report["made"]
     assert "| jaco |" in capsys.readouterr().out

@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 from tltl_bench.logic.errors import SpecError
@@ -388,7 +389,17 @@ def cmd_transfer(args) -> int:
     argv += ["--run", args.run] if args.run else []
     if args.run and not (Path(args.run) / "checkpoint.pt").is_file():
         raise UsageError(f"{args.run} is not a run folder with record.json and checkpoint.pt")
-    return transfer_main(argv)
+    from tltl_bench.bench.records import commit, fingerprint, read_json, versions, write_json_atomic
+
+    made_at, code = commit(), fingerprint("")  # the code as the check starts, as a record's parts have it
+    status = transfer_main(argv)
+    if args.out and status == 0:  # the report names the code that made it, as the run records do
+        report = read_json(args.out)
+        report.update({"command": "tltl-bench transfer " + " ".join([args.env, *argv]), "commit": made_at,
+                       "code": {k: v for k, v in code.items() if k != "method"}, "versions": versions(),
+                       "made": time.strftime("%Y-%m-%dT%H:%M:%S%z")})  # fmt: skip
+        write_json_atomic(args.out, report)
+    return status
 
 
 def build_parser() -> argparse.ArgumentParser:
