@@ -132,3 +132,26 @@ def test_unknown_suite_task_and_method_names_list_the_known_ones(capsys):
     assert code == 2 and "known methods" in err and "ppo-fspa" in err
     code, _, err = run(capsys, "run", "--task", "nav3d", "--no-leaderboard")
     assert code == 2 and "known tasks" in err and "nav2d" in err
+
+
+def test_bench_runs_its_suites_with_the_run_commands_own_arguments(capsys, tmp_path, monkeypatch):
+    # `make bench` is `tltl-bench bench`: the spec check, then `tltl-bench run` for each suite with the
+    # run command's defaults (a hand-built argument set once lacked one of them, and bench failed).
+    import tltl_bench.bench.runner as runner
+
+    calls = []
+
+    def run_suite(suite, runs, **kw):
+        calls.append((suite.name, runs, kw))
+        return []
+
+    monkeypatch.setattr(runner, "run_suite", run_suite)
+    runs = str(tmp_path / "runs")
+    assert main(["bench", "--runs", runs, "--out", runs]) == 0
+    assert [(name, r) for name, r, _ in calls] == [("quick", runs), ("quick-kitchen", runs)]
+    for _, _, kw in calls:
+        assert (kw["evals"], kw["again"], kw["executor"]) == (None, False, "local") and kw[
+            "eval_workers"
+        ] >= 1
+    out = capsys.readouterr().out
+    assert "feasible" in out and "no finished runs" in out  # the leaderboard once, after the last suite

@@ -231,10 +231,10 @@ def cmd_bench(args) -> int:
     names = [name for name in args.suite.split(",") if name]
     for i, name in enumerate(names):
         last = i == len(names) - 1
-        ns = argparse.Namespace(suite=name, runs=args.runs, out=args.out, task=None, method=None, seed=None,
-                                frames=None, threads=args.threads, no_leaderboard=not last,
-                                eval_workers=os.cpu_count() or 1)  # fmt: skip
-        status = cmd_run(ns)
+        # `tltl-bench run`'s own arguments, defaults and all, as the command line would give them
+        argv = ["run", "--suite", name, "--runs", args.runs, "--out", args.out]
+        argv += ["--threads", str(args.threads)] + ([] if last else ["--no-leaderboard"])
+        status = cmd_run(build_parser().parse_args(argv))
         if status:
             return status
     return 0
