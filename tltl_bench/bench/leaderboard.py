@@ -10,7 +10,8 @@ Beside success, how far the trials got (`tltl_bench.rl.runtime.TaskProgress`): `
 ``progress_ci_high``; over the trials with a single seed), and the median over every trial of the stage
 reached, ``stage_median`` of ``stages``. They are empty for records made before trials recorded it.
 
-Safety and cost, per row: ``violations_per_trial``, the shield's ``intervention_rate`` and the QP's
+Safety and cost, per row: ``violations_per_trial`` (a violation ends its trial in the trap, so this is also
+the failure rate, the share of trials with one), the shield's ``intervention_rate`` and the QP's
 ``qp_fallback_rate`` (per step acted, over every trial), the median trajectory robustness
 ``robustness_median``, and of the training ``train_return`` (the mean episode return of the environment's
 reward over the last tenth of the training iterations; empty for methods that collect no episodes) and
@@ -266,7 +267,8 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None,
         )
     lines += [
         "",
-        "Safety and cost: violations per trial; the shield's interventions and the QP's fallbacks per step "
+        "Safety and cost: violations per trial (a violation ends its trial, so this is also the failure rate, "
+        "the share of trials with one); the shield's interventions and the QP's fallbacks per step "
         "acted; the median trajectory robustness; the training's mean episode return (its last tenth of "
         "iterations) and frames per second of its wall time (probes and checkpoints included).",
         "",
