@@ -41,6 +41,13 @@ def test_the_gymnasium_env_steps_as_the_pettingzoo_front_does():
             break
 
 
+def test_a_start_state_is_given_as_for_the_front_without_the_agents_name():
+    env = gymnasium.make("tltl_bench/nav2d-v0").unwrapped
+    _, info = env.reset(seed=0, options={"fspa_state": 1})
+    _, ref = make("nav2d-v0").reset(seed=0, options={"fspa_state": {"robot": 1}})
+    assert info["fspa_state"] == ref["robot"]["fspa_state"] == 1
+
+
 def test_a_two_agent_environment_is_refused_with_a_pointer_to_pettingzoo():
     with pytest.raises(ValueError, match="PettingZoo"):
         tltl_bench.gym.SingleAgentEnv("cook_serve-v0", backend="path")

@@ -37,7 +37,7 @@ class SingleAgentEnv(gymnasium.Env):
         self.observation_space = self.parallel.observation_space(self.agent)
         self.action_space = self.parallel.action_space(self.agent)
         self.render_mode = render_mode
-        self.metadata = {**self.parallel.metadata, "render_fps": 10}
+        self.metadata = dict(self.parallel.metadata)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
