@@ -69,6 +69,80 @@ def test_a_commits_fingerprint_is_the_fingerprint_of_its_tree(tmp_path):
     assert fingerprint_at(None, "ppo-fspa", root=root) is None
 
 
+def test_a_file_added_to_the_package_leaves_a_commits_records_current_and_a_changed_one_does_not(tmp_path):
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    root = _copy_tree(tmp_path)
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, check=True, capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "tree")
+    sha = git("rev-parse", "--short=10", "HEAD").strip()
+    assert records.changed_since(sha, root=root) == []
+    assert records.changed_since("0123456789", root=root) is None  # not in this clone
+    (root / "tltl_bench" / "algos" / "new_method.py").write_text("X = 1\n")  # new code nothing imports
+    assert records.changed_since(sha, root=root) == []
+    assert (
+        fingerprint("ppo-fspa", root=root)["package"] != fingerprint_at(sha, "ppo-fspa", root=root)["package"]
+    )
+    (root / "tltl_bench" / "rl" / "shield").mkdir()  # a package that shadows the module rl/shield.py
+    (root / "tltl_bench" / "rl" / "shield" / "__init__.py").write_text("")
+    assert records.changed_since(sha, root=root) == ["tltl_bench/rl/shield/__init__.py"]
+    shutil.rmtree(root / "tltl_bench" / "rl" / "shield")
+    _touch(root / "tltl_bench" / "rl" / "product.py")
+    (root / "tltl_bench" / "logic" / "kb.py").unlink()
+    assert records.changed_since(sha, root=root) == ["tltl_bench/logic/kb.py", "tltl_bench/rl/product.py"]
+    _touch(root / "tltl_bench" / "cli.py")  # not numbers code
+    assert records.changed_since(sha, root=root) == ["tltl_bench/logic/kb.py", "tltl_bench/rl/product.py"]
+
+
+def test_a_part_made_by_a_commit_whose_files_are_all_unchanged_is_current(monkeypatch):
+    # the checkout's package has gained a file since the record's commit: still current
+    now = fingerprint("ppo-fspa")
+    then = {**now, "package": "1" * 16}
+    rec = {"method": "ppo-fspa", "commit": "abc", "code": then}
+    monkeypatch.setattr(
+        records, "fingerprint_at", lambda sha, method, root=None: then if sha == "abc" else None
+    )
+    monkeypatch.setattr(records, "changed_since", lambda sha, root=None, blobs=None: [])
+    assert stale_parts(rec) == []
+    monkeypatch.setattr(records, "changed_since", lambda sha, root=None, blobs=None: ["tltl_bench/rl/qp.py"])
+    assert stale_parts(rec) == [(None, "training made at abc; tltl_bench/rl/qp.py changed since")]
+    # a fingerprint that is not its commit's (made with uncommitted changes) is not vouched for by the commit
+    rec["code"] = {**now, "package": "2" * 16}
+    assert stale_parts(rec) == [(None, "training made at abc; the package changed since")]
+    # nor is a change to the task files or the method file, whatever the package
+    rec["code"] = {**then, "tasks": "3" * 16}
+    assert "the package and the task files changed" in stale_reason(rec)
+
+
+def test_the_package_discovers_none_of_its_modules_at_run_time():
+    # What lets a file added to the package leave records current (`records.changed_since`): a module
+    # runs only when code names it in an import statement.
+    import ast
+
+    loaders = {"import_module", "iter_modules", "walk_packages", "run_module", "run_path",
+               "spec_from_file_location", "module_from_spec"}  # fmt: skip
+    builtins = {"__import__", "exec", "eval", "compile"}
+    found = []
+    for path in sorted((ROOT / "tltl_bench").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                func = node.func
+                name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+                if name in loaders or (isinstance(func, ast.Name) and name in builtins):
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno} {name}")
+            elif isinstance(node, (ast.Import, ast.ImportFrom)) and {
+                *(a.name for a in node.names),
+                getattr(node, "module", None),
+            } & {"pkgutil", "runpy"}:
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {ast.unparse(node)}")
+    assert found == []
+
+
 def test_a_record_is_stale_where_any_part_of_it_was_made_by_other_code():
     now = fingerprint("ppo-fspa")
     old = {**now, "package": "0" * 16}

@@ -208,18 +208,61 @@ def made_by(record: dict) -> list[tuple[str | None, str, str | None, dict | None
 _PARTS = {"package": "the package", "tasks": "the task files", "method": "the method file"}
 
 
+def _module(path: str) -> str:
+    """The dotted name a package file is imported by (``tltl_bench/rl/__init__.py`` → ``tltl_bench.rl``)."""
+    return path.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+
+
+def changed_since(
+    sha: str, root: Path | None = None, blobs: dict[str, str] | None = None
+) -> list[str] | None:
+    """The package files behind a record's numbers that differ between commit `sha` and the working tree
+    (`blobs`, default: read from `root`): each numbers file of the commit (less `NOT_NUMBERS`) that is
+    gone or changed, and each new file that takes the import name of one of them (a package
+    ``x/__init__.py`` shadows a module ``x.py``). None where the commit is unknown to this clone.
+
+    A file added since cannot change what the commit's code computes: Python runs a module only when
+    code imports it by name, the package discovers none of its modules at run time
+    (`tests/test_records.py`), so code that had not changed still imports what it imported then."""
+    root = _ROOT if root is None else Path(root)
+    then = _commit_blobs(sha, root)
+    if then is None:
+        return None
+    now = _tree_blobs(root) if blobs is None else blobs
+    old = {p: b for p, b in then if _is_numbers_code(p)}
+    names = {_module(p) for p in old}
+    changed = [p for p, b in sorted(old.items()) if now.get(p) != b]
+    changed += [p for p in sorted(now) if _is_numbers_code(p) and p not in old and _module(p) in names]
+    return changed
+
+
 def stale_parts(record: dict, current: dict | None = None) -> list[tuple[str | None, str]]:
     """The parts of `record` (`made_by`) not made by the code of `current` (default: the working tree's
-    `fingerprint`), as (evaluation label or None for the training, why)."""
+    `fingerprint`), as (evaluation label or None for the training, why).
+
+    A part whose package fingerprint differs is still current when it was made by a clean commit (its
+    fingerprint is that commit's, `fingerprint_at`) none of whose numbers files has changed since
+    (`changed_since`): the package has only gained files, which its code does not import."""
     current = fingerprint(record.get("method", "")) if current is None else current
-    out = []
+    out, blobs = [], None
     for label, part, sha, fp in made_by(record):
         if fp is None:
             out.append((label, f"{part} made at {sha}, with no fingerprint of its code"))
             continue
-        differs = [_PARTS[k] for k in _PARTS if fp.get(k) != current.get(k)]
+        differs = [k for k in _PARTS if fp.get(k) != current.get(k)]
+        if differs == ["package"] and fp == fingerprint_at(sha, record.get("method", "")):
+            if blobs is None:
+                blobs = _tree_blobs(_ROOT)
+            files = changed_since(sha, blobs=blobs)
+            if files == []:
+                continue
+            if files:
+                more = f" and {len(files) - 3} more" if len(files) > 3 else ""
+                out.append((label, f"{part} made at {sha}; {', '.join(files[:3])}{more} changed since"))
+                continue
         if differs:
-            changed = ", ".join(differs[:-1]) + " and " + differs[-1] if len(differs) > 1 else differs[0]
+            names = [_PARTS[k] for k in differs]
+            changed = ", ".join(names[:-1]) + " and " + names[-1] if len(names) > 1 else names[0]
             out.append((label, f"{part} made at {sha}; {changed} changed since"))
     return out
 
