@@ -1,7 +1,8 @@
 """The committed record of a benchmark run: ``results/perf/<benchmark>.json``.
 
 Each file holds the command that made it, the machine (CPU model, cores, torch threads), the package
-versions, the commit, and per figure the median, min and max over its repeats (each repeat at least
+versions, the commit and the fingerprint of the package and task files it timed
+(`tltl_bench.bench.records.fingerprint`), and per figure the median, min and max over its repeats (each repeat at least
 `MIN_REPEAT_SECONDS` long) with the samples themselves. Figures the README quotes are marked
 ``quoted``: `tests/test_perf_files.py` checks that the README's Performance section gives each of them
 as the file has it (`quoted_text`).
@@ -77,13 +78,14 @@ def write(
 ) -> Path:
     """Write ``results/perf/<benchmark>.json`` (or `out`)."""
     sys.path.insert(0, str(ROOT))
-    from tltl_bench.bench.records import commit, versions, write_json_atomic
+    from tltl_bench.bench.records import commit, fingerprint, versions, write_json_atomic
 
     path = out or PERF / f"{benchmark}.json"
     write_json_atomic(path, {
         "benchmark": benchmark,
         "command": " ".join(shlex.quote(a) for a in [Path(sys.argv[0]).name, *sys.argv[1:]]),
         "commit": commit(),
+        "code": {k: v for k, v in fingerprint("").items() if k != "method"},
         "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "torch_threads": threads,
                     "system": f"{platform.system()} {platform.machine()}"},
