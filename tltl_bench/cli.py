@@ -402,6 +402,39 @@ def cmd_transfer(args) -> int:
     return status
 
 
+def cmd_safety(args) -> int:
+    """The shield's safety figures in the kitchen (`tltl_bench.bench.safety`)."""
+    from tltl_bench.bench import safety
+
+    if args.episodes is not None and args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.run and not (Path(args.run) / "checkpoint.pt").is_file():
+        raise UsageError(f"{args.run} is not a run folder with record.json and checkpoint.pt")
+    if "policy" in (args.scenario or []) and not args.run:
+        raise UsageError("--scenario policy needs --run RUN_DIR (a saved run)")
+    scenarios = args.scenario or (["policy"] if args.run else None)
+    plan = [
+        (s, b, args.episodes or e, args.num_envs or n, args.steps or t)
+        for s, b, e, n, t in (
+            safety.PLAN if scenarios is None else
+            [(s, b, 30, 1, 300 if s == "stress" else 800) for s in scenarios for b in args.backend or ["robosuite"]]
+        )
+        if not args.backend or b in args.backend
+    ]  # fmt: skip
+    policy = None
+    if args.run:
+        from tltl_bench.algos.config import load_policy
+        from tltl_bench.bench.records import read_json
+
+        record = read_json(Path(args.run) / "record.json")
+        policy = load_policy(Path(args.run) / "checkpoint.pt", record["config"]["algorithm"],
+                             record["config"]["hyperparameters"]).act  # fmt: skip
+    data = safety.run_plan(plan, args.out, command="tltl-bench " + " ".join(args.argv), noise=args.noise,
+                           seed=args.seed, policy=policy, run=args.run)  # fmt: skip
+    print(f"\n{safety.format_table(data)}\n\nwrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tltl-bench",
@@ -574,6 +607,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="FILE.json", help="write the full report (every FSPA-state sequence)")
     p.add_argument("--run", metavar="RUN_DIR", help="a saved run: its policy instead of the expert")
     p.set_defaults(func=cmd_transfer)
+
+    p = sub.add_parser(
+        "safety", help="the shield's safety figures in the kitchen (trap transitions, barriers, QP)"
+    )
+    p.add_argument("--scenario", action="append", choices=("expert", "stress", "random", "policy"),
+                   help="expert (with --noise), stress (the robots driven at each other), random, policy "
+                   "(--run); repeatable; default: the full plan (30 robosuite episodes of expert and stress, "
+                   "the same in the path kitchen, about 11.5 M random path steps)")  # fmt: skip
+    p.add_argument("--backend", action="append", choices=("robosuite", "path"), help="repeatable")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per scenario (default: the plan's)")
+    p.add_argument("--num-envs", type=int, default=None, help="kitchens at once (default: the plan's)")
+    p.add_argument("--steps", type=int, default=None, help="steps per episode at most (default: the plan's)")
+    p.add_argument("--noise", type=float, default=0.3, help="the expert's action noise (standard deviation)")
+    p.add_argument("--seed", type=int, default=40_000, help="first episode's seed (then +1, +2, ...)")
+    p.add_argument("--run", metavar="RUN_DIR", help="a saved run: its policy (the policy scenario)")
+    p.add_argument("--out", default="results/safety.json", metavar="FILE.json",
+                   help="the safety file; entries made by this code at the same size are kept")  # fmt: skip
+    p.set_defaults(func=cmd_safety)
     return parser
 
 

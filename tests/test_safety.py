@@ -1,0 +1,54 @@
+"""`tltl-bench safety`: the shield's figures are counted from each step's diagnostics, the stress scenario
+really drives the robots into each other's margin, and a safety file keeps what this code has made."""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import torch
+
+from tltl_bench.bench import safety
+
+
+def _info(cbf, intervened, correction, fallback):
+    return SimpleNamespace(cbf_min=torch.tensor(cbf), shield_intervened=torch.tensor(intervened),
+                           shield_correction=torch.tensor(correction), shield_fallback=torch.tensor(fallback))  # fmt: skip
+
+
+def test_the_tally_counts_only_the_running_episodes():
+    t = safety.Tally()
+    active = torch.tensor([True, True, False])
+    t.add(_info([0.02, -0.003, -1.0], [True, False, True], [0.5, 0.0, 9.0], [False, True, True]), active,
+          trap=torch.tensor([False, True, True]))  # fmt: skip
+    t.add(_info([math.inf, 0.01, 0.01], [True, True, True], [0.1, 0.3, 9.0], [False, False, False]),
+          torch.tensor([True, True, False]), trap=torch.tensor([False, False, False]))  # fmt: skip
+    s = t.summary()
+    assert s["steps"] == 4 and s["traps"] == 1 and s["infeasible"] == 1
+    assert s["cbf_min"] == torch.tensor(-0.003).item()  # the stopped episode's −1.0 is not counted
+    assert s["intervention_rate"] == 3 / 4 and abs(s["mean_correction"] - 0.3) < 1e-6
+
+
+def test_the_stress_scenario_drives_the_robots_at_each_other_and_the_path_shield_holds():
+    torch.set_num_threads(1)
+    out = safety.measure("stress", backend="path", episodes=2, steps=120)
+    for agent, s in out["agents"].items():
+        assert s["steps"] == 240 and s["episodes"] == 2, agent
+        assert s["traps"] == 0 and s["cbf_min"] >= 0 and s["episodes_below_zero"] == 0, agent
+        # the robots press on the Apart margin: the shield corrects most steps
+        assert s["intervention_rate"] > 0.5 and s["mean_correction"] > 0.5, agent
+
+
+def test_a_safety_file_keeps_the_entries_this_code_made(tmp_path):
+    out, heard = tmp_path / "safety.json", []
+    plan = [("random", "path", 16, 8, 20)]
+    first = safety.run_plan(plan, out, command="test", echo=heard.append)
+    entry = first["random/path"]
+    assert entry["code"]["package"] and entry["command"] == "test" and entry["episodes"] == 16
+    assert all(s["episodes"] >= 16 and s["steps"] > 0 for s in entry["agents"].values())
+    safety.run_plan(plan, out, command="test", echo=heard.append)
+    assert any("kept" in h for h in heard)
+    safety.run_plan([("random", "path", 24, 8, 20)], out, command="test", echo=heard.append)  # other size
+    assert json.loads(out.read_text())["random/path"]["episodes"] == 24
+    assert "| random | path | jaco |" in safety.format_table(json.loads(out.read_text()))
