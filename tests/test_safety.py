@@ -52,3 +52,20 @@ def test_a_safety_file_keeps_the_entries_this_code_made(tmp_path):
     safety.run_plan([("random", "path", 24, 8, 20)], out, command="test", echo=heard.append)  # other size
     assert json.loads(out.read_text())["random/path"]["episodes"] == 24
     assert "| random | path | jaco |" in safety.format_table(json.loads(out.read_text()))
+
+
+def test_the_model_error_is_measured_on_the_barriers_of_the_trap_guard():
+    from tltl_bench.bench import model_error
+    from tltl_bench.envs import make
+
+    core = make("cook_serve-v0", backend="path", batched=True, num_envs=1)
+    for agent in core.agents:
+        compiled = core.runtimes[agent].compiled
+        names = {compiled.predicates[int(c)].split("(")[0] for c in model_error.barrier_columns(compiled)}
+        assert {"SafeBox", "Apart"} <= names, (agent, names)
+        assert not names & {"HotDogReady", "CustomerPresent", "Cooked"}, names  # the world's, not the robot's
+    errors = model_error.measure("path", "expert", steps=60)
+    for agent, errs in errors.items():
+        assert len(errs) == 60 and all(math.isfinite(e) for e in errs), agent
+        s = model_error.summarise(errs)
+        assert 0.0 <= s["mean_m"] <= s["p99_m"] <= s["max_m"] < 0.05, (agent, s)

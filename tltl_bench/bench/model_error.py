@@ -1,0 +1,141 @@
+"""How far the shield's model is off, per robot and backend: writes the kitchen's
+``envs/kitchen/config/model_error.json``, beside the fitted model (``dynamics.json``).
+
+The CBF shield predicts the barrier values at the next state from the world's model (the linear
+end-effector model of `calibrate`, the path level's rules for objects) and keeps them above its margin
+δ. What the world then does differs from the prediction by the model's one-step error, and a barrier
+that the model says stays at δ can end as low as δ − e. This module measures e where it matters: for
+each robot, the predicted minus the reached value of every barrier column (the predicates of its trap
+guard: ``SafeBox``, ``AwayFromGrill``, ``Apart``, ...), positive where the model was optimistic, over
+two kinds of motion with both robots moving at once:
+
+- ``expert``: the scripted expert (`KitchenExpert`) with action noise (the task's own motion);
+- ``random``: uniform random actions (the motion of an untrained policy).
+
+The model is the one the shield uses (`SpecCore._linearize` at the executed action); the shield is
+off while measuring, so that the actions are the ones given. Per robot, backend and kind of motion it
+reports the largest and the 99th-percentile optimistic error over steps (each step's worst barrier),
+in the barriers' units (metres):
+
+    .venv/bin/python -m tltl_bench.bench.model_error --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+OUT = Path(__file__).resolve().parent.parent / "envs" / "kitchen" / "config" / "model_error.json"
+KINDS = ("expert", "random")
+
+
+def barrier_columns(compiled) -> torch.Tensor:
+    """The actionable predicate columns of the clauses into the trap: what the shield's barriers are
+    made of (a robot's actions move them; ``HotDogReady`` and the like are the world's)."""
+    trap = compiled.trap_mask.any(dim=0)[:, None] & (compiled.lit_sign != 0)
+    cols = compiled.lit_index[trap].unique()
+    actionable = torch.as_tensor([bool(compiled.actionable[int(c)]) for c in cols], dtype=torch.bool)
+    return cols[actionable]
+
+
+def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed: int = 0,
+            horizon: int = 400) -> dict[str, list[float]]:  # fmt: skip
+    """Per agent, each step's worst optimistic barrier error (predicted − reached, metres) over `steps`
+    steps of `kind` motion in `backend` (episodes of up to `horizon` steps, restarted as they end)."""
+    from tltl_bench.envs import make
+    from tltl_bench.envs.kitchen.expert import KitchenExpert
+
+    core = make("cook_serve-v0", backend=backend, batched=True, num_envs=1, horizon=horizon, shield=False)
+    agents = core.agents
+    cols = {a: barrier_columns(core.runtimes[a].compiled) for a in agents}
+    generator = torch.Generator().manual_seed(seed)
+    errors: dict[str, list[float]] = {a: [] for a in agents}
+    episode = 0
+    try:
+        core.reset(seed=seed)
+        expert = KitchenExpert(core, noise=noise, seed=seed) if kind == "expert" else None
+        done = dict.fromkeys(agents, False)
+        for _ in range(steps):
+            with torch.no_grad():
+                if expert is not None:
+                    acts = expert.actions()
+                else:
+                    acts = {
+                        a: torch.rand(1, core.world.action_dim[a], generator=generator) * 2 - 1
+                        for a in agents
+                    }
+                acts = {a: torch.zeros_like(v) if done[a] else v.clamp(-1.0, 1.0) for a, v in acts.items()}
+                state = core.world.get_state()
+                predicted = {a: core._linearize(a, state, acts[a])[0][:, cols[a]].clone() for a in agents}
+                _obs, _r, term, trunc, _info = core.step(acts)
+            for a in agents:
+                if not done[a]:
+                    reached = core.values[a][:, cols[a]]
+                    err = (predicted[a] - reached).nan_to_num(0.0, 0.0, 0.0)
+                    errors[a].append(float(err.max()))
+                done[a] = done[a] or bool(term[a][0] or trunc[a][0])
+            # random motion often ends an episode at once (the shield is off): restart as soon as one ends
+            if all(done.values()) or (expert is None and any(done.values())):
+                episode += 1
+                core.reset(seed=seed + episode)
+                if expert is not None:
+                    expert = KitchenExpert(core, noise=noise, seed=seed + episode)
+                done = dict.fromkeys(agents, False)
+    finally:
+        core.world.close()
+    return errors
+
+
+def summarise(errors: list[float]) -> dict[str, float]:
+    e = torch.tensor(errors, dtype=torch.float64).clamp(min=0.0)
+    return {"steps": len(errors), "max_m": round(float(e.max()), 5),
+            "p99_m": round(float(torch.quantile(e, 0.99)), 5), "mean_m": round(float(e.mean()), 6)}  # fmt: skip
+
+
+def measure_all(backends=("robosuite", "path"), steps: int = 2400, noise: float = 0.3, seed: int = 0) -> dict:
+    """`measure` for every backend and kind of motion: ``{"backends": {backend: {agent: {kind: summary,
+    "all": summary}}}, ...}``."""
+    out: dict = {"backends": {}, "steps": steps, "noise": noise, "seed": seed, "kinds": list(KINDS)}
+    for backend in backends:
+        per: dict[str, dict] = {}
+        pooled: dict[str, list[float]] = {}
+        for kind in KINDS:
+            for agent, errs in measure(backend, kind, steps, noise, seed).items():
+                per.setdefault(agent, {})[kind] = summarise(errs)
+                pooled.setdefault(agent, []).extend(errs)
+        for agent, errs in pooled.items():
+            per[agent]["all"] = summarise(errs)
+        out["backends"][backend] = per
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=2400, help="steps of each kind of motion per backend")
+    parser.add_argument("--noise", type=float, default=0.3, help="the expert's action noise")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--backend", action="append", choices=("robosuite", "path"))
+    parser.add_argument("--write", action="store_true", help=f"write {OUT.name}")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    from tltl_bench.bench.records import commit, fingerprint
+
+    made_at, code = commit(), fingerprint("")
+    result = measure_all(tuple(args.backend or ("robosuite", "path")), args.steps, args.noise, args.seed)
+    words = sys.argv[1:] if argv is None else argv
+    result.update({"command": "python -m tltl_bench.bench.model_error " + " ".join(words),
+                   "commit": made_at, "package": code["package"], "made": time.strftime("%Y-%m-%dT%H:%M:%S%z")})  # fmt: skip
+    print(json.dumps(result, indent=1))
+    if args.write:
+        OUT.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
