@@ -51,7 +51,8 @@ def test_the_fingerprint_follows_the_code_that_makes_the_numbers_and_nothing_els
     assert fingerprint("ppo-fspa-kb", root=root)["method"] == fingerprint("ppo-fspa-kb")["method"]
 
 
-def test_a_commits_fingerprint_is_the_fingerprint_of_its_tree(tmp_path):
+def _committed_copy(tmp_path: Path) -> tuple[Path, str]:
+    """A copy of the package, tasks and methods as the one commit of a new git repository, and its id."""
     if shutil.which("git") is None:
         pytest.skip("git is not installed")
     root = _copy_tree(tmp_path)
@@ -62,7 +63,11 @@ def test_a_commits_fingerprint_is_the_fingerprint_of_its_tree(tmp_path):
     git("init", "-q")
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "tree")
-    sha = git("rev-parse", "--short=10", "HEAD").strip()
+    return root, git("rev-parse", "--short=10", "HEAD").strip()
+
+
+def test_a_commits_fingerprint_is_the_fingerprint_of_its_tree(tmp_path):
+    root, sha = _committed_copy(tmp_path)
     assert fingerprint_at(sha, "ppo-fspa", root=root) == fingerprint("ppo-fspa", root=root)
     assert fingerprint_at(sha + "+dirty", "ppo-fspa", root=root) is None  # its changes are unknown
     assert fingerprint_at("0123456789", "ppo-fspa", root=root) is None  # not in this clone
@@ -70,17 +75,7 @@ def test_a_commits_fingerprint_is_the_fingerprint_of_its_tree(tmp_path):
 
 
 def test_a_file_added_to_the_package_leaves_a_commits_records_current_and_a_changed_one_does_not(tmp_path):
-    if shutil.which("git") is None:
-        pytest.skip("git is not installed")
-    root = _copy_tree(tmp_path)
-
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=root, check=True, capture_output=True, text=True).stdout
-
-    git("init", "-q")
-    git("add", ".")
-    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "tree")
-    sha = git("rev-parse", "--short=10", "HEAD").strip()
+    root, sha = _committed_copy(tmp_path)
     assert records.changed_since(sha, root=root) == []
     assert records.changed_since("0123456789", root=root) is None  # not in this clone
     (root / "tltl_bench" / "algos" / "new_method.py").write_text("X = 1\n")  # new code nothing imports

@@ -158,6 +158,19 @@ def measure(
     }
 
 
+def _step(core, acts, tallies, done, low):
+    """One shielded step of `acts` (zero where an agent's episode is over), counted into `tallies`; `done`
+    and each environment's least barrier `low` are updated in place. Returns the observations."""
+    acts = {a: torch.where(done[a][:, None], torch.zeros_like(v), v) for a, v in acts.items()}
+    obs, _r, term, trunc, info = core.step(acts)
+    for a in core.agents:
+        active = ~done[a]
+        tallies[a].add(info[a], active, core.runtimes[a].compiled.is_trap[info[a].fspa_state])
+        low[a] = torch.where(active, torch.minimum(low[a], info[a].cbf_min), low[a])
+        done[a] |= term[a] | trunc[a]
+    return obs
+
+
 def _episode(core, scenario, tallies, seed, steps, noise, generator, policy) -> None:
     from tltl_bench.envs.kitchen.expert import KitchenExpert
 
@@ -176,14 +189,7 @@ def _episode(core, scenario, tallies, seed, steps, noise, generator, policy) -> 
                 acts = _stress_actions(core, offsets)
             else:
                 acts = {a: policy(a, obs[a]) for a in agents}
-            acts = {a: torch.where(done[a][:, None], torch.zeros_like(v), v) for a, v in acts.items()}
-            obs, _r, term, trunc, info = core.step(acts)
-        for a in agents:
-            active = ~done[a]
-            trap = core.runtimes[a].compiled.is_trap[info[a].fspa_state]
-            tallies[a].add(info[a], active, trap)
-            low[a] = torch.where(active, torch.minimum(low[a], info[a].cbf_min), low[a])
-            done[a] = done[a] | term[a] | trunc[a]
+            obs = _step(core, acts, tallies, done, low)
         if all(bool(d.all()) for d in done.values()):
             break
     for a in agents:
@@ -201,15 +207,7 @@ def _random_run(core, tallies, episodes, generator, seed, progress) -> None:
     ended = 0
     while ended < episodes:
         with torch.no_grad():
-            acts = _random_actions(core, generator)
-            acts = {a: torch.where(done[a][:, None], torch.zeros_like(v), v) for a, v in acts.items()}
-            _obs, _r, term, trunc, info = core.step(acts)
-        for a in agents:
-            active = ~done[a]
-            trap = core.runtimes[a].compiled.is_trap[info[a].fspa_state]
-            tallies[a].add(info[a], active, trap)
-            low[a] = torch.where(active, torch.minimum(low[a], info[a].cbf_min), low[a])
-            done[a] = done[a] | term[a] | trunc[a]
+            _step(core, _random_actions(core, generator), tallies, done, low)
         over = torch.stack([done[a] for a in agents]).all(dim=0)
         if bool(over.any()):
             ended += int(over.sum())
