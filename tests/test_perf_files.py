@@ -33,6 +33,8 @@ def test_there_are_benchmark_records():
 def test_a_benchmark_record_says_how_it_was_made_and_how_much_it_spread(path):
     rec = json.loads(path.read_text())
     assert rec["command"] and rec["commit"] and rec["versions"]["torch"]
+    assert not rec["commit"].endswith("+dirty"), "made with uncommitted changes: its code is not on record"
+    assert rec["code"]["package"] and rec["code"]["tasks"], "no fingerprint of the code it timed"
     assert rec["machine"]["cores"] >= 1 and rec["machine"]["torch_threads"] >= 1
     for name, fig in rec["figures"].items():
         assert fig["min"] <= fig["median"] <= fig["max"], name
