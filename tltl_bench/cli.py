@@ -306,12 +306,18 @@ def cmd_demos(args) -> int:
     if args.no_kb:
         options["knowledge"] = False
     command = "tltl-bench " + " ".join(shlex.quote(a) for a in (args.argv or []))
+    from tltl_bench.bench.records import commit, fingerprint, read_json, write_json_atomic
+
+    made_at, code = commit(), fingerprint("")  # the code as the recording starts, as a record's parts have it
     try:
         demos = record_demos(args.env, args.episodes, backend=args.backend, noise=args.noise, seed=args.seed,
                              path=out, max_tries=args.max_tries, command=command, **options)  # fmt: skip
     except (KeyError, TypeError, ValueError) as err:
         raise UsageError(str(err.args[0] if isinstance(err, KeyError) else err)) from None
     meta = demos.meta
+    stamped = read_json(Path(out) / "meta.json")
+    stamped.update({"commit": made_at, "code": {k: v for k, v in code.items() if k != "method"}})
+    write_json_atomic(Path(out) / "meta.json", stamped)  # the data's sha256 is unchanged
     for a, m in meta["agents"].items():
         print(f"{a}: kept {m['kept']}/{m['tried']} episodes (trajectory robustness > 0), "
               f"{m['transitions']} transitions")  # fmt: skip
