@@ -69,3 +69,18 @@ def test_the_model_error_is_measured_on_the_barriers_of_the_trap_guard():
         assert len(errs) == 60 and all(math.isfinite(e) for e in errs), agent
         s = model_error.summarise(errs)
         assert 0.0 <= s["mean_m"] <= s["p99_m"] <= s["max_m"] < 0.05, (agent, s)
+
+
+def test_the_stress_trace_replays_an_episode_of_the_scenario():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "examples" / "trace_stress.py"
+    out = subprocess.run([sys.executable, str(script), "--backend", "path", "--episode", "1", "--steps", "40",
+                          "--from", "30"], capture_output=True, text=True, timeout=300, check=True).stdout  # fmt: skip
+    lines = [line for line in out.splitlines() if line[:4].strip().isdigit()]
+    assert [int(line.split()[0]) for line in lines] == list(range(30, 40))
+    # pressed together, the lowest barrier of a path robot is Apart, held at the margin
+    apart = [float(line.split("Apart ")[1].split()[0].rstrip(",")) for line in lines if "Apart" in line]
+    assert apart and all(5.0 < v < 20.0 for v in apart), apart
