@@ -6,8 +6,8 @@ Episode K is the K-th (from 0) of the scenario's plan: the same seed (40,000 + K
 target offsets as `tltl_bench.bench.safety` draws. Each line is one step: the robot's lowest barriers
 at the state reached (mm; a barrier is the robustness of the negation of a trap literal on an
 actionable predicate, and ≥ 0 is safe), its end effector's height and vertical velocity before the
-step, the commanded vertical action, the shield's correction ‖ā‖ and whether its QP was infeasible,
-and the FSPA state.
+step, the commanded and the executed linear-velocity action (the shield's output, clipped to the
+bounds), ‖ā‖ and whether its QP was infeasible, and the FSPA state.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import torch
 from tltl_bench.bench.model_error import barrier_columns
 from tltl_bench.bench.safety import STRESS_OFFSET, _stress_actions
 from tltl_bench.envs import make
+from tltl_bench.rl.shield import correct_jointly
 
 
 def main() -> int:
@@ -52,14 +53,20 @@ def main() -> int:
             z, vz = state.eef_pos[args.agent][0, 2].item(), state.eef_vel[args.agent][0, 2].item()
             with torch.no_grad():
                 acts = _stress_actions(core, offsets)
+                # the shield's corrected actions, posed as `SpecCore.step` poses them (it then does the same)
+                calls = [(core.runtimes[a].shield, core.q[a], acts[a], core.values[a], *core._linearize(a, state, acts[a]))
+                         for a in core.agents]  # fmt: skip
+                executed = dict(zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls))))
                 _obs, _r, term, trunc, info = core.step(acts)
             values = (core.world_values(args.agent)[0, cols] * signs).tolist()
             low = sorted(zip(values, names))[: args.lowest]
             i = info[args.agent]
             if t >= args.start:
                 barriers = ", ".join(f"{n} {v * 1000:.1f}" for v, n in low)
-                print(f"{t:4d}  {barriers}  |  z {z:.3f} vz {vz:+.3f} a_z {acts[args.agent][0, 2]:+.2f}"
-                      f"  corr {float(i.shield_correction[0]):.2f} infeasible {bool(i.shield_fallback[0])}"
+                cmd = ", ".join(f"{x:+.2f}" for x in acts[args.agent][0, :3].tolist())
+                out = ", ".join(f"{x:+.2f}" for x in executed[args.agent][0, :3].tolist())
+                print(f"{t:4d}  {barriers}  |  z {z:.3f} vz {vz:+.3f}  command ({cmd}) executed ({out})"
+                      f"  ‖ā‖ {float(i.shield_correction[0]):.2f} infeasible {bool(i.shield_fallback[0])}"
                       f"  q {int(i.fspa_state[0])}")  # fmt: skip
             if bool(term[args.agent][0] or trunc[args.agent][0]):
                 print(f"the episode of {args.agent} ended at step {t}")
