@@ -84,3 +84,28 @@ def test_the_stress_trace_replays_an_episode_of_the_scenario():
     # pressed together, the lowest barrier of a path robot is Apart, held at the margin
     apart = [float(line.split("Apart ")[1].split()[0].rstrip(",")) for line in lines if "Apart" in line]
     assert apart and all(5.0 < v < 20.0 for v in apart), apart
+
+
+def test_the_safety_command_runs_the_scenarios_asked_for(tmp_path, capsys):
+    from tltl_bench.cli import main
+
+    out = tmp_path / "safety.json"
+    argv = [
+        "safety",
+        "--scenario",
+        "stress",
+        "--backend",
+        "path",
+        "--episodes",
+        "1",
+        "--steps",
+        "20",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    data = json.loads(out.read_text())
+    assert list(data) == ["stress/path"] and data["stress/path"]["episodes"] == 1
+    assert data["stress/path"]["command"] == "tltl-bench " + " ".join(argv)
+    assert main(["safety", "--scenario", "policy"]) == 2  # a policy needs --run
+    assert "needs --run" in capsys.readouterr().err

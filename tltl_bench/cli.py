@@ -419,14 +419,15 @@ def cmd_safety(args) -> int:
     if "policy" in (args.scenario or []) and not args.run:
         raise UsageError("--scenario policy needs --run RUN_DIR (a saved run)")
     scenarios = args.scenario or (["policy"] if args.run else None)
-    plan = [
-        (s, b, args.episodes or e, args.num_envs or n, args.steps or t)
-        for s, b, e, n, t in (
-            safety.PLAN if scenarios is None else
-            [(s, b, 30, 1, 300 if s == "stress" else 800) for s in scenarios for b in args.backend or ["robosuite"]]
-        )
-        if not args.backend or b in args.backend
-    ]  # fmt: skip
+    if scenarios is None:  # the default plan, on the backends asked for
+        base = [entry for entry in safety.PLAN if not args.backend or entry[1] in args.backend]
+    else:  # 30 episodes of each scenario asked for, on each backend asked for (default robosuite)
+        base = [
+            (s, b, 30, 1, 300 if s == "stress" else 800)
+            for s in scenarios
+            for b in args.backend or ["robosuite"]
+        ]
+    plan = [(s, b, args.episodes or e, args.num_envs or n, args.steps or t) for s, b, e, n, t in base]
     policy = None
     if args.run:
         from tltl_bench.algos.config import load_policy

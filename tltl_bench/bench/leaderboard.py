@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tltl_bench.bench.records import fingerprint, load_records, stale_reason
+from tltl_bench.bench.records import fingerprint, load_records, stale_reason, tree_blobs
 
 COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
@@ -141,11 +141,12 @@ def mark_stale(records: list[dict]) -> list[dict]:
     """Set ``_stale`` on each record: why it was made, in part, by other code than the checkout's, or
     None (`tltl_bench.bench.records.stale_reason`)."""
     current: dict[str, dict] = {}
+    blobs = tree_blobs()
     for rec in records:
         method = rec.get("method", "")
         if method not in current:
             current[method] = fingerprint(method)
-        rec["_stale"] = stale_reason(rec, current[method])
+        rec["_stale"] = stale_reason(rec, current[method], blobs)
     return records
 
 

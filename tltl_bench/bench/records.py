@@ -236,15 +236,24 @@ def changed_since(
     return changed
 
 
-def stale_parts(record: dict, current: dict | None = None) -> list[tuple[str | None, str]]:
+def tree_blobs() -> dict[str, str]:
+    """The working tree's package and task files as git blob ids (what `stale_parts` compares a
+    commit's files with); read it once to check many records."""
+    return _tree_blobs(_ROOT)
+
+
+def stale_parts(
+    record: dict, current: dict | None = None, blobs: dict[str, str] | None = None
+) -> list[tuple[str | None, str]]:
     """The parts of `record` (`made_by`) not made by the code of `current` (default: the working tree's
     `fingerprint`), as (evaluation label or None for the training, why).
 
     A part whose package fingerprint differs is still current when it was made by a clean commit (its
     fingerprint is that commit's, `fingerprint_at`) none of whose numbers files has changed since
-    (`changed_since`): the package has only gained files, which its code does not import."""
+    (`changed_since`): the package has only gained files, which its code does not import. `blobs`
+    (`tree_blobs`) spares reading the working tree again for each record."""
     current = fingerprint(record.get("method", "")) if current is None else current
-    out, blobs = [], None
+    out = []
     for label, part, sha, fp in made_by(record):
         if fp is None:
             out.append((label, f"{part} made at {sha}, with no fingerprint of its code"))
@@ -252,7 +261,7 @@ def stale_parts(record: dict, current: dict | None = None) -> list[tuple[str | N
         differs = [k for k in _PARTS if fp.get(k) != current.get(k)]
         if differs == ["package"] and fp == fingerprint_at(sha, record.get("method", "")):
             if blobs is None:
-                blobs = _tree_blobs(_ROOT)
+                blobs = tree_blobs()
             files = changed_since(sha, blobs=blobs)
             if files == []:
                 continue
@@ -267,10 +276,12 @@ def stale_parts(record: dict, current: dict | None = None) -> list[tuple[str | N
     return out
 
 
-def stale_reason(record: dict, current: dict | None = None) -> str | None:
+def stale_reason(
+    record: dict, current: dict | None = None, blobs: dict[str, str] | None = None
+) -> str | None:
     """None if every part of `record` was made by the code of `current` (`stale_parts`), else why not
     (the first part that was not)."""
-    stale = stale_parts(record, current)
+    stale = stale_parts(record, current, blobs)
     return stale[0][1] if stale else None
 
 
