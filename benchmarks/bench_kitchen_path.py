@@ -121,12 +121,9 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
 
     for i in range(steps):
         state = world.get_state()
-        executed, calls = {}, []
-        for a in core.agents:
-            rt, act = core.runtimes[a], acts[i % (len(acts) - 1)][a]
-            vals_pred, jac = timed(i, "shield linearisation", world.linearize, a, state, act)
-            calls.append((rt.shield, core.q[a], act, core.values[a], vals_pred, jac))
-        results = timed(i, "shield QP", correct_jointly, calls)  # both agents' QPs in one solve
+        executed = {}
+        calls, cross = timed(i, "shield linearisation", core.shield_calls, state, acts[i % (len(acts) - 1)])
+        results = timed(i, "shield QP", correct_jointly, calls, cross)  # both agents' QPs in one solve
         for a, res in zip(core.agents, results):
             low = torch.as_tensor(world.action_low[a], dtype=res.action.dtype)
             high = torch.as_tensor(world.action_high[a], dtype=res.action.dtype)

@@ -1,6 +1,6 @@
 """Replay one episode of `tltl-bench safety`'s stress scenario step by step and print a robot's barriers.
 
-    .venv/bin/python examples/trace_stress.py --episode 5 --agent jaco --from 45
+    .venv/bin/python examples/trace_stress.py --episode 5 --agent jaco --from 45 [--earlier-shield]
 
 Episode K is the K-th (from 0) of the scenario's plan: the same seed (40,000 + K) and the same
 target offsets as `tltl_bench.bench.safety` draws. Each line is one step: the robot's lowest barriers
@@ -31,11 +31,13 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--from", dest="start", type=int, default=0, help="print from this step on")
     parser.add_argument("--lowest", type=int, default=3, help="how many of the lowest barriers to print")
+    parser.add_argument("--earlier-shield", action="store_true",
+                        help="each robot's shield alone, without the look-ahead (the earlier rule)")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
-    core = make(
-        "cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=args.steps, shield=True
-    )
+    options = {"coupling": "per-agent", "lookahead": False} if args.earlier_shield else {}
+    core = make("cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=args.steps,
+                shield=True, shield_options=options)  # fmt: skip
     generator = torch.Generator().manual_seed(args.seed)
     for _ in range(args.episode + 1):  # the scenario draws one set of offsets per episode, in order
         offsets = {a: (torch.rand(1, 3, generator=generator) * 2 - 1) * STRESS_OFFSET for a in core.agents}
@@ -54,9 +56,10 @@ def main() -> int:
             with torch.no_grad():
                 acts = _stress_actions(core, offsets)
                 # the shield's corrected actions, posed as `SpecCore.step` poses them (it then does the same)
-                calls = [(core.runtimes[a].shield, core.q[a], acts[a], core.values[a], *core._linearize(a, state, acts[a]))
-                         for a in core.agents]  # fmt: skip
-                executed = dict(zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls))))
+                calls, cross = core.shield_calls(state, acts)
+                executed = dict(
+                    zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls, cross)))
+                )
                 _obs, _r, term, trunc, info = core.step(acts)
             values = (core.world_values(args.agent)[0, cols] * signs).tolist()
             low = sorted(zip(values, names))[: args.lowest]

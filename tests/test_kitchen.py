@@ -186,6 +186,32 @@ def test_world_linearize_matches_the_shields(env):
         assert torch.equal(values, ref[0]) and torch.allclose(jac, ref[1])
 
 
+def test_joint_linearization_has_the_other_robots_jacobian_in_the_coupled_columns(env):
+    """The shield's coupled barriers: agent a's predicates at the state predicted under both robots'
+    actions, with their Jacobian by each robot's action, equal autograd through both predictions."""
+    env.reset(seed=4)
+    w = env.core.world
+    state = w.get_state()
+    g = torch.Generator().manual_seed(1)
+    actions = {a: torch.rand(1, 7, generator=g) * 2 - 1 for a in AGENTS}
+    for agent in AGENTS:
+        other = AGENTS[1 - AGENTS.index(agent)]
+        values, jac, cross = w.linearize_joint(agent, state, actions)
+        cols = w.coupled_columns(agent)[other]
+        assert [w.plans[agent].keys[int(c)] for c in cols] == ["Apart"]
+        a_me = actions[agent].clone().requires_grad_(True)
+        a_other = actions[other].clone().requires_grad_(True)
+        ref = w.plans[agent](w.predict(agent, w.predict(other, state, a_other), a_me), agent)
+        assert torch.allclose(values, ref.detach(), atol=1e-6)
+        d_me, d_other = torch.autograd.grad(ref[0, cols].sum(), (a_me, a_other))
+        assert torch.allclose(jac.rows(torch.tensor([0]), cols)[0, 0], d_me[0], atol=1e-4)
+        got = cross[other].rows(torch.tensor([0]), cols)[0, 0]
+        assert torch.allclose(got, d_other[0], atol=1e-4) and float(got.abs().max()) > 1e-3
+        # every other column reads this robot's own state alone
+        rest = torch.tensor([c for c in range(len(w.plans[agent].keys)) if c not in cols.tolist()])
+        assert float(cross[other].rows(torch.tensor([0]), rest).abs().max()) == 0.0
+
+
 def test_registered_and_parallel_api(env):
     assert "cook_serve-v0" in registered()
     assert env.possible_agents == ["jaco", "baxter"]
@@ -333,3 +359,42 @@ def test_the_shield_keeps_both_robots_inside_their_safe_boxes(env):
         assert any(h < 0 for h in push(env, 60).values())  # without it, the pushes cross the faces
     finally:
         env.core.shield_on = True
+
+
+def head_on(env, steps: int = 60) -> float:
+    """Both robots driven at each other at full speed through the PettingZoo front; returns the worst
+    shortfall (metres) of the CBF condition on ``Apart``: how much faster than the shield allows,
+    (1 − α)(h_t − δ) − (h_{t+1} − δ), the gap between the end effectors closed in one step."""
+    env.reset(seed=0)
+    core = env.core
+    cfg = core.runtimes["jaco"].shield.config
+    delta = max(core.runtimes[a].shield.config.margin for a in AGENTS)
+    margin = core.world.layout.apart_margin
+    gap = lambda s: float(torch.linalg.vector_norm(s.eef_pos["jaco"] - s.eef_pos["baxter"])) - margin  # noqa: E731
+    worst = -math.inf
+    for _ in range(steps):
+        s = core.world.get_state()
+        h = gap(s)
+        acts = {}
+        for me, other in (("jaco", "baxter"), ("baxter", "jaco")):
+            drive = ((s.eef_pos[other] - s.eef_pos[me])[0] * 10).clamp(-1, 1).numpy()
+            acts[me] = np.r_[drive, 0, 0, 0, -1].astype(np.float32)
+        env.step(acts)
+        worst = max(worst, (1 - cfg.alpha) * (h - delta) - (gap(core.world.get_state()) - delta))
+    return worst
+
+
+@pytest.mark.parametrize("coupling", ["joint", "per-agent"])
+def test_robots_driven_head_on_close_their_gap_no_faster_than_the_shield_allows(coupling):
+    """The coupled barrier ``Apart``, in robosuite: with the joint shield (the default) the gap closes
+    no faster than the CBF condition allows, within the model's one-step error; each robot's own shield,
+    holding the other still, lets each close the gap at the full rate, so together they close it faster."""
+    env = make("cook_serve-v0", render_size=(48, 64), shield_options={"coupling": coupling})
+    try:
+        worst = head_on(env)
+    finally:
+        env.close()
+    if coupling == "joint":
+        assert worst < 0.004, worst
+    else:
+        assert worst > 0.006, worst  # the test above fails with the per-agent rule

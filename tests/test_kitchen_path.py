@@ -32,13 +32,16 @@ def up(z: float) -> torch.Tensor:
 
 class Driver:
     """Drives one agent's end effector to waypoints ((N, 3) or (3,): a dead-beat law for the linear
-    model) in every environment while the other holds still; records each environment's FSPA states."""
+    model) in every environment while the other holds its place (where its last waypoint left it: the
+    joint shield may push it aside to make room, and it goes back); records each environment's FSPA
+    states."""
 
     def __init__(self, core) -> None:
         self.core, self.world = core, core.world
         self.grip = dict.fromkeys(AGENTS, -1.0)
         self.visited = {a: [[] for _ in range(core.num_envs)] for a in AGENTS}
         self.steps = 0
+        self.place = {a: self.state().eef_pos[a].clone() for a in AGENTS}
 
     def state(self):
         return self.world.get_state()
@@ -49,7 +52,7 @@ class Driver:
         for a in AGENTS:
             d = self.world.dynamics[a]
             carry = torch.tensor(d.carry_over) * st.eef_vel[a]
-            err = (target - st.eef_pos[a]) if a == agent else torch.zeros(n, 3)
+            err = (target if a == agent else self.place[a]) - st.eef_pos[a]
             v = ((0.7 * err - carry) / torch.tensor(d.gain)).clamp(-1, 1)
             acts[a] = torch.cat([v, torch.zeros(n, 3), torch.full((n, 1), self.grip[a])], dim=1)
         _, _, _, _, info = self.core.step(acts)
@@ -69,8 +72,9 @@ class Driver:
             there = bool(((st.eef_pos[agent] - target).norm(dim=-1) < 3e-3).all())
             g = st.gripper[agent]
             if there and bool((g == (1.0 if grip > 0 else 0.0)).all()) and i >= hold:
-                return
+                break
             self.step(agent, target)
+        self.place[agent] = target.expand_as(self.place[agent]).clone()
 
 
 def cook_and_serve(core) -> Driver:
@@ -80,6 +84,10 @@ def cook_and_serve(core) -> Driver:
     jaco = lambda *args, **kw: dr.go("jaco", *args, **kw)  # noqa: E731
     baxter = lambda *args, **kw: dr.go("baxter", *args, **kw)  # noqa: E731
     home = torch.tensor(w.homes["jaco"], dtype=torch.float32)
+    bhome = torch.tensor(w.homes["baxter"], dtype=torch.float32)
+    # Baxter waits 12 cm further back than its home: over the bun Jaco's hand comes within the robots'
+    # 15 cm of Baxter's home, and the shield would keep them apart.
+    baxter(bhome + torch.tensor([0.0, 0.12, 0.0]), -1)
     knob = dr.state().knob_pos
     for _ in range(2):  # the switch on, later off
         jaco(knob + up(0.05), -1)
@@ -116,14 +124,18 @@ def cook_and_serve(core) -> Driver:
         jaco(neck, -1)
         jaco(neck, 1)
         jaco(neck + up(0.15), 1)
-        jaco(rest + up(0.09 + lay.ketchup_half_height + 0.03), 1, hold=lay.ketchup_steps + 2)
+        over = rest + up(0.09 + lay.ketchup_half_height + 0.03)
+        jaco(over, 1)
+        for _ in range(2 * lay.ketchup_steps):  # held over the bun until the ketchup time is up
+            if bool((dr.state().ketchup_time >= lay.ketchup_steps).all()):
+                break
+            dr.step("jaco", over)
         stand = dr.state().stand_pos + up(0.03)  # the bottle back
         jaco(stand + up(0.1), 1)
         jaco(stand + up(0.005), 1)
         jaco(stand + up(0.005), -1)
         jaco(stand + up(0.1), -1)
     jaco(home, -1)
-    bhome = torch.tensor(w.homes["baxter"], dtype=torch.float32)
     while bool((w.library.evaluate(dr.state(), "baxter", ["CustomerPresent"]) <= 0).any()):
         dr.step("baxter", bhome)
     rim = dr.state().obj("red") + w.library.red_rim

@@ -7,9 +7,11 @@ import json
 import math
 from types import SimpleNamespace
 
+import pytest
 import torch
 
 from tltl_bench.bench import safety
+from tltl_bench.envs import make
 
 
 def _info(cbf, intervened, correction, fallback):
@@ -64,11 +66,17 @@ def test_the_model_error_is_measured_on_the_barriers_of_the_trap_guard():
         names = {compiled.predicates[int(c)].split("(")[0] for c in model_error.barrier_columns(compiled)}
         assert {"SafeBox", "Apart"} <= names, (agent, names)
         assert not names & {"HotDogReady", "CustomerPresent", "Cooked"}, names  # the world's, not the robot's
-    errors = model_error.measure("path", "expert", steps=60)
+    errors, by_family = model_error.measure("path", "expert", steps=60)
     for agent, errs in errors.items():
         assert len(errs) == 60 and all(math.isfinite(e) for e in errs), agent
         s = model_error.summarise(errs)
         assert 0.0 <= s["mean_m"] <= s["p99_m"] <= s["max_m"] < 0.05, (agent, s)
+        assert {"SafeBox", "Apart"} <= set(by_family[agent])
+        # each step's worst barrier is the worst of its families'
+        worst = [max(f[t] for f in by_family[agent].values()) for t in range(60)]
+        assert worst == pytest.approx(errs)
+        # the path level follows the shield's model, both robots predicted at once: Apart is exact
+        assert max(by_family[agent]["Apart"]) < 1e-4
 
 
 def test_the_stress_trace_replays_an_episode_of_the_scenario():
@@ -109,3 +117,48 @@ def test_the_safety_command_runs_the_scenarios_asked_for(tmp_path, capsys):
     assert data["stress/path"]["command"] == "tltl-bench " + " ".join(argv)
     assert main(["safety", "--scenario", "policy"]) == 2  # a policy needs --run
     assert "needs --run" in capsys.readouterr().err
+
+
+def test_a_method_file_sets_the_shields_margin_and_rule():
+    from tltl_bench.algos.config import MethodConfig
+
+    base = {
+        "name": "x",
+        "algorithm": "random",
+        "env": {"shield": True, "knowledge": True},
+        "random": {"frames": 0},
+    }
+    method = MethodConfig.from_dict({**base, "env": {**base["env"], "shield_options": {
+        "margin": {"jaco": 0.02, "baxter": 0.01}, "coupling": "per-agent"}}})  # fmt: skip
+    assert method.env_options()["shield_options"] == {
+        "margin": {"jaco": 0.02, "baxter": 0.01},
+        "coupling": "per-agent",
+    }
+    assert "shield_options" not in MethodConfig.from_dict(base).env_options()
+    core = make("cook_serve-v0", backend="path", num_envs=2, **method.env_options())
+    assert (
+        core.runtimes["jaco"].shield.config.margin == 0.02
+        and core.runtimes["baxter"].shield.config.margin == 0.01
+    )
+    assert core._coupled is None  # the per-agent rule
+    for bad, match in (
+        ({"margin": -1}, "margin"),
+        ({"coupling": "both"}, "coupling"),
+        ({"alpha": 0.2}, "unknown"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            MethodConfig.from_dict({**base, "env": {**base["env"], "shield_options": bad}})
+
+
+def test_the_kitchens_margins_come_from_its_models_measured_error():
+    from tltl_bench.envs.kitchen.cook_serve import MIN_MARGIN, MODEL_ERROR, shield_margins
+
+    data = json.loads(MODEL_ERROR.read_text())["backends"]
+    for backend in ("robosuite", "path"):
+        margins = shield_margins(backend)
+        for agent, delta in margins.items():
+            p99 = data[backend][agent]["all"]["p99_m"]
+            assert delta >= max(p99, MIN_MARGIN) and delta < max(p99, MIN_MARGIN) + 0.001
+        core = make("cook_serve-v0", backend="path", num_envs=2) if backend == "path" else None
+        if core is not None:
+            assert {a: core.runtimes[a].shield.config.margin for a in core.agents} == margins

@@ -208,3 +208,71 @@ def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
     assert every.x[skipped].abs().max() < 1e-5
     solved = every.feasible & res.intervened
     assert torch.allclose(res.correction[solved][:, dims], every.x[solved], atol=1e-5)
+
+
+# -- coupled barriers: one QP over both agents' actions --------------------------------------------------
+APART = parse("G Apart")
+GAP = 0.15  # Apart = ‖p1 − p2‖ − GAP
+
+
+def _apart_calls(shields, p, a, dt=0.05):
+    """Both agents' shield calls and the cross Jacobians of a two-robot single integrator (p' = p + dt·a),
+    the state predicted under both actions."""
+    d_now = p[0] - p[1]
+    pred = p + dt * a
+    d_pred = pred[0] - pred[1]
+    vt = (torch.linalg.vector_norm(d_now, dim=1) - GAP)[:, None]
+    vp = (torch.linalg.vector_norm(d_pred, dim=1) - GAP)[:, None]
+    u = d_pred / torch.linalg.vector_norm(d_pred, dim=1, keepdim=True)
+    own = [dt * u[:, None, :], -dt * u[:, None, :]]  # ∂Apart/∂a_1, ∂Apart/∂a_2: (N, 1, 2)
+    calls = [(shields[i], shields[i].fspa.initial(len(vt)), a[i], vt, vp, own[i]) for i in range(2)]
+    cols = torch.tensor([0])
+    cross = {(0, 1): (cols, own[1]), (1, 0): (cols, own[0])}
+    return calls, cross, vt
+
+
+@pytest.mark.parametrize("piqp_below", [1_000, 0])  # piqp per problem, the batched solver
+def test_a_coupled_barrier_is_kept_by_one_qp_over_both_actions(piqp_below):
+    from tltl_bench.rl.shield import correct_jointly
+
+    alpha = 0.5
+    c = CompiledFSPA(build_fspa(APART), predicates=("Apart",))
+    shields = [CBFShield(c, ShieldConfig(alpha=alpha, piqp_below=piqp_below)) for _ in range(2)]
+    delta = shields[0].config.margin
+    # Head on, 5 cm outside the gap, and a pair far apart that needs nothing; both push at full speed.
+    p = torch.tensor([[[-0.10, 0.0], [-1.0, 0.0]], [[0.10, 0.0], [1.0, 0.0]]])
+    a = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[-1.0, 0.0], [-1.0, 0.0]]])
+    calls, cross, vt = _apart_calls(shields, p, a)
+    joint = correct_jointly(calls, cross)
+
+    def apart(acts):
+        return torch.linalg.vector_norm((p[0] + 0.05 * acts[0]) - (p[1] + 0.05 * acts[1]), dim=1) - GAP
+
+    h_next = apart([r.action for r in joint])
+    need = (1 - alpha) * (vt[:, 0] - delta) + delta
+    assert float(h_next[0]) >= float(need[0]) - 1e-5  # the CBF condition holds at the joint next state
+    assert not any(bool(r.fallback.any()) for r in joint)
+    # The correction is shared: each robot brakes by the same amount (a symmetric problem), the least
+    # total correction; the pair far apart is left alone.
+    assert joint[0].correction[0].numpy() == pytest.approx(-joint[1].correction[0].numpy(), abs=1e-4)
+    assert float(joint[0].correction_norm[1]) == 0.0 and float(joint[1].correction_norm[1]) == 0.0
+    total = float(joint[0].correction_norm[0] ** 2 + joint[1].correction_norm[0] ** 2)
+    # the stacked QP by piqp: min ‖ā1‖² + ‖ā2‖² s.t. −∇h·[ā1; ā2] ≤ h(ŝ) − δ − (1 − α)(h(s) − δ)
+    g = torch.cat([calls[0][5][0, 0], calls[1][5][0, 0]])
+    rhs = float((calls[0][4][0, 0] - delta) - (1 - alpha) * (vt[0, 0] - delta))
+    lo, hi = torch.cat([-1 - a[0, 0], -1 - a[1, 0]]), torch.cat([1 - a[0, 0], 1 - a[1, 0]])
+    x = solve_piqp((-g)[None].double(), torch.tensor([rhs]).double(), lo.double(), hi.double())
+    assert total == pytest.approx(float((np.asarray(x) ** 2).sum()), rel=1e-3)
+    # Each shield alone, the other robot held still, lets each close half the gap: together they break
+    # the condition.
+    alone = [
+        shields[i].correct(calls[i][1], a[i], vt, (torch.linalg.vector_norm(
+            (p[i] + 0.05 * a[i]) - p[1 - i], dim=1) - GAP)[:, None], calls[i][5])
+        for i in range(2)
+    ]  # fmt: skip
+    assert float(apart([r.action for r in alone])[0]) < float(need[0]) - 1e-3
+
+
+def test_coupling_is_validated():
+    with pytest.raises(ValueError, match="coupling"):
+        ShieldConfig(coupling="both")

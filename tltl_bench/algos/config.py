@@ -11,6 +11,9 @@ A method file names its algorithm, the environment toggles of the ablation and t
     shield = true
     knowledge = true
 
+    [env.shield_options]     # optional: the shield's settings over the environment's defaults
+    margin = 0.015           # δ in metres, or a table by agent: margin = { jaco = 0.01, baxter = 0.02 }
+
     [ppo]                    # PPOConfig fields (frames is the training budget)
     frames = 163_840
     ...
@@ -53,6 +56,10 @@ on_iteration)`` returning a result with ``act(agent, obs)``."""
 ON_POLICY = frozenset({"ppo"})
 _ENV_ID = re.compile(r".+-v\d+")
 ENV_TOGGLES = {"shield": bool, "knowledge": bool}
+SHIELD_KEYS = frozenset({"margin", "coupling", "lookahead", "fallback", "clauses", "literals"})
+"""The `ShieldConfig` fields a method file may set in ``[env.shield_options]`` (over the environment's
+defaults, e.g. the kitchen's margins from its model's error); ``margin`` may be one number or a table by
+agent."""
 PER_TASK = "per_task"
 """The sub-table of an algorithm's table with per-task values (``[ppo.per_task.cook_serve]``)."""
 
@@ -85,6 +92,7 @@ class MethodConfig:
     path: Path | None = None
 
     probe: Mapping[str, int] = field(default_factory=dict)
+    shield_options: Mapping[str, object] = field(default_factory=dict)
 
     KEYS: ClassVar[frozenset[str]] = frozenset({"name", "algorithm", "description", "tasks", "env", "probe"})
     PROBE_KEYS: ClassVar[dict[str, int]] = {"every": 0, "trials": 30}
@@ -96,6 +104,26 @@ class MethodConfig:
         for key in ENV_TOGGLES:
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"{where}: env.{key} must be true or false, got {getattr(self, key)!r}")
+        bad = sorted(set(self.shield_options) - SHIELD_KEYS)
+        if bad:
+            raise ValueError(
+                f"{where}: unknown [env.shield_options] keys {bad}; known: {', '.join(sorted(SHIELD_KEYS))}"
+            )
+        if self.shield_options:
+            from tltl_bench.rl.shield import ShieldConfig
+
+            margin = self.shield_options.get("margin")
+            values = (
+                margin.values() if isinstance(margin, Mapping) else [margin] if margin is not None else []
+            )
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in values):
+                raise ValueError(
+                    f"{where}: env.shield_options.margin must be a number >= 0 or a table of them by agent, got {margin!r}"
+                )
+            try:
+                ShieldConfig(**{k: v for k, v in self.shield_options.items() if k != "margin"})
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{where}: invalid [env.shield_options]: {err}") from None
         bad = sorted(set(self.probe) - set(self.PROBE_KEYS))
         if bad or not all(isinstance(v, int) and v >= 0 for v in self.probe.values()):
             raise ValueError(
@@ -143,6 +171,9 @@ class MethodConfig:
         if unknown:
             raise ValueError(f"{where}: unknown keys {unknown}")
         env = dict(data.get("env", {}))
+        shield_options = env.pop("shield_options", {})
+        if not isinstance(shield_options, Mapping):
+            raise ValueError(f"{where}: [env.shield_options] must be a table, got {shield_options!r}")
         extra = sorted(set(env) - set(ENV_TOGGLES))
         missing = sorted(set(ENV_TOGGLES) - set(env))
         if extra or missing:
@@ -159,6 +190,7 @@ class MethodConfig:
             tasks=tuple(data.get("tasks", ("*",))),
             path=path,
             probe={**cls.PROBE_KEYS, **dict(data["probe"])} if "probe" in data else {},
+            shield_options=dict(shield_options),
         )
 
     @property
@@ -166,9 +198,13 @@ class MethodConfig:
         """Whether the algorithm learns only from data of its current policy."""
         return self.algorithm in ON_POLICY
 
-    def env_options(self) -> dict[str, bool]:
-        """The environment options of the ablation (``shield``, ``knowledge``)."""
-        return {"shield": self.shield, "knowledge": self.knowledge}
+    def env_options(self) -> dict[str, object]:
+        """The environment options of the ablation (``shield``, ``knowledge``, and ``shield_options``
+        where the file sets any)."""
+        out: dict[str, object] = {"shield": self.shield, "knowledge": self.knowledge}
+        if self.shield_options:
+            out["shield_options"] = dict(self.shield_options)
+        return out
 
     def config(self, task: str | None = None, **overrides) -> PPOConfig | BCConfig | GAILConfig:
         """The algorithm's config from the file's table, then the task's ``[<algorithm>.per_task.<task>]``

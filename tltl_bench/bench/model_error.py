@@ -12,10 +12,11 @@ two kinds of motion with both robots moving at once:
 - ``expert``: the scripted expert (`KitchenExpert`) with action noise (the task's own motion);
 - ``random``: uniform random actions (the motion of an untrained policy).
 
-The model is the one the shield uses (`SpecCore._linearize` at the executed action); the shield is
-off while measuring, so that the actions are the ones given. Per robot, backend and kind of motion it
+The model is the one the shield uses (`SpecCore.shield_prediction` at the executed actions: both
+robots predicted at once, as the shield's coupled barriers are); the shield is off while measuring, so
+that the actions are the ones given. Per robot, backend and kind of motion it
 reports the largest and the 99th-percentile optimistic error over steps (each step's worst barrier),
-in the barriers' units (metres):
+in the barriers' units (metres), overall and per predicate family:
 
     .venv/bin/python -m tltl_bench.bench.model_error --write
 """
@@ -29,6 +30,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from tltl_bench.logic.ast import parse_key
 
 OUT = Path(__file__).resolve().parent.parent / "envs" / "kitchen" / "config" / "model_error.json"
 KINDS = ("expert", "random")
@@ -44,9 +47,12 @@ def barrier_columns(compiled) -> torch.Tensor:
 
 
 def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed: int = 0,
-            horizon: int = 400) -> dict[str, list[float]]:  # fmt: skip
+            horizon: int = 400, joint: bool = True):  # fmt: skip
     """Per agent, each step's worst optimistic barrier error (predicted − reached, metres) over `steps`
-    steps of `kind` motion in `backend` (episodes of up to `horizon` steps, restarted as they end)."""
+    steps of `kind` motion in `backend` (episodes of up to `horizon` steps, restarted as they end), and
+    the same per predicate family ({agent: {family: errors}}). With `joint` (the shield's default,
+    `ShieldConfig.coupling`) the state is predicted under both robots' actions, else under each
+    robot's own (the other held still)."""
     from tltl_bench.envs import make
     from tltl_bench.envs.kitchen.expert import KitchenExpert
 
@@ -55,6 +61,14 @@ def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed
     cols = {a: barrier_columns(core.runtimes[a].compiled) for a in agents}
     generator = torch.Generator().manual_seed(seed)
     errors: dict[str, list[float]] = {a: [] for a in agents}
+    by_family: dict[str, dict[str, list[float]]] = {a: {} for a in agents}
+    families: dict[str, dict[str, torch.Tensor]] = {}  # per agent: family → its places among cols
+    for a in agents:
+        keys = [core.runtimes[a].compiled.predicates[int(c)] for c in cols[a]]
+        names = [parse_key(k)[0] for k in keys]
+        families[a] = {
+            f: torch.tensor([i for i, n in enumerate(names) if n == f]) for f in sorted(set(names))
+        }
     episode = 0
     try:
         core.reset(seed=seed)
@@ -71,13 +85,18 @@ def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed
                     }
                 acts = {a: torch.zeros_like(v) if done[a] else v.clamp(-1.0, 1.0) for a, v in acts.items()}
                 state = core.world.get_state()
-                predicted = {a: core._linearize(a, state, acts[a])[0][:, cols[a]].clone() for a in agents}
+                predicted = {
+                    a: core.shield_prediction(a, state, acts, joint=joint)[0][:, cols[a]].clone()
+                    for a in agents
+                }
                 _obs, _r, term, trunc, _info = core.step(acts)
             for a in agents:
                 if not done[a]:
                     reached = core.values[a][:, cols[a]]
-                    err = (predicted[a] - reached).nan_to_num(0.0, 0.0, 0.0)
+                    err = (predicted[a] - reached).nan_to_num(0.0, 0.0, 0.0)[0]
                     errors[a].append(float(err.max()))
+                    for fam, k in families[a].items():
+                        by_family[a].setdefault(fam, []).append(float(err[k].max()))
                 done[a] = done[a] or bool(term[a][0] or trunc[a][0])
             # random motion often ends an episode at once (the shield is off): restart as soon as one ends
             if all(done.values()) or (expert is None and any(done.values())):
@@ -88,7 +107,7 @@ def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed
                 done = dict.fromkeys(agents, False)
     finally:
         core.world.close()
-    return errors
+    return errors, by_family
 
 
 def summarise(errors: list[float]) -> dict[str, float]:
@@ -99,17 +118,24 @@ def summarise(errors: list[float]) -> dict[str, float]:
 
 def measure_all(backends=("robosuite", "path"), steps: int = 2400, noise: float = 0.3, seed: int = 0) -> dict:
     """`measure` for every backend and kind of motion: ``{"backends": {backend: {agent: {kind: summary,
-    "all": summary}}}, ...}``."""
+    "all": summary, "families": {family: {kind: summary, "all": summary}}}}}, ...}``."""
     out: dict = {"backends": {}, "steps": steps, "noise": noise, "seed": seed, "kinds": list(KINDS)}
     for backend in backends:
         per: dict[str, dict] = {}
         pooled: dict[str, list[float]] = {}
+        fams: dict[str, dict[str, list[float]]] = {}
         for kind in KINDS:
-            for agent, errs in measure(backend, kind, steps, noise, seed).items():
+            errors, by_family = measure(backend, kind, steps, noise, seed)
+            for agent, errs in errors.items():
                 per.setdefault(agent, {})[kind] = summarise(errs)
                 pooled.setdefault(agent, []).extend(errs)
+                for fam, e in by_family[agent].items():
+                    per[agent].setdefault("families", {}).setdefault(fam, {})[kind] = summarise(e)
+                    fams.setdefault(agent, {}).setdefault(fam, []).extend(e)
         for agent, errs in pooled.items():
             per[agent]["all"] = summarise(errs)
+            for fam, e in fams.get(agent, {}).items():
+                per[agent]["families"][fam]["all"] = summarise(e)
         out["backends"][backend] = per
     return out
 

@@ -8,7 +8,9 @@ Step of one agent (all N environments at once):
 0. at reset the automaton reads s_0 (it takes its first edge on the initial state);
 1. the predicate values at s_t are known from the previous step;
 2. with the shield on, the RL action is corrected so that no trap edge can fire (`CBFShield`; the
-   agents' QPs of a step are solved in one batch, each shield treating the other robots as static);
+   agents' QPs of a step are solved in one batch; a barrier whose predicate depends on several
+   agents' actions, such as the kitchen's ``Apart``, is kept by one QP over their stacked actions,
+   with the state predicted under all of them, `correct_jointly`);
 3. the world steps with the executed actions;
 4. the predicate values at s_{t+1} give the Eq. 11 reward for (s_t, q_t) and the FSPA edge q_t → q_{t+1};
 5. the episode terminates at acceptance or at the trap (a violation: without the shield its reward is
@@ -172,7 +174,8 @@ class SpecCore:
         knowledge: use the knowledge base.
         horizon: steps before truncation.
         alpha: the CBF rate α.
-        shield_options: extra `ShieldConfig` fields (``clauses``, ``literals``).
+        shield_options: extra `ShieldConfig` fields (``clauses``, ``literals``, ``margin``,
+            ``coupling``); a value given as a mapping by agent is that agent's.
         stages: a `StageBank` of world snapshots (or a function of the core that returns one, called
             when first needed) from which `reset` starts agents in a requested FSPA state with the
             world consistent with it; without one, `BatchedWorld.consistent_reset` is used.
@@ -218,12 +221,16 @@ class SpecCore:
         self.knowledge = bool(knowledge)
         self.runtimes: dict[str, AgentRuntime] = {}
         for agent in self.agents:
+            # An option given as a mapping by agent is that agent's (the kitchen's margins).
+            options = {
+                k: (v[agent] if isinstance(v, Mapping) else v) for k, v in (shield_options or {}).items()
+            }
             config = ShieldConfig(
                 alpha=alpha,
                 action_low=world.action_low[agent],
                 action_high=world.action_high[agent],
                 dims=world.shield_dims[agent],
-                **dict(shield_options or {}),
+                **options,
             )
             self.runtimes[agent] = AgentRuntime(
                 specs[agent],
@@ -233,6 +240,20 @@ class SpecCore:
                 shield=config if shield else None,
                 shield_defaults=config,
             )
+        # Coupled barriers (`correct_jointly`): where the world predicts every agent at once and no
+        # agent's shield asks for the per-agent rule, the columns of each agent's predicates that
+        # depend on each other agent's action.
+        self._coupled = None
+        joint = all(rt.shield.config.coupling == "joint" for rt in self.runtimes.values())
+        if shield and joint and len(self.agents) > 1 and hasattr(world, "linearize_joint"):
+            found = {a: {b: c for b, c in world.coupled_columns(a).items() if len(c)} for a in self.agents}
+            self._coupled = found if any(found.values()) else None
+        # The look-ahead conditions (`correct_jointly`), where the world has a two-step model.
+        self._ahead = (
+            bool(shield)
+            and hasattr(world, "linearize_joint")
+            and all(rt.shield.config.lookahead for rt in self.runtimes.values())
+        )
         self.tighten = {k: float(v) for k, v in (tighten or {}).items() if float(v) != 0.0}
         known = {_family(k) for a in self.agents for k in self.runtimes[a].compiled.predicates}
         unknown = sorted(set(self.tighten) - known)
@@ -327,6 +348,44 @@ class SpecCore:
             state,
             action,
         )
+
+    def shield_calls(self, state: object, actions: Mapping[str, torch.Tensor]):
+        """The arguments of `correct_jointly` for one step of every agent's shield under `actions`:
+        ``(calls, cross)``, as `step` poses them (the predictions of `shield_prediction`, with the
+        look-ahead and the coupled barriers' Jacobians where this core uses them)."""
+        calls, cross = [], {}
+        for i, a in enumerate(self.agents):
+            vals_pred, jac, others = self.shield_prediction(a, state, actions)
+            ahead, others_ahead = None, {}
+            if self._ahead:
+                vals_ahead, jac_ahead, others_ahead = self.shield_prediction(a, state, actions, ahead=True)
+                ahead = (vals_ahead, jac_ahead)
+            for b, jac_b in others.items():
+                cross[(i, self.agents.index(b))] = (self._coupled[a][b], jac_b, others_ahead.get(b))
+            calls.append(
+                (self.runtimes[a].shield, self.q[a], actions[a], self.values[a], vals_pred, jac, ahead)
+            )
+        return calls, cross
+
+    def shield_prediction(
+        self, agent: str, state: object, actions: Mapping[str, torch.Tensor], joint: bool | None = None,
+        ahead: bool = False,
+    ):  # fmt: skip
+        """What the shield predicts for `agent` under `actions` (every agent's): (N, P) its predicate
+        values at the predicted state (less the `tighten` margins), their (N, P, A) Jacobian by its
+        action, and {other agent: Jacobian by that agent's action} for the coupled barriers. With
+        coupled barriers (`joint`, default: whether the shield solves them jointly) the state is
+        predicted under every agent's action, else under `agent`'s alone (the others held still) and
+        the last item is empty. With `ahead`, two steps on (the actions, then a step of zero action:
+        the shield's look-ahead; a world with ``linearize_joint`` only)."""
+        joint = self._coupled is not None if joint is None else joint
+        if hasattr(self.world, "linearize_joint"):
+            vals, jac, others = self.world.linearize_joint(agent, state, actions, ahead=ahead, joint=joint)
+            return self._less_margin(agent, vals), jac, others
+        if ahead:
+            raise ValueError("this world has no two-step model for the shield's look-ahead")
+        vals, jac = self._linearize(agent, state, actions[agent])
+        return vals, jac, {}
 
     def _task_columns(self, agent: str) -> torch.Tensor:
         """The predicate columns `goal` reads: the task literals (`CompiledFSPA.task_column`) of some
@@ -514,13 +573,9 @@ class SpecCore:
         proposed = {a: torch.as_tensor(actions[a], dtype=torch.float32).reshape(self.num_envs, -1)
                     for a in self.agents}  # fmt: skip
         if self.shield_on:
-            # Each agent's shield sees the other robot where it is now; their QPs are solved at once.
-            calls = []
-            for a in self.agents:
-                act = proposed[a]
-                vals_pred, jac = self._linearize(a, state, act)
-                calls.append((self.runtimes[a].shield, self.q[a], act, self.values[a], vals_pred, jac))
-            shield_out = dict(zip(self.agents, correct_jointly(calls)))
+            # One solve for every agent's QPs; barriers that couple agents get one QP over their actions.
+            calls, cross = self.shield_calls(state, proposed)
+            shield_out = dict(zip(self.agents, correct_jointly(calls, cross)))
         for a in self.agents:
             act = shield_out[a].action if a in shield_out else proposed[a]
             low = torch.as_tensor(self.world.action_low[a], dtype=act.dtype)

@@ -78,6 +78,14 @@ class ShieldConfig:
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
             batched solver has a fixed cost of about 0.3 ms per call, piqp about 0.07-0.3 ms per problem
             with the conversions; `make perf` measures both, `benchmarks/bench_qp.py`).
+        coupling: ``"joint"`` (the default): a barrier whose predicate depends on several agents'
+            actions is kept by one QP over their stacked actions (`correct_jointly`, "Coupled
+            barriers"), where the world gives the other agents' Jacobians; ``"per-agent"``: each
+            agent's shield treats the other agents as standing still (the earlier rule). A world
+            without joint predictions is shielded per agent either way.
+        lookahead: where the world predicts two steps on (the kitchen), also keep each barrier's
+            condition after a further step of zero action (`correct_jointly`, "Look-ahead"), so that
+            holding still stays a feasible answer at the next step.
     """
 
     alpha: float = 0.5
@@ -89,6 +97,8 @@ class ShieldConfig:
     margin: float = 1e-3
     piqp_below: int = 8
     fallback: str = "recover"
+    coupling: str = "joint"
+    lookahead: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha <= 1.0:
@@ -99,6 +109,8 @@ class ShieldConfig:
             raise ValueError(f"literals must be 'decisive' or 'all', got {self.literals!r}")
         if self.fallback not in ("recover", "hold"):
             raise ValueError(f"fallback must be 'recover' or 'hold', got {self.fallback!r}")
+        if self.coupling not in ("joint", "per-agent"):
+            raise ValueError(f"coupling must be 'joint' or 'per-agent', got {self.coupling!r}")
 
 
 @dataclass
@@ -357,6 +369,7 @@ class CBFShield:
         values_t: torch.Tensor,
         values_pred: torch.Tensor,
         jac_pred: torch.Tensor,
+        ahead: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> ShieldResult:
         """Correct a batch of RL actions so that no trap edge can fire.
 
@@ -366,11 +379,38 @@ class CBFShield:
             values_t: (N, P) predicate values at s_t.
             values_pred: (N, P) predicate values at ŝ, the state predicted under a_rl.
             jac_pred: (N, P, A) their gradients with respect to the action at ŝ.
+            ahead: optional (values, jacobian) at the state one step further, with zero action then
+                (the look-ahead conditions, `correct_jointly`).
         """
-        return correct_jointly([(self, q, action, values_t, values_pred, jac_pred)])[0]
+        return correct_jointly([(self, q, action, values_t, values_pred, jac_pred, ahead)])[0]
 
-    def _pose(self, q, action, values_t, values_pred, jac_pred) -> _Posed:
-        """The QPs of the rows whose RL action breaks a linearised barrier condition (or its bounds)."""
+    def _pose(self, q, action, values_t, values_pred, jac_pred, ahead=None) -> _Posed:
+        """The barrier test of every row: which rows' RL action breaks a linearised barrier condition
+        (or its bounds), and what `_rows` needs to pose the QP of any row; with `ahead`, the
+        look-ahead conditions too (`correct_jointly`)."""
+        posed = self._pose_rows(q, action, values_t, values_pred, jac_pred)
+        if ahead is None:
+            return posed
+        values_ahead, jac_ahead = ahead
+        keep = 1.0 - self.config.alpha
+        # h(ŝ₂) − δ ≥ (1 − α)(h(ŝ₁) − δ): the one-step prediction takes the place of s_t, and the rows'
+        # gradient is ∇h(ŝ₂) − (1 − α)∇h(ŝ₁).
+        if self._static:
+            sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
+            sub = values_pred.index_select(1, self._used) if sub is None else sub
+            first = torch.zeros(sub.shape[0], len(self.fspa.predicates), dtype=sub.dtype)
+            first[:, self._used] = sub
+        else:
+            first = values_pred.materialize() if hasattr(values_pred, "materialize") else values_pred
+        posed.ahead = self._pose_rows(
+            q, action, first, values_ahead, _Ahead(jac_ahead, jac_pred, keep), slots=posed.slots
+        )
+        posed.need = posed.need | posed.ahead.need
+        return posed
+
+    def _pose_rows(self, q, action, values_t, values_pred, jac_pred, slots=None) -> _Posed:
+        """`_pose` of one set of conditions; `slots` (the general layout's barriers) fixes which
+        barriers they are, else they are chosen at `values_t`."""
         cfg = self.config
         a_dim = action.shape[1]
         dims = self._dims.get(a_dim)
@@ -391,8 +431,12 @@ class CBFShield:
             sub = values_pred.index_select(1, self._used) if sub is None else sub
             h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub)  # need: jac·ā ≥ −rhs
             h_show = lambda: self._scatter_at(h_t, q)  # noqa: E731
+            slots = None
         else:
-            cols, sign, sel, pos = self._barriers(q, values_t)
+            if slots is None:
+                cols, sign, sel, pos = self._barriers(q, values_t)
+            else:
+                (cols, sign, sel), pos = slots, None
             h_t = values_t.gather(1, cols) * sign
             h_pred = values_pred.gather(1, cols) * sign
             rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
@@ -401,45 +445,80 @@ class CBFShield:
             need |= ((lb > 0) | (ub < 0)).any(dim=1)
             cbf_min = torch.where(sel, h_t, torch.inf).amin(dim=1)
             h_show, _ = self._layout(h_t, sel, pos, torch.nan, with_mask=False)
-        posed = _Posed(self, action, dims, h_show, cbf_min, torch.nonzero(need).flatten())
-        ix = posed.ix
-        if len(ix):
-            # Only the rows that need a correction read the Jacobian: (B, K, A) of the barrier columns.
-            # A lazy Jacobian (an environment's, e.g. the kitchen's) computes just these rows, and in
-            # the static layout just the barriers' columns.
-            if self._static:
-                rows = jac_pred.rows(ix, self._used) if hasattr(jac_pred, "rows") else None
-                rows = jac_pred.index_select(0, ix).index_select(1, self._used) if rows is None else rows
-                posed.G, posed.h, posed.sel, posed.lb, posed.ub, posed.hold = self._assemble(
-                    ix, q, rows, dims, rhs, lb, ub, a_sub
-                )
-                return posed
-            rows = jac_pred.rows(ix) if hasattr(jac_pred, "rows") else jac_pred.index_select(0, ix)
-            sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
-            # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
-            # product broadcast over the short last axis is very slow on CPU).
-            jac = rows.index_select(2, dims)
-            flip = (sign_ix < 0).long() * jac.shape[1]
-            jac = torch.cat([jac, -jac], dim=1).gather(1, (sub + flip)[..., None].expand(-1, -1, len(dims)))
-            posed.lb, posed.ub, posed.sel = lb.index_select(0, ix), ub.index_select(0, ix), sel_ix
-            posed.hold = (-a_sub.index_select(0, ix)).clamp(posed.lb, posed.ub)
-            posed.G, posed.h = -jac, torch.nan_to_num(rhs.index_select(0, ix), nan=0.0)
-        return posed
+            slots = (cols, sign, sel)
+        return _Posed(self, action, dims, h_show, cbf_min, need, q, rhs, lb, ub, a_sub, jac_pred, slots)
 
-    def _finish(self, posed: _Posed, x: torch.Tensor | None, ok: torch.Tensor | None) -> ShieldResult:
-        """The shield's result from the solutions x (and their feasibility) of the posed rows."""
-        action, dims, ix = posed.action, posed.dims, posed.ix
+    def _rows(self, posed: _Posed, ix: torch.Tensor):
+        """The QPs of rows `ix`: G (B, K, D), h (B, K) with G ā ≤ h the linearised conditions on the
+        shielded dimensions (the look-ahead ones after the others), the bounds lb, ub (B, D), the real
+        rows of G (B, K) and the fallback hold = −a_rl clipped to the bounds (B, D); in the order
+        `solve_batch` and `recover` take."""
+        G, h, lb, ub, sel, hold = self._rows_of(posed, ix)
+        if posed.ahead is None:
+            return G, h, lb, ub, sel, hold
+        G2, h2, _lb, _ub, sel2, _hold = self._rows_of(posed.ahead, ix)
+        return (
+            torch.cat([G, G2], dim=1),
+            torch.cat([h, h2], dim=1),
+            lb,
+            ub,
+            torch.cat([sel, sel2], dim=1),
+            hold,
+        )
+
+    def _rows_of(self, posed: _Posed, ix: torch.Tensor):
+        p = posed
+        if self._static:
+            # Only the rows posed read the Jacobian: (B, U, A) of the barrier columns. A lazy Jacobian
+            # (an environment's, e.g. the kitchen's) computes just these rows and columns.
+            jac = p.jac
+            rows = jac.rows(ix, self._used) if hasattr(jac, "rows") else None
+            rows = jac.index_select(0, ix).index_select(1, self._used) if rows is None else rows
+            G, h, sel, lb, ub, hold = self._assemble(ix, p.q, rows, p.dims, p.rhs, p.lb, p.ub, p.a_sub)
+            return G, h, lb, ub, sel, hold
+        cols, sign, sel = p.slots
+        rows = p.jac.rows(ix) if hasattr(p.jac, "rows") else p.jac.index_select(0, ix)
+        sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
+        # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
+        # product broadcast over the short last axis is very slow on CPU).
+        jac = rows.index_select(2, p.dims)
+        flip = (sign_ix < 0).long() * jac.shape[1]
+        jac = torch.cat([jac, -jac], dim=1).gather(1, (sub + flip)[..., None].expand(-1, -1, len(p.dims)))
+        lb, ub = p.lb.index_select(0, ix), p.ub.index_select(0, ix)
+        hold = (-p.a_sub.index_select(0, ix)).clamp(lb, ub)
+        return -jac, torch.nan_to_num(p.rhs.index_select(0, ix), nan=0.0), lb, ub, sel_ix, hold
+
+    def _barrier_slots(self, posed: _Posed, ix: torch.Tensor | None = None):
+        """(predicate column, sign of h, real) (B, K) of each barrier slot of rows `ix` (all rows by
+        default), in the order of `_rows`' G (the look-ahead conditions repeat the barriers)."""
+        one = self._slots_of(posed, ix)
+        if posed.ahead is None:
+            return one
+        return tuple(torch.cat([t, t], dim=1) for t in one)
+
+    def _slots_of(self, posed: _Posed, ix: torch.Tensor | None = None):
+        if self._static:
+            q = posed.q if ix is None else posed.q.index_select(0, ix)
+            return self._col.index_select(0, q), self._sign.index_select(0, q), self._ok.index_select(0, q)
+        if ix is None:
+            return posed.slots
+        return tuple(t.index_select(0, ix) for t in posed.slots)
+
+    def _finish(
+        self, posed: _Posed, corr: torch.Tensor | None, fallback: torch.Tensor | None
+    ) -> ShieldResult:
+        """The shield's result from the corrections `corr` (N, D) on the shielded dimensions (None: no
+        row corrected) and the rows whose QP was infeasible."""
+        action, dims = posed.action, posed.dims
         n = action.shape[0]
         correction = torch.zeros_like(action)
-        fallback = torch.zeros(n, dtype=torch.bool, device=action.device)
-        if len(ix):
-            corr = torch.zeros(n, len(dims), dtype=action.dtype, device=action.device)
-            corr[ix] = x.to(action.dtype)
-            fallback[ix] = ~ok
-            correction[:, dims] = corr
+        if corr is not None:
+            correction[:, dims] = corr.to(action.dtype)
             norm = torch.linalg.vector_norm(correction, dim=1)
         else:
             norm = torch.zeros(n, dtype=correction.dtype, device=action.device)
+        if fallback is None:
+            fallback = torch.zeros(n, dtype=torch.bool, device=action.device)
         return ShieldResult(
             action=action + correction,
             correction=correction,
@@ -453,76 +532,263 @@ class CBFShield:
 
 @dataclass
 class _Posed:
-    """One shield's QPs of a step: the rows `ix` that need a correction and their data (G ā ≤ h,
-    lb ≤ ā ≤ ub on the shielded dimensions, `sel` the real rows of G, `hold` the fallback)."""
+    """One shield's barrier test of a step (`CBFShield._pose`): `need` (N,) the rows whose RL action
+    breaks a linearised condition or its bounds, and what `CBFShield._rows` poses any row's QP from
+    (the conditions' right sides `rhs`, the bounds, the action on the shielded dimensions, the
+    Jacobian, and in the general layout the barriers' columns, signs and validity)."""
 
     shield: CBFShield
     action: torch.Tensor
     dims: torch.Tensor
     h_show: object
     cbf_min: torch.Tensor
-    ix: torch.Tensor
-    G: torch.Tensor | None = None
-    h: torch.Tensor | None = None
-    lb: torch.Tensor | None = None
-    ub: torch.Tensor | None = None
-    sel: torch.Tensor | None = None
-    hold: torch.Tensor | None = None
+    need: torch.Tensor
+    q: torch.Tensor
+    rhs: torch.Tensor
+    lb: torch.Tensor
+    ub: torch.Tensor
+    a_sub: torch.Tensor
+    jac: object
+    slots: tuple | None
+    ahead: _Posed | None = None
+
+    def all_rhs(self) -> torch.Tensor:
+        """(N, K) the conditions' right sides in `CBFShield._rows`' order (the look-ahead ones last)."""
+        return self.rhs if self.ahead is None else torch.cat([self.rhs, self.ahead.rhs], dim=1)
 
 
-def correct_jointly(calls) -> list[ShieldResult]:
-    """Several shields' corrections of one step (one per agent) with one QP solve for all their rows.
+class _Ahead:
+    """The look-ahead conditions' Jacobian ∇h(ŝ₂) − keep·∇h(ŝ₁), computed by rows when read (either
+    part may be a lazy Jacobian with ``rows(ix, cols)``)."""
 
-    `calls` holds ``(shield, q, action, values_t, values_pred, jac_pred)`` tuples, the arguments of
-    `CBFShield.correct`; the results are the same as separate calls give (to the solver's tolerance),
-    but the batched solver's fixed cost is paid once. When fewer rows than the smallest ``piqp_below``
-    of the shields need a correction, each goes to piqp directly.
+    def __init__(self, second, first, keep: float) -> None:
+        self.second, self.first, self.keep = second, first, keep
+
+    def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
+        return _jac_rows(self.second, ix, cols) - self.keep * _jac_rows(self.first, ix, cols)
+
+    def index_select(self, dim: int, ix: torch.Tensor):  # the general layout reads rows whole
+        assert dim == 0
+        return self.rows(ix)
+
+
+def _jac_rows(jac, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, P or len(cols), A) rows `ix` of a Jacobian, lazy (``rows``) or a tensor."""
+    if hasattr(jac, "rows"):
+        return jac.rows(ix) if cols is None else jac.rows(ix, cols)
+    out = jac.index_select(0, ix)
+    return out if cols is None else out.index_select(1, cols)
+
+
+def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve shield QPs ``(G, h, lb, ub, sel, hold)`` (each over its own rows, G (B_i, K_i, D)) with one
+    solver call: piqp on each problem when fewer than `below` in all, else the batched solver with the
+    rows of G padded to the widest (masked out). Returns x (ΣB, D) and feasibility (ΣB,)."""
+    if sum(p[0].shape[0] for p in problems) < below:
+        xs, oks = zip(*(_solve_each(*p) for p in problems))
+        return torch.cat(xs), torch.cat(oks)
+    width = max(p[0].shape[1] for p in problems)
+
+    def pad(t: torch.Tensor, fill) -> torch.Tensor:
+        extra = width - t.shape[1]
+        if extra == 0:
+            return t
+        shape = (t.shape[0], extra, *t.shape[2:])
+        return torch.cat([t, torch.full(shape, fill, dtype=t.dtype, device=t.device)], dim=1)
+
+    cat = lambda ts: ts[0] if len(ts) == 1 else torch.cat(ts)  # noqa: E731
+    res = solve_batch(
+        cat([pad(p[0], 0.0) for p in problems]),
+        cat([pad(p[1], 0.0) for p in problems]),
+        cat([p[2] for p in problems]),
+        cat([p[3] for p in problems]),
+        mask=cat([pad(p[4], False) for p in problems]),
+        fallback=cat([p[5] for p in problems]),
+    )
+    return res.x, res.feasible
+
+
+def _recovered(problem, x: torch.Tensor, ok: torch.Tensor, fallback: str) -> torch.Tensor:
+    """x with the infeasible problems' answers replaced by the recovering fallback's (`recover`)."""
+    bad = torch.nonzero(~ok).flatten()
+    if len(bad) and fallback == "recover":
+        x = x.clone()
+        x[bad] = recover(*(t.index_select(0, bad) for t in problem))
+    return x
+
+
+def correct_jointly(calls, cross=None) -> list[ShieldResult]:
+    """Several shields' corrections of one step (one per agent), with as few QP solves as they need.
+
+    `calls` holds ``(shield, q, action, values_t, values_pred, jac_pred[, ahead])`` tuples, the
+    arguments of `CBFShield.correct`. Without `cross`, each agent's QPs are its own and the results are the same as
+    separate calls give (to the solver's tolerance), but the batched solver's fixed cost is paid once.
+    When fewer rows than the smallest ``piqp_below`` of the shields need a correction, each goes to
+    piqp directly.
+
+    **Coupled barriers.** `cross` maps ``(i, j)`` (positions in `calls`) to ``(columns, jacobian)``: the
+    predicate columns of agent i whose values depend on agent j's action, and their (N, P_i, A_j)
+    Jacobian with respect to it (only those columns are read; a lazy one with ``rows(ix, cols)`` is
+    computed for the rows that need it). The values `values_pred` must then be predicted under every
+    agent's action. A barrier on such a column couples the agents: its condition reads
+    ``h(ŝ) + ∇_{a_i} h ā_i + ∇_{a_j} h ā_j ≥ (1 − α) h(s_t)``. In an environment where a coupled
+    condition is broken by the RL actions, or by the corrections each agent's own QP found, the agents
+    it couples get one QP over their stacked actions: min Σ_i ‖ā_i‖², every barrier of each agent, each
+    coupled one with its terms in every agent's correction, each agent's bounds. Everything else stays
+    per agent. Infeasible joint QPs get the same fallback, on the stacked problem. With look-ahead
+    conditions, a `cross` entry holds their Jacobian third (``(columns, jacobian, jacobian_ahead)``).
+
+    **Look-ahead.** With ``ahead = (values, jacobian)``, the predicate values at the state two steps on
+    (this step's action, then zero action: ŝ₂) and their Jacobian by this step's action, each barrier
+    also gets the condition ``h(ŝ₂) − δ ≥ (1 − α)(h(ŝ₁) − δ)``: after this step, doing nothing on the
+    next one would still keep the barrier's CBF condition. For an arm whose velocity carries into the
+    next step (the kitchen's ``p' = p + damping·dt·v + gain·a``), the one-step condition alone lets
+    the shield command a hard move that keeps this step's barrier but leaves a velocity the next step
+    cannot brake (its QP is infeasible); with the look-ahead, holding still next step stays a feasible
+    answer wherever the model is right.
     """
     posed = [sh._pose(*args) for sh, *args in calls]
-    todo = [p for p in posed if len(p.ix)]
-    out: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    n = posed[0].action.shape[0] if posed else 0
+    cross = {k: v for k, v in (cross or {}).items() if len(v[0])}
+    group = sorted({i for key in cross for i in key})
+    below = min((p.shield.config.piqp_below for p in posed), default=0)
+    joint = torch.zeros(n, dtype=torch.bool)
+    coupled: dict[int, torch.Tensor] = {}  # per agent of the group: (N, K) its barrier slots that are coupled
+    if group:
+        for i in group:
+            p = posed[i]
+            cols, _sign, real = p.shield._barrier_slots(p)
+            mine = [v[0] for (a, _b), v in cross.items() if a == i]
+            mask = torch.zeros(real.shape, dtype=torch.bool)
+            if mine:
+                mask = torch.isin(cols, torch.unique(torch.cat(mine))) & real
+            coupled[i] = mask
+            # A coupled condition the RL actions break: the agents share its correction.
+            joint |= (mask & (p.all_rhs() < 0)).any(dim=1)
+    corr: list[torch.Tensor | None] = [None] * len(posed)
+    fell: list[torch.Tensor | None] = [None] * len(posed)
+    own = [torch.nonzero(p.need & ~joint).flatten() if group and k in group else torch.nonzero(p.need).flatten()
+           for k, p in enumerate(posed)]  # fmt: skip
+    todo = [k for k, ix in enumerate(own) if len(ix)]
     if todo:
-        total = sum(len(p.ix) for p in todo)
-        if total < min(p.shield.config.piqp_below for p in todo):
-            for p in todo:
-                out[id(p)] = _solve_each(p.G, p.h, p.lb, p.ub, p.sel, p.hold)
-        else:
-            # One batch per number of shielded dimensions; rows of G padded to the widest (masked out).
-            groups: dict[int, list[_Posed]] = {}
-            for p in todo:
-                groups.setdefault(p.G.shape[2], []).append(p)
-            for group in groups.values():
-                width = max(p.G.shape[1] for p in group)
+        problems = [posed[k].shield._rows(posed[k], own[k]) for k in todo]
+        by_width: dict[int, list[int]] = {}
+        for t in range(len(todo)):
+            by_width.setdefault(problems[t][0].shape[2], []).append(t)
+        total = sum(len(own[k]) for k in todo)
+        for ts in by_width.values():
+            x, ok = _solve([problems[t] for t in ts], below if total < below else 0)
+            start = 0
+            for t in ts:
+                k, stop = todo[t], start + len(own[todo[t]])
+                xk = _recovered(problems[t], x[start:stop], ok[start:stop], posed[k].shield.config.fallback)
+                p = posed[k]
+                corr[k] = torch.zeros(n, len(p.dims), dtype=p.action.dtype)
+                corr[k][own[k]] = xk.to(p.action.dtype)
+                fell[k] = torch.zeros(n, dtype=torch.bool)
+                fell[k][own[k]] = ~ok[start:stop]
+                start = stop
+    if group:
+        joint |= _broken_by_corrections(posed, group, cross, coupled, corr, joint)
+        rows = torch.nonzero(joint).flatten()
+        if len(rows):
+            _solve_joint(posed, group, cross, rows, corr, fell, below)
+    return [p.shield._finish(p, corr[k], fell[k]) for k, p in enumerate(posed)]
 
-                def pad(t: torch.Tensor, fill, width: int = width) -> torch.Tensor:
-                    extra = width - t.shape[1]
-                    if extra == 0:
-                        return t
-                    shape = (t.shape[0], extra, *t.shape[2:])
-                    return torch.cat([t, torch.full(shape, fill, dtype=t.dtype, device=t.device)], dim=1)
 
-                cat = lambda ts: ts[0] if len(ts) == 1 else torch.cat(ts)  # noqa: E731
-                res = solve_batch(
-                    cat([pad(p.G, 0.0) for p in group]),
-                    cat([pad(p.h, 0.0) for p in group]),
-                    cat([p.lb for p in group]),
-                    cat([p.ub for p in group]),
-                    mask=cat([pad(p.sel, False) for p in group]),
-                    fallback=cat([p.hold for p in group]),
-                )
-                start = 0
-                for p in group:
-                    stop = start + len(p.ix)
-                    out[id(p)] = res.x[start:stop], res.feasible[start:stop]
-                    start = stop
-    for p in todo:
-        x, ok = out[id(p)]
-        bad = torch.nonzero(~ok).flatten()
-        if len(bad) and p.shield.config.fallback == "recover":
-            x = x.clone()
-            x[bad] = recover(*(t.index_select(0, bad) for t in (p.G, p.h, p.lb, p.ub, p.sel, p.hold)))
-            out[id(p)] = x, ok
-    return [p.shield._finish(p, *out.get(id(p), (None, None))) for p in posed]
+def _cross_block(p: _Posed, rows: torch.Tensor, entry, dims: torch.Tensor) -> torch.Tensor:
+    """(B, K, D_j) the terms of agent i's barrier conditions (G ā ≤ h, posed by `p`) in agent j's
+    correction at rows `rows`: −sign·∂f/∂a_j of each barrier's predicate f on j's shielded dimensions
+    `dims`, where f is among the coupled columns (0 elsewhere). `entry` is `cross`'s ``(columns,
+    jacobian)``, with the look-ahead's Jacobian third where `p` has look-ahead conditions."""
+    cols, jac = entry[0], entry[1]
+    parts = [(p.shield._slots_of(p, rows), jac)]
+    if p.ahead is not None:
+        ahead = entry[2] if len(entry) > 2 else None
+        keep = 1.0 - p.shield.config.alpha
+        parts.append((p.shield._slots_of(p.ahead, rows), None if ahead is None else _Ahead(ahead, jac, keep)))
+    blocks = []
+    for (slot_col, sign, real), j in parts:
+        d = len(dims)
+        if j is None:
+            blocks.append(torch.zeros(*slot_col.shape, d, dtype=sign.dtype))
+            continue
+        place = torch.full((int(max(slot_col.max(), cols.max())) + 1,), -1, dtype=torch.long)
+        place[cols] = torch.arange(len(cols))
+        where = place[slot_col]  # (B, K): the barrier's place among `cols`, −1 if not coupled
+        got = _jac_rows(j, rows, cols).index_select(2, dims).to(sign.dtype)  # (B, C, D_j)
+        g = got.gather(1, where.clamp(min=0)[..., None].expand(-1, -1, d))
+        blocks.append(
+            torch.where(((where >= 0) & real)[..., None], -sign[..., None] * g, torch.zeros_like(g))
+        )
+    return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
+
+
+def _broken_by_corrections(posed, group, cross, coupled, corr, joint, tol: float = 1e-6) -> torch.Tensor:
+    """(N,) the rows (not yet `joint`) where the corrections the agents' own QPs found, added together,
+    break one of their coupled conditions."""
+    n = len(joint)
+    out = torch.zeros(n, dtype=torch.bool)
+    for i in group:
+        p = posed[i]
+        partners = [(j, entry) for (a, j), entry in cross.items() if a == i and corr[j] is not None]
+        if not partners:
+            continue
+        moved = torch.zeros(n, dtype=torch.bool)
+        for j, _entry in partners:
+            moved |= corr[j].abs().amax(dim=1) > 0
+        rows = torch.nonzero(moved & ~joint & coupled[i].any(dim=1)).flatten()
+        if not len(rows):
+            continue
+        G, h, _lb, _ub, sel, _hold = p.shield._rows(p, rows)
+        lhs = torch.zeros_like(h)
+        if corr[i] is not None:
+            lhs = lhs + (G @ corr[i][rows].to(G.dtype)[..., None])[..., 0]
+        for j, entry in partners:
+            g = _cross_block(p, rows, entry, posed[j].dims).to(G.dtype)
+            lhs = lhs + (g @ corr[j][rows].to(G.dtype)[..., None])[..., 0]
+        bad = (sel & (lhs > h + tol)).any(dim=1)
+        out[rows[bad]] = True
+    return out
+
+
+def _solve_joint(posed, group, cross, rows, corr, fell, below) -> None:
+    """The joint QPs of `rows` over the stacked corrections of the agents of `group` (see
+    `correct_jointly`); writes each agent's share into `corr` and `fell` (in place)."""
+    parts = [posed[i].shield._rows(posed[i], rows) for i in group]
+    dims = [len(posed[i].dims) for i in group]
+    widths = [part[0].shape[1] for part in parts]
+    dtype = parts[0][0].dtype
+    B, K, D = len(rows), sum(widths), sum(dims)
+    G = torch.zeros(B, K, D, dtype=dtype)
+    r0 = 0
+    for a, i in enumerate(group):
+        c0 = 0
+        for b, j in enumerate(group):
+            if a == b:
+                block = parts[a][0]
+            elif (i, j) in cross:
+                block = _cross_block(posed[i], rows, cross[(i, j)], posed[j].dims)
+            else:
+                block = None
+            if block is not None:
+                G[:, r0 : r0 + widths[a], c0 : c0 + dims[b]] = block.to(dtype)
+            c0 += dims[b]
+        r0 += widths[a]
+    problem = (G, *(torch.cat([part[k].to(dtype) if k != 4 else part[k] for part in parts], dim=1)
+                    for k in range(1, 6)))  # fmt: skip
+    x, ok = _solve([problem], below)
+    fallback = "recover" if any(posed[i].shield.config.fallback == "recover" for i in group) else "hold"
+    x = _recovered(problem, x, ok, fallback)
+    c0 = 0
+    for a, i in enumerate(group):
+        p = posed[i]
+        if corr[i] is None:
+            corr[i] = torch.zeros(len(p.need), dims[a], dtype=p.action.dtype)
+            fell[i] = torch.zeros(len(p.need), dtype=torch.bool)
+        corr[i][rows] = x[:, c0 : c0 + dims[a]].to(p.action.dtype)
+        fell[i][rows] = ~ok
+        c0 += dims[a]
 
 
 RECOVER_WEIGHT = 1e4

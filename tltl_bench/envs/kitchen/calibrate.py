@@ -6,9 +6,10 @@ linear-velocity action, dt the control period), per axis: robosuite's OSC is not
 further per unit action along y than along x and 34 % further along z; Baxter 7 % and 9 %). This script drives
 both robots with random piecewise-constant actions, pulled towards targets drawn over the part of the
 workspace the tasks use, and fits ``gain`` and ``damping`` per robot and axis by least squares, then
-reports the residual. Run it after changing a controller's gains (``config/*_osc_pose.json``)::
+reports the residual; and the same for the velocity at the end of the step, ``v'·dt = vel_damping·v·dt +
+vel_gain·a`` (the shield's look-ahead, `layout.Dynamics.ahead`). Run it after changing a controller's gains (``config/*_osc_pose.json``)::
 
-    .venv/bin/python -m tltl_bench.envs.kitchen.calibrate --steps 2000 --write
+    .venv/bin/python -m tltl_bench.envs.kitchen.calibrate --write
 """
 
 from __future__ import annotations
@@ -27,12 +28,21 @@ REACH = np.array([0.15, 0.2, 0.12])
 """Half-widths (m) of the box about each home that the pull targets are drawn from."""
 
 
-def fit(steps: int = 2000, hold: int = 8, seed: int = 0, retarget: int = 64) -> dict:
+HOLDS = (1, 2, 4, 8)
+"""How many steps an action is held, drawn per action: from one step (a new action every step, as the
+shield's corrections can be) to eight (steady motion)."""
+
+
+def fit(steps: int = 4000, holds: tuple[int, ...] = HOLDS, seed: int = 0, retarget: int = 64) -> dict:
     """Fit (gain, damping) per agent and axis from `steps` random steps; returns the dynamics config.
 
-    Every `hold` steps each arm gets a new random action plus a pull towards its current target, a
-    point drawn every `retarget` steps in `REACH` about its home (the target's z never below home's
-    less 12 cm, above the counter)."""
+    Each arm gets a random action plus a pull towards its current target, a point drawn every
+    `retarget` steps in `REACH` about its home (the target's z never below home's less 12 cm, above the
+    counter), held for a number of steps drawn from `holds`. Holding each action for several steps
+    alone fits the model of steady motion, which under-predicts how fast an arm turns back when the
+    action reverses from one step to the next (the shield's corrections near a barrier); a fit of
+    that kind let the shield's corrections and the arm's response fall into a two-step oscillation,
+    each correction braking harder than the last."""
     from tltl_bench.envs.kitchen.scene import KitchenScene
 
     scene = KitchenScene()
@@ -42,30 +52,37 @@ def fit(steps: int = 2000, hold: int = 8, seed: int = 0, retarget: int = 64) -> 
     rows: dict[str, list] = {a: [] for a in AGENTS}
     home = scene.home
     target = dict(home)
+    left = 0
     for t in range(steps):
         if t % retarget == 0:
             target = {a: home[a] + rng.uniform(-1, 1, 3) * REACH for a in AGENTS}
-        if t % hold == 0:
+        if left == 0:
+            left = int(rng.choice(holds))
             cmd = {}
             for a in AGENTS:
                 # random directions, pulled towards the target so the arms sweep their workspace
                 pull = np.clip((target[a] - scene.read()[f"{a}_pos"]) / 0.15, -1, 1)
                 cmd[a] = np.r_[np.clip(rng.uniform(-1, 1, 3) + 0.6 * pull, -1, 1), np.zeros(3), -1.0]
+        left -= 1
         before = scene.read()
         scene.step(scene.action_vector(cmd))
         after = scene.read()
         for a in AGENTS:
-            rows[a].append((after[f"{a}_pos"] - before[f"{a}_pos"], before[f"{a}_vel"] * dt, cmd[a][:3]))
+            rows[a].append((after[f"{a}_pos"] - before[f"{a}_pos"], before[f"{a}_vel"] * dt, cmd[a][:3],
+                            after[f"{a}_vel"] * dt))  # fmt: skip
     out = {"dt": dt, "agents": {}}
     for a in AGENTS:
         d = np.array([r[0] for r in rows[a]])  # (T, 3) displacements
         v = np.array([r[1] for r in rows[a]])  # (T, 3) velocity·dt before the step
         u = np.array([r[2] for r in rows[a]])  # (T, 3) actions
-        fits = []
+        w = np.array([r[3] for r in rows[a]])  # (T, 3) velocity·dt after the step
+        fits, vel_fits = [], []
         for k in range(3):
             x = np.stack([u[:, k], v[:, k]], 1)
             (gain, damping), *_ = np.linalg.lstsq(x, d[:, k], rcond=None)
             fits.append((gain, damping, d[:, k] - x @ np.array([gain, damping])))
+            (vel_gain, vel_damping), *_ = np.linalg.lstsq(x, w[:, k], rcond=None)
+            vel_fits.append((vel_gain, vel_damping, w[:, k] - x @ np.array([vel_gain, vel_damping])))
         # the one-step error of the whole model, as a distance (what the shield's margin must absorb)
         err = np.linalg.norm(np.stack([f[2] for f in fits], 1), axis=1)
         out["agents"][a] = {
@@ -74,15 +91,27 @@ def fit(steps: int = 2000, hold: int = 8, seed: int = 0, retarget: int = 64) -> 
             "rms_error_m": round(float(np.sqrt((err**2).mean())), 5),
             "p99_error_m": round(float(np.quantile(err, 0.99)), 5),
             "max_error_m": round(float(err.max()), 5),
+            # the velocity at the step's end, v'·dt = vel_damping·v·dt + vel_gain·a (the look-ahead's model)
+            "vel_gain": [round(float(f[0]), 6) for f in vel_fits],
+            "vel_damping": [round(float(f[1]), 4) for f in vel_fits],
+            "vel_rms_error_m": round(
+                float(np.sqrt((np.stack([f[2] for f in vel_fits], 1) ** 2).sum(1).mean())), 5
+            ),
         }
-    out["fit"] = {"steps": steps, "hold": hold, "retarget": retarget, "seed": seed, "reach_m": REACH.tolist()}
+    out["fit"] = {
+        "steps": steps,
+        "holds": list(holds),
+        "retarget": retarget,
+        "seed": seed,
+        "reach_m": REACH.tolist(),
+    }
     scene.close()
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write", action="store_true", help=f"write {OUT.name}")
     args = parser.parse_args(argv)

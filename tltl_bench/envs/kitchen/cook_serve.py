@@ -95,13 +95,24 @@ The shield's model
 ------------------
 The CBF shield predicts each agent's next state with the paper's linear end-effector model (Eq. 15):
 ``p' = p + damping·dt·v + gain·a_v`` per axis (v the end-effector velocity; ``gain``, ``damping`` fitted
-to the robosuite controllers by ``calibrate.py`` over the tasks' workspace, stored in
-``config/dynamics.json``: one-step error 1.2–1.5 mm rms, 99 % within 4.5 mm, at most 11 mm),
-``g' = clip(g + 0.25·a_g, 0, 1)``; held objects move with the gripper.
-Orientation is not predicted (the angular velocity is not shielded). Because the model is not exact,
-the shield keeps every barrier above a margin of 1 cm rather than 0 (``shield_options={"margin": ...}``
-changes it): pushed at full speed into the safe box's faces, the grill and the other robot for 200
-steps, neither robot crossed a barrier with it, and with 5 mm both did, by under 1 mm.
+to the robosuite controllers by ``calibrate.py`` over the tasks' workspace with actions held from one to
+eight steps, stored in ``config/dynamics.json``), ``g' = clip(g + 0.25·a_g, 0, 1)``; held objects move
+with the gripper. Orientation is not predicted (the angular velocity is not shielded).
+
+- **Both robots at once.** ``Apart`` reads both end effectors, so its barrier depends on both robots'
+  actions: the state is predicted under both, and that barrier is kept by one QP over both robots'
+  stacked actions (`tltl_bench.rl.shield.correct_jointly`; ``shield_options={"coupling":
+  "per-agent"}`` is the earlier rule, each robot's shield holding the other still).
+- **One step ahead.** An arm ends a step with a velocity that carries into the next (after a sharp
+  command, faster than its mean speed over the step: ``v'·dt = vel_damping·v·dt + vel_gain·a``, also
+  fitted by ``calibrate.py``). Each barrier's condition is also kept after a further step of zero action
+  (`layout.Dynamics.ahead`), so that holding still stays a feasible answer at the next step
+  (``shield_options={"lookahead": False}`` turns it off).
+- **Margins from the model's error.** The shield keeps each barrier above a margin δ per robot and
+  backend (`shield_margins`): the 99th percentile of the model's measured one-step error on the barriers
+  over expert and random motion (``config/model_error.json``, ``python -m tltl_bench.bench.model_error
+  --write``), rounded up to the millimetre, at least 5 mm. ``shield_options={"margin": ...}`` (one
+  number, or one per robot) and a method file's ``[env.shield_options]`` replace it.
 
 Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
 --------------------------------------------------------
@@ -117,7 +128,8 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         (headless: MuJoCo's EGL by default, or OSMesa with ``MUJOCO_GL=osmesa``).
     render_size ((int, int), (240, 320)): (height, width) of rendered images.
     cook_spec, serve_spec (path, None): other spec files for the agents.
-    shield_options (dict, None): extra `ShieldConfig` fields (default margin 0.01, see above).
+    shield_options (dict, None): extra `ShieldConfig` fields (default: the margins of `shield_margins`,
+        see above); a value given as a dict by robot is that robot's.
     goal_features (bool, False): append the FSPA's goal features to each observation (see "Spaces").
     batched (bool, False): return the `SpecCore` (N = 1) instead of the PettingZoo env (for
         ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). With the robosuite backend
@@ -186,6 +198,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
+import math
 from pathlib import Path
 from typing import ClassVar
 
@@ -195,8 +209,20 @@ from tltl_bench.envs.pettingzoo import SpecParallelEnv
 from tltl_bench.envs.registry import register
 
 ENV_ID = "cook_serve-v0"
-SHIELD_MARGIN = 0.01
-"""The shield keeps every barrier above 1 cm (the linear model's one-step error reaches about 5 mm)."""
+MODEL_ERROR = Path(__file__).resolve().parent / "config" / "model_error.json"
+"""The shield's model's measured one-step error (`tltl_bench.bench.model_error` writes it)."""
+MIN_MARGIN = 0.005
+"""The least margin δ of the kitchen's shield (metres), whatever its model's measured error."""
+
+
+def shield_margins(backend: str = "robosuite") -> dict[str, float]:
+    """The shield's margin δ per robot in `backend`: the 99th percentile of its model's optimistic
+    one-step barrier error (predicted less reached, the two robots predicted at once) over expert and
+    random motion, as ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error
+    --write``), rounded up to the millimetre and at least `MIN_MARGIN`. A method file's
+    ``[env.shield_options] margin`` replaces it."""
+    data = json.loads(MODEL_ERROR.read_text())["backends"][backend]
+    return {a: max(MIN_MARGIN, math.ceil(data[a]["all"]["p99_m"] * 1000 - 1e-9) / 1000) for a in data}
 
 
 @register(ENV_ID)
@@ -298,7 +324,7 @@ def make_cook_serve(
         knowledge=knowledge,
         horizon=horizon,
         alpha=alpha,
-        shield_options={"margin": SHIELD_MARGIN, **(shield_options or {})},
+        shield_options={"margin": shield_margins(backend), **(shield_options or {})},
         stages=bank,
         goal_features=goal_features,
         tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,

@@ -141,6 +141,23 @@ class Dynamics:
     gain: tuple[float, float, float]
     damping: tuple[float, float, float]
     dt: float
+    vel_gain: tuple[float, float, float] | None = None
+    vel_damping: tuple[float, float, float] | None = None
+
+    def ahead(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(gain₂, damping₂) per axis of the two-step model the shield's look-ahead uses: the position
+        after this step's action a and then a step of zero action, ``p'' = p + damping₂·dt·v + gain₂·a``.
+
+        With the velocity after the step modelled as ``v'·dt = vel_damping·v·dt + vel_gain·a`` (fitted
+        to robosuite by `calibrate.py`: after a sharp command the arm ends the step moving faster than
+        its mean speed over it), ``p'' = p' + damping·dt·v'`` gives gain₂ = gain + damping·vel_gain and
+        damping₂ = damping·(1 + vel_damping). Without them the velocity is the step's mean, v' = (p' − p)/dt
+        (the path level's rule): vel_gain = gain, vel_damping = damping."""
+        k = self.vel_gain or self.gain
+        m = self.vel_damping or self.damping
+        gain = tuple(g + d * kk for g, d, kk in zip(self.gain, self.damping, k))
+        damping = tuple(d * (1.0 + mm) for d, mm in zip(self.damping, m))
+        return gain, damping  # type: ignore[return-value]
 
     @property
     def carry_over(self) -> tuple[float, float, float]:
@@ -166,9 +183,20 @@ def _per_axis(value: float | list[float]) -> tuple[float, float, float]:
 
 
 def load_dynamics(path: Path = CONFIG / "dynamics.json") -> dict[str, Dynamics]:
-    """Each agent's fitted model, from ``config/dynamics.json`` (a scalar constant applies to all axes)."""
+    """Each agent's fitted model, from ``config/dynamics.json`` (a scalar constant applies to all axes;
+    the velocity model, ``vel_gain`` and ``vel_damping``, is optional: see `Dynamics.ahead`)."""
     data = json.loads(path.read_text())
+
+    def optional(v, key):
+        return _per_axis(v[key]) if key in v else None
+
     return {
-        a: Dynamics(_per_axis(v["gain"]), _per_axis(v["damping"]), float(data["dt"]))
+        a: Dynamics(
+            _per_axis(v["gain"]),
+            _per_axis(v["damping"]),
+            float(data["dt"]),
+            optional(v, "vel_gain"),
+            optional(v, "vel_damping"),
+        )
         for a, v in data["agents"].items()
     }

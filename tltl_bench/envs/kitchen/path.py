@@ -101,8 +101,10 @@ from tltl_bench.envs.kitchen.layout import (
 )
 from tltl_bench.envs.kitchen.predicates import (
     PredicateLibrary,
+    coupled_columns,
     is_actionable,
     jacobian,
+    joint_linearization,
     linearised,
     observation,
 )
@@ -252,7 +254,9 @@ class PathKitchenWorld(BatchedWorld):
             raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
         self.homes = {a: np.array(HOMES[a]) for a in AGENTS}
         self.library = PredicateLibrary(lay, self.homes)
-        self.dynamics = load_dynamics()
+        # The path level's velocity is each step's mean (v' = Δp/dt): its look-ahead uses that rule,
+        # not robosuite's fitted velocity model (`Dynamics.ahead`).
+        self.dynamics = {a: replace(d, vel_gain=None, vel_damping=None) for a, d in load_dynamics().items()}
         self._constants_key = None  # see `_dynamics_constants`
         self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
         self.plans = {a: self.library.plan(self.predicate_keys[a]) for a in AGENTS}
@@ -892,6 +896,19 @@ class PathKitchenWorld(BatchedWorld):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
         return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
+
+    def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
+        """The predicate columns of `agent` that depend on another robot's action (``Apart``)."""
+        cols = coupled_columns(self.plans[agent])
+        return {b: cols for b in self.agents if b != agent}
+
+    def linearize_joint(
+        self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
+    ):
+        """`linearize` at the state predicted under every robot's action, with the Jacobians by the
+        other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
+        `ahead`, two steps on, for its look-ahead)."""
+        return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""

@@ -65,6 +65,9 @@ class PredicateFamily:
         grad: optional, ``grad(library, state, agent, args_list) -> (N, len(args_list), 4)``: the exact
             derivatives by z = (Δp, g'), the agent's end-effector displacement (which what it holds
             shares) and its gripper (see `jacobian`); without it they are taken by central differences.
+        couples: the value reads the other robot's end effector, so it also depends on the other
+            robot's action (its Jacobian has columns for both; `joint_linearization`). The shield keeps
+            such a barrier with one QP over both robots' actions.
     """
 
     name: str
@@ -73,16 +76,21 @@ class PredicateFamily:
     actionable: bool
     fn: Family
     grad: Family | None = None
+    couples: bool = False
 
 
 FAMILIES: dict[str, PredicateFamily] = {}
 
 
-def family(name: str, params: tuple[str, ...] = (), domain=((),), actionable: bool = True):
+def family(
+    name: str, params: tuple[str, ...] = (), domain=((),), actionable: bool = True, couples: bool = False
+):
     """Register a predicate family (a decorator)."""
 
     def wrap(fn: Family) -> Family:
-        FAMILIES[name] = PredicateFamily(name, params, tuple(tuple(d) for d in domain), actionable, fn)
+        FAMILIES[name] = PredicateFamily(
+            name, params, tuple(tuple(d) for d in domain), actionable, fn, couples=couples
+        )
         return fn
 
     return wrap
@@ -423,10 +431,16 @@ def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torc
 
 
 def _central_differences(
-    part: PredicatePlan, base: KitchenState, agent: str, z: torch.Tensor, ix: torch.Tensor, whole: bool
+    part: PredicatePlan,
+    base: KitchenState,
+    agent: str,
+    z: torch.Tensor,
+    ix: torch.Tensor,
+    whole: bool,
+    reader: str | None = None,
 ) -> torch.Tensor:
-    """(b, P, 4) the derivatives of `part` by z at rows `ix`: the plan evaluated on 8 copies of those
-    rows with z ± `FD_STEP` along each axis."""
+    """(b, P, 4) the derivatives of `part` (evaluated for `reader`, default `agent`) by `agent`'s z at
+    rows `ix`: the plan evaluated on 8 copies of those rows with z ± `FD_STEP` along each axis."""
     b, p = ix.shape[0], len(part.keys)
     sub = base if whole else base.map(lambda x: x.index_select(0, ix))
     zb = z if whole else z.index_select(0, ix)
@@ -437,7 +451,7 @@ def _central_differences(
         rep = sub.map(lambda x: x.expand(8, *x.shape[1:]))
     else:
         rep = sub.map(lambda x: x.repeat(8, *([1] * (x.dim() - 1))))
-    moved = part(_moved(rep, agent, zs[:, :3], zs[:, 3]), agent).reshape(8, b, p)
+    moved = part(_moved(rep, agent, zs[:, :3], zs[:, 3]), reader or agent).reshape(8, b, p)
     return ((moved[:4] - moved[4:]) / (2 * FD_STEP)).permute(1, 2, 0)
 
 
@@ -457,6 +471,66 @@ def _moved(
         gripper={**base.gripper, agent: grip},
         obj_pos=objects,
     )
+
+
+def coupled_columns(plan: PredicatePlan) -> torch.Tensor:
+    """The columns of `plan` whose family couples the robots (`PredicateFamily.couples`)."""
+    flags = [FAMILIES[parse_key(k)[0]].couples for k in plan.keys]
+    return torch.tensor([i for i, f in enumerate(flags) if f], dtype=torch.long)
+
+
+def joint_linearization(
+    world, agent: str, state: KitchenState, actions: Mapping[str, torch.Tensor], ahead: bool = False,
+    joint: bool = True,
+):  # fmt: skip
+    """`agent`'s predicates at the state predicted under every robot's action, their Jacobian by its own
+    action, and by each other robot's action in the columns that couple them.
+
+    The other robots are predicted first (their linear models, `world.dynamics`), then `agent`, so the
+    values and the own Jacobian are `jacobian`'s at that joint prediction. The cross Jacobians are
+    taken by central differences in the other robot's z (its displacement, which what it holds
+    shares, and its gripper; see `jacobian`) and chained to its action; they are computed when read
+    (`LazyJacobian`: the shield reads the rows of the environments it corrects jointly, in the
+    coupled columns). With `ahead`, every robot is predicted two steps on, its action and then a step
+    of zero action (`Dynamics.ahead`: the shield's look-ahead). Without `joint`, the other robots are
+    held still (the per-agent rule) and there are no cross Jacobians.
+    Returns ``(values, jacobian, {other: cross_jacobian})``.
+    """
+
+    def constants(a):
+        d = world.dynamics[a]
+        gain, damping = d.ahead() if ahead else (d.gain, d.damping)
+        return gain, damping, d.dt, world.layout.gripper_rate
+
+    others = [b for b in world.agents if b != agent] if joint else []
+    base, slopes = state, {}
+    for b in others:
+        base = base.predict(b, actions[b].detach(), *constants(b))
+        slopes[b] = (base.origin.gain, base.origin.grip_slope.detach())
+    predicted = base.predict(agent, actions[agent].detach(), *constants(agent))
+    plan = world.plans[agent]
+    values, jac = jacobian(plan, predicted, agent)
+    n, p = predicted.num_envs, len(plan.keys)
+    cross = {}
+    for b in others:
+        a_dim = actions[b].shape[1]
+        gain, slope = slopes[b]
+
+        def compute_rows(ix, cols=None, b=b, a_dim=a_dim, gain=gain, slope=slope):
+            ix = torch.arange(n) if ix is None else ix
+            cols = torch.arange(p) if cols is None else cols
+            out = torch.zeros(len(ix), len(cols), a_dim, dtype=plan.library.dtype)
+            if len(ix) == 0 or len(cols) == 0:
+                return out
+            with torch.no_grad():
+                z = torch.cat([torch.zeros(n, 3, dtype=out.dtype), predicted.gripper[b][:, None]], dim=1)
+                jz = _central_differences(plan.subplan(cols), predicted, b, z, ix, len(ix) == n, reader=agent)
+                torch.mul(jz[..., :3], gain, out=out[..., :3])
+                torch.mul(jz[..., 3], slope.index_select(0, ix)[:, None], out=out[..., 6])
+            return out
+
+        cross[b] = LazyJacobian((n, p, a_dim), plan.library.dtype, compute_rows)
+    return values, jac, cross
 
 
 def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
@@ -641,7 +715,7 @@ def away_from_grill(lib, state, agent, args):
     return (lib.grill_scale * (torch.linalg.vector_norm(e, dim=1) - 1.0))[:, None]
 
 
-@family("Apart")
+@family("Apart", couples=True)
 def apart(lib, state, agent, args):
     d = state.eef_pos[agent] - state.eef_pos[_other(agent)]
     return (torch.linalg.vector_norm(d, dim=1) - lib.layout.apart_margin)[:, None]

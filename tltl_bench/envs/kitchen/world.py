@@ -34,8 +34,10 @@ from tltl_bench.envs.kitchen.layout import (
 )
 from tltl_bench.envs.kitchen.predicates import (
     PredicateLibrary,
+    coupled_columns,
     is_actionable,
     jacobian,
+    joint_linearization,
     linearised,
     observation,
 )
@@ -353,6 +355,19 @@ class KitchenWorld(BatchedWorld):
         """What `tltl_bench.rl.shield.linearize` computes for this world, without its per-predicate loop:
         (N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
         return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
+
+    def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
+        """The predicate columns of `agent` that depend on another robot's action (``Apart``)."""
+        cols = coupled_columns(self.plans[agent])
+        return {b: cols for b in self.agents if b != agent}
+
+    def linearize_joint(
+        self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
+    ):
+        """`linearize` at the state predicted under every robot's action, with the Jacobians by the
+        other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
+        `ahead`, two steps on, for its look-ahead)."""
+        return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
