@@ -90,8 +90,12 @@ def test_the_stress_trace_replays_an_episode_of_the_scenario():
     lines = [line for line in out.splitlines() if line[:4].strip().isdigit()]
     assert [int(line.split()[0]) for line in lines] == list(range(30, 40))
     # pressed together, the lowest barrier of a path robot is Apart, held at the margin
+    from tltl_bench.envs.kitchen.cook_serve import shield_margins
+
+    delta = shield_margins("path")["jaco"] * 1000
     apart = [float(line.split("Apart ")[1].split()[0].rstrip(",")) for line in lines if "Apart" in line]
-    assert apart and all(5.0 < v < 20.0 for v in apart), apart
+    assert apart and all(delta - 0.05 <= v < 20.0 for v in apart), (delta, apart)
+    assert min(apart) < delta + 1.0  # held at the margin, not short of it
 
 
 def test_the_safety_command_runs_the_scenarios_asked_for(tmp_path, capsys):
