@@ -724,3 +724,47 @@ def test_catch_up_takes_the_edge_the_world_has_offered_for_k_steps(k):
             core.runtimes["jaco"].compiled.steps_to_acceptance()[core.q["jaco"][0]]
             < (core.runtimes["jaco"].compiled.steps_to_acceptance()[q0])
         )
+
+
+def test_the_shield_keeps_hold_where_letting_go_would_break_a_barrier():
+    """The linear model carries a held plate with the hand: letting go of it is the world's rule. In q0
+    Baxter may not reach the red plate; held from 3.7 cm below its grasp point (within the grasp
+    radius, outside the barrier's) and lifted, the plate would fall to rest with its grasp point at
+    the hand. The core keeps hold there; the world alone lets go into `Reached(red)`."""
+    core = path_core(1, randomize=False, stages=None)
+    core.reset(seed=0)
+    w = core.world
+    d = w.dynamics["baxter"]
+
+    def go(target, grip, steps=40):  # the world alone, as in the test above
+        for _ in range(steps):
+            st = w.get_state()
+            carry = torch.tensor(d.carry_over) * st.eef_vel["baxter"]
+            v = ((0.7 * (target - st.eef_pos["baxter"]) - carry) / torch.tensor(d.gain)).clamp(-1, 1)
+            act = torch.cat([v, torch.zeros(1, 3), torch.full((1, 1), grip)], dim=1)
+            w.step({"baxter": act, "jaco": torch.zeros(1, 7)})
+
+    grasp = w.get_state().obj("red")[0] + w.library.red_rim
+    below = grasp + torch.tensor([-0.02, 0.0, -0.031])
+    go(below + torch.tensor([-0.06, 0.0, 0.0]), -1)
+    go(below, -1)
+    go(below, 1, steps=8)
+    assert int(w.get_state().held["baxter"][0]) == OBJECTS.index("red")
+    go(below + up(0.03), 1)  # lifted 3 cm: let go, the grasp point would fall 3 cm towards the hand
+    reached = w.library.plan(["Reached(red)"])
+    assert float(reached(w.get_state(), "baxter")[0, 0]) < -0.005  # outside the barrier's margin
+    snapshot = w.snapshot()
+    let_go = torch.tensor([[0.0] * 6 + [-1.0]])
+    kept = []
+    for _ in range(6):  # the gripper would pass ½ on the third step
+        _, _, term, _, info = core.step({"baxter": let_go, "jaco": torch.zeros(1, 7)})
+        assert int(w.get_state().held["baxter"][0]) == OBJECTS.index("red")  # held fast
+        assert not bool(term["baxter"][0]) and float(info["baxter"].cbf_min[0]) > 0
+        kept.append(bool(info["baxter"].shield_intervened[0]))
+    assert kept[2:] == [True] * 4  # from the step it would let go
+    assert float(w.get_state().gripper["baxter"][0]) == 0.5
+    w.restore(torch.ones(1, dtype=torch.bool), snapshot)
+    for _ in range(3):
+        w.step({"baxter": let_go, "jaco": torch.zeros(1, 7)})  # the world alone lets go
+    assert int(w.get_state().held["baxter"][0]) == -1
+    assert float(reached(w.get_state(), "baxter")[0, 0]) > 0

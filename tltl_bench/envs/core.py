@@ -105,6 +105,11 @@ class BatchedWorld:
     # Optional: `linearize(agent, state, action) -> (values (N, P), jacobian (N, P, A))` at the state
     # predicted under `action`; without it the core differentiates `predicates ∘ predict` by autograd.
     #
+    # Optional, for the shield's discrete part: `release_guard(agent, state, action) -> (rows, released,
+    # kept, keep) | None`: where `action` lets go of a held object, those rows (M,), the state predicted
+    # there with the object at rest and with it kept in hand, and the action that keeps it (M, A). The
+    # core keeps hold where letting go would break a barrier the kept state does not (`Core.step`).
+    #
     # Optional, for starts in the middle of a task from a `tltl_bench.envs.stages.StageBank`:
     # `snapshot() -> dict[str, Tensor]` (the whole state, leading dimension N) and
     # `restore(mask, rows)` (set the environments in `mask`, in order, to those rows).
@@ -581,6 +586,7 @@ class SpecCore:
             low = torch.as_tensor(self.world.action_low[a], dtype=act.dtype)
             high = torch.as_tensor(self.world.action_high[a], dtype=act.dtype)
             executed[a] = torch.clamp(act, low, high)
+        kept = self._keep_hold(state, executed) if self.shield_on else {}
         self.world.step(executed)
         new_state = self.world.get_state()
         self.t = self.t + 1
@@ -599,7 +605,8 @@ class SpecCore:
                 cbf_values=lambda res=res: res.cbf_values,
                 cbf_min=res.cbf_min,
                 shield_correction=sh.correction_norm if sh is not None else torch.zeros(n),
-                shield_intervened=sh.intervened if sh is not None else torch.zeros(n, dtype=torch.bool),
+                shield_intervened=(sh.intervened if sh is not None else torch.zeros(n, dtype=torch.bool))
+                | kept.get(a, False),
                 shield_fallback=sh.fallback if sh is not None else torch.zeros(n, dtype=torch.bool),
                 accepted=res.accepted,
                 violated=res.violated,
@@ -615,6 +622,31 @@ class SpecCore:
             truncated[a] = (self.t >= self.horizon) & ~terminated[a]
             obs[a] = self.observe(a)
         return obs, rewards, terminated, truncated, infos
+
+    def _keep_hold(self, state: object, executed: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The shield's discrete part: a gripper that would let go of what it holds keeps hold where the
+        object at rest would break one of the agent's barriers (below the margin δ, and lower than
+        with the object kept), as the world predicts it (`BatchedWorld.release_guard`; the linear
+        model carries held objects with the hand and cannot see a release). `executed` is changed in
+        those rows; returns, per agent, (N,) where it was."""
+        guard = getattr(self.world, "release_guard", None)
+        out = {}
+        for a in self.agents if guard is not None else ():
+            found = guard(a, state, executed[a])
+            if found is None:
+                continue
+            rows, released, kept, keep = found
+            shield = self.runtimes[a].shield
+            q = self.q[a].index_select(0, rows)
+            now = self.predicates(a, self.world.state_rows(state, rows))
+            h_go, _ = shield.barrier_values(q, self.predicates(a, released), now)
+            h_keep, _ = shield.barrier_values(q, self.predicates(a, kept), now)
+            bad = (h_go < h_keep.clamp(max=shield.config.margin)).any(dim=1)  # NaN: no barrier there
+            if bool(bad.any()):
+                rows, keep = rows[bad], keep[bad].to(executed[a].dtype)
+                executed[a] = executed[a].index_copy(0, rows, keep)
+                out[a] = torch.zeros(self.num_envs, dtype=torch.bool).index_fill(0, rows, True)
+        return out
 
     def _catch_up(self, agent: str, q_t: torch.Tensor, values_next, res):
         """`catch_up`: count the steps the agent's automaton stays while the world's values would take

@@ -113,6 +113,13 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
   over expert and random motion (``config/model_error.json``, ``python -m tltl_bench.bench.model_error
   --write``), rounded up to the millimetre, at least 5 mm. ``shield_options={"margin": ...}`` (one
   number, or one per robot) and a method file's ``[env.shield_options]`` replace it.
+- **Letting go.** The model carries a held object with the hand; where it is let go, it falls. At the
+  path level the world predicts where it comes to rest (`PathKitchenWorld.release_guard`), and a
+  gripper that would let go where the object at rest breaks a barrier keeps hold instead (a Baxter
+  that holds the red plate below its grasp point before the hot dog is ready, and drops it, would
+  otherwise end with the grasp point at its hand: ``Reached(red)``). The robosuite backend predicts
+  no release: there the 15 mm margin keeps Baxter's hand 4.5 cm from the plate's grasp point before
+  the hot dog is ready, the grasp radius, so it cannot take hold of the plate then.
 
 Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
 --------------------------------------------------------

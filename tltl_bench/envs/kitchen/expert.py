@@ -39,12 +39,15 @@ q (``core.q[agent]``) and the predicate values of the current world state, and
      Reached(o) ∧ GripperClosed``, ``Released(o, p) = On(o, p) ∧ GripperOpen``) the gripper acts only
      once the motion literal holds by `GRIP_MARGIN` (1.2 cm), or holds and the end effector has
      stopped; otherwise each stage of the trajectory would hold by a hair when the automaton moves on;
-   * *hold*: a clause with no motion literal (waiting for ``Cooked``, ``SwitchOn``) keeps the last
-     motion goal (a zero action once there), so the previous stage keeps its margin;
+   * *hold*: a clause with no motion literal (waiting for ``Cooked``, ``SwitchOn``, or Baxter for the
+     hot dog) keeps the last motion goal, or the post the agent started the episode at (a zero action
+     once there), so the previous stage keeps its margin and a waiting robot that was moved aside
+     goes back to its post;
    * *make way*: an agent with no motion literal that is within `YIELD` (5 cm) of the ``Apart``
-     margin of the other robot backs away from it. The shield only stops a robot short of the other
-     (it never moves the other one), so without this Jaco could not reach a bun at the far end of its
-     range while Baxter waits at home.
+     margin of the other robot backs away from it, and returns to its goal once the other has gone.
+     The shield shares the correction that keeps ``Apart`` between the two robots' actions; without
+     this, a robot that holds still would leave its share to the other, and Jaco could not reach a bun
+     at the far end of its range while Baxter waits at home.
 
 The expert reads only `KitchenState` (through ``core.world.get_state()``), the predicate library and
 the compiled automaton, so it works on any backend of this world with N ≥ 1 environments.
@@ -230,8 +233,9 @@ class KitchenExpert:
         moving = (motion >= 0) & (value < GRIP_MARGIN) & ~((value > 0) & stopped)
         grip = torch.where(moving, torch.zeros_like(grip), grip)
         p = state.eef_pos[agent]
-        fresh = self.core.t == 0  # a new episode: forget the last goal
-        self._has_goal[agent] = self._has_goal[agent] & ~fresh
+        fresh = self.core.t == 0  # a new episode: the last goal is the post it starts at
+        self._goal[agent] = torch.where(fresh[:, None], p, self._goal[agent])
+        self._has_goal[agent] = self._has_goal[agent] | fresh
         # Without a motion literal (waiting, gripping, releasing) hold the last goal (zero once there).
         goal = torch.where(self._has_goal[agent][:, None], self._goal[agent], p)
         for m, key in enumerate(plan["motions"]):
@@ -256,7 +260,6 @@ class KitchenExpert:
             idle = (motion < 0)[:, None] & (push > 0)
             away = d / dist * push
             action[:, :3] = torch.where(idle, away, action[:, :3])
-            self._has_goal[agent] = self._has_goal[agent] & ~idle[:, 0]
         if self.noise > 0:
             eps = torch.randn(n, 3, generator=self.generator) * self.noise
             action[:, :3] = (action[:, :3] + eps).clamp(-1.0, 1.0)

@@ -910,6 +910,35 @@ class PathKitchenWorld(BatchedWorld):
         `ahead`, two steps on, for its look-ahead)."""
         return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
 
+    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor):
+        """What letting go would do, for the shield (`BatchedWorld.release_guard`).
+
+        The shield's linear model carries a held object with the hand and cannot see it let go: where
+        `action` opens `agent`'s gripper through ½ with something in hand, this returns ``(rows,
+        released, kept, keep)``: those environments, the state `predict` gives there once the object
+        (and what its plate carries) has come to rest as `step` puts it, the state it gives with the
+        gripper held instead, and that action (the gripper command 0, the rest unchanged). None where
+        nothing is let go. `state` must be the current one (the rest pose is this step's)."""
+        if state is not self._state:
+            raise ValueError("release_guard reads the world's current state")
+        lay = self.layout
+        act = torch.as_tensor(action, dtype=torch.float32).clamp(-1.0, 1.0)
+        g0 = state.gripper[agent]
+        g1 = (g0 + lay.gripper_rate * act[:, 6]).clamp(0.0, 1.0)
+        rows = torch.nonzero((g0 >= 0.5) & (g1 < 0.5) & state.attached[agent].any(dim=1)).flatten()
+        if not len(rows):
+            return None
+        attached = dict(state.attached)
+        obj_pos = self._settle(state.obj_pos, attached, agent, rows)
+        attached[agent] = attached[agent].index_fill(0, rows, 0.0)
+        held = {**state.held, agent: state.held[agent].index_fill(0, rows, -1)}
+        let_go = replace(state, obj_pos=obj_pos, attached=attached, held=held).rows(rows)
+        act = act.index_select(0, rows)
+        keep = act.clone()
+        keep[:, 6] = 0.0
+        released = self.predict(agent, let_go, act)
+        return rows, released, self.predict(agent, state.rows(rows), keep), keep
+
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
         return observation(self.library, self._state, agent)
