@@ -144,3 +144,52 @@ def test_a_run_recorded_twice_is_refused(tmp_path):
         write_json_atomic(tmp_path / d / "r" / "record.json", record("ppo-fspa", 0, 10))
     with pytest.raises(ValueError, match="two records of nav2d / ppo-fspa / seed 0"):
         write_leaderboard([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+
+
+def _check(run, traps: int, code: dict) -> dict:
+    agent = {"steps": 800, "traps": traps, "cbf_min": 0.012 if not traps else -0.002, "intervention_rate": 0.1,
+             "mean_correction": 0.5, "infeasible_rate": 0.0, "infeasible": 0, "episodes": 1,
+             "episodes_below_zero": int(traps > 0), "episode_cbf_min": [0.012]}  # fmt: skip
+    return {"scenario": "policy", "backend": "default", "episodes": 1, "num_envs": 1, "steps": 800,
+            "agents": {"robot": agent}, "commit": "abc", "code": code, "run": str(run)}  # fmt: skip
+
+
+def test_the_shields_check_of_each_seed_comes_from_the_safety_file(tmp_path):
+    from tltl_bench.bench.leaderboard import add_shield_checks, safety_entries
+    from tltl_bench.bench.records import fingerprint
+
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    for seed in (0, 1):
+        write_json_atomic(
+            runs / "ppo-fspa-cbf-kb" / f"seed{seed}" / "record.json", record("ppo-fspa-cbf-kb", seed, 28)
+        )
+    code = {k: v for k, v in fingerprint("").items() if k != "method"}
+    other = {**code, "package": "0" * 16}
+    safety = {
+        "expert/default": {**_check(None, 0, code), "scenario": "expert", "run": None},
+        "policy/default/seed0": _check(runs / "ppo-fspa-cbf-kb" / "seed0", 0, code),
+        "policy/default/seed1": _check(runs / "ppo-fspa-cbf-kb" / "seed1", 1, other),  # made by other code
+    }
+    write_json_atomic(out / "safety.json", safety)
+    (row,) = write_leaderboard(runs, out)
+    assert (row["shield_check_seeds"], row["shield_check_steps"], row["shield_check_traps"]) == (2, 1600, 1)
+    assert row["shield_check_least_barrier"] == -0.002
+    md = (out / "leaderboard.md").read_text()
+    assert "2 seeds: 1 traps in 1,600 steps, least -2.0 mm" in md
+    assert (
+        "| expert | default | robot |" in md and "`policy/default/seed1`" in md
+    )  # marked as made by other code
+    current, stale = safety_entries(out / "safety.json", strict=True)  # the stale entry is left out
+    assert set(current) == {"expert/default", "policy/default/seed0"} and set(stale) == {
+        "policy/default/seed1"
+    }
+    records = load_records(runs)
+    (row,) = rows_from_records(records)
+    add_shield_checks([row], records, current)
+    assert (row["shield_check_seeds"], row["shield_check_traps"], row["shield_check_least_barrier"]) == (
+        1,
+        0,
+        0.012,
+    )
+    with open(out / "leaderboard.csv") as f:
+        assert next(csv.reader(f)) == COLUMNS

@@ -19,6 +19,14 @@ reward over the last tenth of the training iterations; empty for methods that co
 over seeds with stratified bootstrap intervals (``aggregate.csv``), performance profiles
 (``profile_<task>.png``) and an export for marl-eval (``marl_eval.json``).
 
+The shield's own check (``tltl-bench safety``, `tltl_bench.bench.safety`), read from the safety file
+beside the leaderboard (``safety.json`` in its directory): a row whose seeds' runs were checked with the
+policy scenario on the row's backend gets ``shield_check_seeds``, ``shield_check_steps``,
+``shield_check_traps`` (trap transitions over the shielded steps), ``shield_check_least_barrier``
+(metres) and ``shield_check_qp_infeasible`` (the share of steps whose QP had no solution). The
+markdown adds the file's whole table (every scenario, the expert, stress and random ones included);
+entries made by other code than the checkout's are marked, and with ``strict`` left out.
+
 ``stale`` counts the seeds of a row whose record was made, in part, by other code than the checkout's
 (`tltl_bench.bench.records.stale_parts`); the markdown marks those rows. With ``strict`` such records are
 left out, and the markdown lists them with the reason.
@@ -40,7 +48,11 @@ COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "c
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
            "shield_interventions", "progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
            "stage_median", "stages", "violations_per_trial", "intervention_rate", "qp_fallback_rate",
-           "robustness_median", "train_return", "train_fps", "stale", "commit", "machine"]  # fmt: skip
+           "robustness_median", "train_return", "train_fps", "shield_check_seeds", "shield_check_steps",
+           "shield_check_traps", "shield_check_least_barrier", "shield_check_qp_infeasible", "stale", "commit",
+           "machine"]  # fmt: skip
+SHIELD_CHECK = ["shield_check_seeds", "shield_check_steps", "shield_check_traps", "shield_check_least_barrier",
+                "shield_check_qp_infeasible"]  # fmt: skip
 AGGREGATE_COLUMNS = ["task", "method", "runs", "evaluations", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
                      "mean_high"]  # fmt: skip
 
@@ -137,6 +149,55 @@ def rows_from_records(records: list[dict]) -> list[dict]:
     return rows
 
 
+def safety_entries(path: str | Path, strict: bool = False) -> tuple[dict, dict]:
+    """The safety file's entries (``tltl-bench safety``) as ``(current, stale)``: by key, those made by
+    this checkout's code, and those made by other code with the reason (left out of `current` with
+    `strict`, else in both). A missing file gives two empty dicts."""
+    from tltl_bench.bench.records import read_json
+
+    path = Path(path)
+    if not path.is_file():
+        return {}, {}
+    code = {k: v for k, v in fingerprint("").items() if k != "method"}
+    current, stale = {}, {}
+    for key, entry in read_json(path).items():
+        if entry.get("code") != code:
+            stale[key] = f"made at {entry.get('commit')} by other code than this checkout's"
+            if strict:
+                continue
+        current[key] = entry
+    return current, stale
+
+
+def add_shield_checks(rows: list[dict], records: list[dict], entries: dict) -> None:
+    """Fill each row's ``shield_check_*`` columns from the policy scenario's `entries` (the safety file's)
+    of its seeds' runs on the row's backend ("" where no seed of the row was checked)."""
+    by_run: dict[tuple[str, str], dict] = {}
+    for entry in entries.values():
+        if entry.get("scenario") == "policy" and entry.get("run"):
+            by_run[(str(Path(entry["run"]).resolve()), entry["backend"])] = entry
+    for row in rows:
+        found = []
+        for rec in records:
+            if (rec["task"], rec["method"]) != (row["task"], row["method"]) or not rec.get("_path"):
+                continue
+            entry = by_run.get((str(Path(rec["_path"]).resolve().parent), row["eval"]))
+            if entry and row["agent"] in entry["agents"]:
+                found.append(entry["agents"][row["agent"]])
+        row.update(dict.fromkeys(SHIELD_CHECK, ""))
+        if not found:
+            continue
+        steps = sum(a["steps"] for a in found)
+        lows = [a["cbf_min"] for a in found if a.get("cbf_min") is not None]
+        row.update({
+            "shield_check_seeds": len(found),
+            "shield_check_steps": steps,
+            "shield_check_traps": sum(a["traps"] for a in found),
+            "shield_check_least_barrier": round(min(lows), 5) if lows else "",
+            "shield_check_qp_infeasible": round(sum(a["infeasible"] for a in found) / steps, 6) if steps else "",
+        })  # fmt: skip
+
+
 def mark_stale(records: list[dict]) -> list[dict]:
     """Set ``_stale`` on each record: why it was made, in part, by other code than the checkout's, or
     None (`tltl_bench.bench.records.stale_reason`)."""
@@ -175,10 +236,11 @@ def _safety(items: list[tuple[dict, dict]], agent: str) -> dict:
 
 
 def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | None = None,
-                      strict: bool = False) -> list[dict]:  # fmt: skip
+                      strict: bool = False, safety: str | Path | None = None) -> list[dict]:  # fmt: skip
     """Write `leaderboard.csv`, `leaderboard.md` and the figures under `out` from the records in `runs`
-    (a directory, or a list of them: one table from all). With `strict` the records made by other code
-    than the checkout's are left out (`mark_stale`), and the markdown lists them."""
+    (a directory, or a list of them: one table from all), with the shield's check from the safety file
+    `safety` (default: ``safety.json`` in `out`, if there). With `strict` the records and safety entries
+    made by other code than the checkout's are left out (`mark_stale`), and the markdown lists them."""
     dirs = runs if isinstance(runs, (list, tuple)) else [runs]
     records = mark_stale([rec for d in dirs for rec in load_records(d)])
     seen: dict[tuple, str] = {}
@@ -192,6 +254,8 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
     records = [rec for rec in records if not (strict and rec["_stale"])]
     rows = rows_from_records(records)
     out = Path(out)
+    checks, stale_checks = safety_entries(out / "safety.json" if safety is None else safety, strict)
+    add_shield_checks(rows, records, checks)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "leaderboard.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
@@ -205,7 +269,9 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
         writer.writeheader()
         writer.writerows(aggregate)
     (out / "marl_eval.json").write_text(json.dumps(marl_eval(records), separators=(",", ":")) + "\n")
-    (out / "leaderboard.md").write_text(markdown(rows, records, command, left_out, aggregate))
+    (out / "leaderboard.md").write_text(
+        markdown(rows, records, command, left_out, aggregate, checks, stale_checks, strict)
+    )
     if records:
         from tltl_bench.bench.figures import (
             cbf_over_training,
@@ -236,7 +302,8 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
 
 
 def markdown(rows: list[dict], records: list[dict], command: str | None = None,
-             left_out: list[dict] | None = None, aggregate: list[dict] | None = None) -> str:  # fmt: skip
+             left_out: list[dict] | None = None, aggregate: list[dict] | None = None,
+             checks: dict | None = None, stale_checks: dict | None = None, strict: bool = False) -> str:  # fmt: skip
     lines = ["# Leaderboard", ""]
     dropped = [f"- `{r.get('_path', r['task'] + '/' + r['method'])}`: {r['_stale']}" for r in left_out or []]
     if dropped:
@@ -273,16 +340,50 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None,
         "acted; the median trajectory robustness; the training's mean episode return (its last tenth of "
         "iterations) and frames per second of its wall time (probes and checkpoints included).",
         "",
+        "The shield's check: the run's policy with the shield on, checked by `tltl-bench safety --scenario "
+        "policy --run RUN` (seeds checked, trap transitions over its shielded steps, least barrier); empty "
+        "where no seed was checked.",
+        "",
         "| task | eval | agent | method | violations / trial | interventions / step | QP fallbacks / step "
-        "| median robustness | training return | training frames/s |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| median robustness | training return | training frames/s | shield check |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
+        check = ""
+        if r.get("shield_check_seeds", "") != "":
+            low = r["shield_check_least_barrier"]
+            check = (f"{r['shield_check_seeds']} seeds: {r['shield_check_traps']} traps in "
+                     f"{r['shield_check_steps']:,} steps" + (f", least {low * 1000:.1f} mm" if low != "" else ""))  # fmt: skip
         lines.append(
             f"| {r['task']} | {r['eval']} | {r['agent']} | {r['method']} | {r['violations_per_trial']} | "
             f"{r['intervention_rate']} | {r['qp_fallback_rate']} | {r['robustness_median']} | "
-            f"{r['train_return']} | {r['train_fps']} |"
+            f"{r['train_return']} | {r['train_fps']} | {check} |"
         )
+    if checks or stale_checks:
+        from tltl_bench.bench.safety import format_table
+
+        shown = {k: v for k, v in (checks or {}).items()}
+        lines += [
+            "",
+            "The shield's safety figures (`safety.json`, `tltl-bench safety`): shielded episodes of the "
+            "scripted expert with action noise, of the two robots driven at each other (stress), of "
+            "random actions and of saved policies; trap transitions, the least barrier, the share of "
+            "steps the shield changed the action, the mean correction and the share of steps whose QP "
+            "had no solution.",
+            "",
+        ]
+        if shown:
+            table = format_table(shown).splitlines()
+            marks = [k for k in shown if k in (stale_checks or {})]
+            lines += table
+            if marks:
+                lines += [
+                    "",
+                    "Made by other code than this checkout's: " + ", ".join(f"`{k}`" for k in marks) + ".",
+                ]
+        if strict and stale_checks:
+            lines += ["", f"Left out, made by other code than this checkout's ({len(stale_checks)}):", "",
+                      *[f"- `{k}`: {why}" for k, why in stale_checks.items()]]  # fmt: skip
     if aggregate:
         lines += [
             "",
