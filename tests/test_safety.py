@@ -166,3 +166,40 @@ def test_the_kitchens_margins_come_from_its_models_measured_error():
         core = make("cook_serve-v0", backend="path", num_envs=2) if backend == "path" else None
         if core is not None:
             assert {a: core.runtimes[a].shield.config.margin for a in core.agents} == margins
+
+
+def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tmp_path):
+    """The policy scenario makes the kitchen with the options of the run's evaluation on that backend
+    (a policy that reads goal features gets them), less those the scenario sets itself."""
+    record = {
+        "config": {
+            "env_options": {"backend": "path", "horizon": 200, "goal_features": True, "tighten": 0.015}
+        },
+        "evaluation": [
+            {
+                "label": "robosuite",
+                "options": {
+                    "backend": "robosuite",
+                    "goal_features": True,
+                    "tighten": 0.015,
+                    "catch_up": 10,
+                    "shield": True,
+                },
+            },
+        ],
+    }
+    options = safety.run_options(record, ["robosuite", "path"])
+    assert options["robosuite"] == {"goal_features": True, "tighten": 0.015, "catch_up": 10}
+    assert options["path"] == {"goal_features": True, "tighten": 0.015}  # the training's, on the path
+    core = make("cook_serve-v0", backend="path", batched=True, goal_features=True)
+    want = {a: core.obs_dim(a) for a in core.agents}
+    seen = {}
+
+    def policy(agent, obs):
+        seen[agent] = obs.shape[1]
+        return torch.zeros(obs.shape[0], 7)
+
+    plan = [("policy", "path", 1, 1, 3)]
+    data = safety.run_plan(plan, tmp_path / "safety.json", command="test", policy=policy, run="runs/x",
+                           env_options=options, echo=lambda _: None)  # fmt: skip
+    assert seen == want and data["policy/path/runs/x"]["options"] == options["path"]

@@ -428,7 +428,7 @@ def cmd_safety(args) -> int:
             for b in args.backend or ["robosuite"]
         ]
     plan = [(s, b, args.episodes or e, args.num_envs or n, args.steps or t) for s, b, e, n, t in base]
-    policy = None
+    policy, options = None, None
     if args.run:
         from tltl_bench.algos.config import load_policy
         from tltl_bench.bench.records import read_json
@@ -436,8 +436,9 @@ def cmd_safety(args) -> int:
         record = read_json(Path(args.run) / "record.json")
         policy = load_policy(Path(args.run) / "checkpoint.pt", record["config"]["algorithm"],
                              record["config"]["hyperparameters"]).act  # fmt: skip
+        options = safety.run_options(record, {entry[1] for entry in plan})  # the policy's observation
     data = safety.run_plan(plan, args.out, command="tltl-bench " + " ".join(args.argv), noise=args.noise,
-                           seed=args.seed, policy=policy, run=args.run)  # fmt: skip
+                           seed=args.seed, policy=policy, run=args.run, env_options=options)  # fmt: skip
     print(f"\n{safety.format_table(data)}\n\nwrote {args.out}")
     return 0
 

@@ -220,6 +220,24 @@ def _random_run(core, tallies, episodes, generator, seed, progress) -> None:
                 progress(ended - 1, {a: t.cbf_min for a, t in tallies.items()})
 
 
+RUN_OPTION_DROP = ("backend", "shield", "horizon", "num_envs", "batched")
+"""Options of a run's evaluation that the safety scenario sets itself."""
+
+
+def run_options(record: dict, backends) -> dict[str, dict]:
+    """By backend, the environment options a saved run's policy was evaluated with there (its record's
+    evaluation entries: the observation it reads, ``goal_features``, the automata's ``tighten`` and
+    ``catch_up``, ``hold_orientation``, the knowledge base), less those the scenario sets itself
+    (`RUN_OPTION_DROP`); the training options, on the path backend, where no evaluation has them."""
+    out = {}
+    for backend in backends:
+        found = [e.get("options", {}) for e in record.get("evaluation", [])
+                 if e.get("options", {}).get("backend", "robosuite") == backend]  # fmt: skip
+        options = found[0] if found else record.get("config", {}).get("env_options", {})
+        out[backend] = {k: v for k, v in options.items() if k not in RUN_OPTION_DROP}
+    return out
+
+
 def entry_key(scenario: str, backend: str, run: str | None = None) -> str:
     return f"{scenario}/{backend}" + (f"/{Path(run).as_posix()}" if run else "")
 
@@ -275,10 +293,12 @@ def run_plan(
     seed: int = 40_000,
     policy=None,
     run=None,
+    env_options: dict[str, dict] | None = None,
     echo: Callable[[str], None] = print,
 ) -> dict:
     """Measure each (scenario, backend, episodes, num_envs, steps) of `plan` into the safety file `out`,
-    skipping an entry the file holds for the same code and size; returns the file's data."""
+    skipping an entry the file holds for the same code and size; returns the file's data. `env_options`
+    (by backend) go to `make`: a saved policy's environment options (`run_options`)."""
     from tltl_bench.bench.records import commit, fingerprint, read_json, versions
 
     path = Path(out)
@@ -300,10 +320,11 @@ def run_plan(
             )
             echo(f"  {key}: {min(k + 1, episodes)}/{episodes} episodes; least barrier {text}")
 
+        options = dict((env_options or {}).get(backend, {}))
         entry = measure(scenario, backend=backend, episodes=episodes, num_envs=num_envs, steps=steps,
-                        noise=noise, seed=seed, policy=policy, progress=progress)  # fmt: skip
+                        noise=noise, seed=seed, policy=policy, progress=progress, **options)  # fmt: skip
         entry.update({"command": command, "commit": made_at, "code": code, "versions": versions(),
-                      "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "run": run})  # fmt: skip
+                      "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "run": run, "options": options})  # fmt: skip
         write_entry(path, key, entry)
         echo(format_table({key: entry}))
     return read_json(path) if path.is_file() else {}
