@@ -479,19 +479,25 @@ def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():
     assert core.world_values("jaco")[0, core.world.predicate_keys["jaco"].index("On(sausage, bun)")] > 0
 
 
+def _baxter_to(w, target, grip: float, steps: int) -> None:
+    """Step the path world alone for `steps` steps, Baxter's hand driven to `target` (a dead-beat law for the
+    linear model) with its gripper commanded to `grip`, Jaco holding still."""
+    d = w.dynamics["baxter"]
+    for _ in range(steps):
+        st = w.get_state()
+        carry = torch.tensor(d.carry_over) * st.eef_vel["baxter"]
+        v = ((0.7 * (target - st.eef_pos["baxter"]) - carry) / torch.tensor(d.gain)).clamp(-1, 1)
+        act = torch.cat([v, torch.zeros(1, 3), torch.full((1, 1), grip)], dim=1)
+        w.step({"baxter": act, "jaco": torch.zeros(1, 7)})
+
+
 def test_a_held_plate_does_not_slide_on_the_counter_until_it_is_lifted():
     core = path_core(1, randomize=False, stages=None)
     core.reset(seed=0)
     w = core.world
-    d = w.dynamics["baxter"]
 
     def go(target, grip, steps=40):  # the world alone: Baxter may not touch the plate in its task yet
-        for _ in range(steps):
-            st = w.get_state()
-            carry = torch.tensor(d.carry_over) * st.eef_vel["baxter"]
-            v = ((0.7 * (target - st.eef_pos["baxter"]) - carry) / torch.tensor(d.gain)).clamp(-1, 1)
-            act = torch.cat([v, torch.zeros(1, 3), torch.full((1, 1), grip)], dim=1)
-            w.step({"baxter": act, "jaco": torch.zeros(1, 7)})
+        _baxter_to(w, target, grip, steps)
 
     rim = w.get_state().obj("red")[0] + w.library.red_rim
     go(rim + up(0.05), -1)
@@ -734,15 +740,9 @@ def test_the_shield_keeps_hold_where_letting_go_would_break_a_barrier():
     core = path_core(1, randomize=False, stages=None)
     core.reset(seed=0)
     w = core.world
-    d = w.dynamics["baxter"]
 
     def go(target, grip, steps=40):  # the world alone, as in the test above
-        for _ in range(steps):
-            st = w.get_state()
-            carry = torch.tensor(d.carry_over) * st.eef_vel["baxter"]
-            v = ((0.7 * (target - st.eef_pos["baxter"]) - carry) / torch.tensor(d.gain)).clamp(-1, 1)
-            act = torch.cat([v, torch.zeros(1, 3), torch.full((1, 1), grip)], dim=1)
-            w.step({"baxter": act, "jaco": torch.zeros(1, 7)})
+        _baxter_to(w, target, grip, steps)
 
     grasp = w.get_state().obj("red")[0] + w.library.red_rim
     below = grasp + torch.tensor([-0.02, 0.0, -0.031])

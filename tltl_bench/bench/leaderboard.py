@@ -44,15 +44,13 @@ import numpy as np
 
 from tltl_bench.bench.records import fingerprint, load_records, stale_reason, tree_blobs
 
+SHIELD_CHECK = ["shield_check_seeds", "shield_check_steps", "shield_check_traps", "shield_check_least_barrier",
+                "shield_check_qp_infeasible"]  # fmt: skip
 COLUMNS = ["task", "agent", "method", "seeds", "success_mean", "success_std", "ci_low", "ci_high",
            "interval", "eval", "trials", "frames", "train_minutes", "min_cbf", "violations",
            "shield_interventions", "progress_mean", "progress_std", "progress_ci_low", "progress_ci_high",
            "stage_median", "stages", "violations_per_trial", "intervention_rate", "qp_fallback_rate",
-           "robustness_median", "train_return", "train_fps", "shield_check_seeds", "shield_check_steps",
-           "shield_check_traps", "shield_check_least_barrier", "shield_check_qp_infeasible", "stale", "commit",
-           "machine"]  # fmt: skip
-SHIELD_CHECK = ["shield_check_seeds", "shield_check_steps", "shield_check_traps", "shield_check_least_barrier",
-                "shield_check_qp_infeasible"]  # fmt: skip
+           "robustness_median", "train_return", "train_fps", *SHIELD_CHECK, "stale", "commit", "machine"]  # fmt: skip
 AGGREGATE_COLUMNS = ["task", "method", "runs", "evaluations", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
                      "mean_high"]  # fmt: skip
 
@@ -362,7 +360,7 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None,
     if checks or stale_checks:
         from tltl_bench.bench.safety import format_table
 
-        shown = {k: v for k, v in (checks or {}).items()}
+        shown = checks or {}
         lines += [
             "",
             "The shield's safety figures (`safety.json`, `tltl-bench safety`): shielded episodes of the "
