@@ -12,6 +12,12 @@ two kinds of motion with both robots moving at once:
 - ``expert``: the scripted expert (`KitchenExpert`) with action noise (the task's own motion);
 - ``random``: uniform random actions (the motion of an untrained policy).
 
+Each is measured twice: with the grippers free to turn (``backends``: the environment's default, where
+random motion commands rotations) and with their orientation held (``held``: ``hold_orientation``, as
+every environment of the benchmark's kitchen runs; the angular-velocity action is ignored). A rotation
+command drags robosuite's grip site sideways, which the model does not predict, so the two differ
+several-fold there; the shield's margins for each come from its own figures (`cook_serve.shield_margins`).
+
 The model is the one the shield uses (`SpecCore.shield_prediction` at the executed actions: both
 robots predicted at once, as the shield's coupled barriers are); the shield is off while measuring, so
 that the actions are the ones given. Per robot, backend and kind of motion it
@@ -35,6 +41,8 @@ from tltl_bench.logic.ast import parse_key
 
 OUT = Path(__file__).resolve().parent.parent / "envs" / "kitchen" / "config" / "model_error.json"
 KINDS = ("expert", "random")
+ORIENTATIONS = {"backends": {}, "held": {"hold_orientation": True}}
+"""The environment options of each measurement, by the key it is written under."""
 
 
 def barrier_columns(compiled) -> torch.Tensor:
@@ -47,16 +55,17 @@ def barrier_columns(compiled) -> torch.Tensor:
 
 
 def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed: int = 0,
-            horizon: int = 400, joint: bool = True):  # fmt: skip
+            horizon: int = 400, joint: bool = True, options: dict | None = None):  # fmt: skip
     """Per agent, each step's worst optimistic barrier error (predicted − reached, metres) over `steps`
     steps of `kind` motion in `backend` (episodes of up to `horizon` steps, restarted as they end), and
     the same per predicate family ({agent: {family: errors}}). With `joint` (the shield's default,
     `ShieldConfig.coupling`) the state is predicted under both robots' actions, else under each
-    robot's own (the other held still)."""
+    robot's own (the other held still). `options`: more environment options (``hold_orientation``)."""
     from tltl_bench.envs import make
     from tltl_bench.envs.kitchen.expert import KitchenExpert
 
-    core = make("cook_serve-v0", backend=backend, batched=True, num_envs=1, horizon=horizon, shield=False)
+    core = make("cook_serve-v0", backend=backend, batched=True, num_envs=1, horizon=horizon, shield=False,
+                **(options or {}))  # fmt: skip
     agents = core.agents
     cols = {a: barrier_columns(core.runtimes[a].compiled) for a in agents}
     generator = torch.Generator().manual_seed(seed)
@@ -117,27 +126,34 @@ def summarise(errors: list[float]) -> dict[str, float]:
 
 
 def measure_all(backends=("robosuite", "path"), steps: int = 2400, noise: float = 0.3, seed: int = 0) -> dict:
-    """`measure` for every backend and kind of motion: ``{"backends": {backend: {agent: {kind: summary,
-    "all": summary, "families": {family: {kind: summary, "all": summary}}}}}, ...}``."""
-    out: dict = {"backends": {}, "steps": steps, "noise": noise, "seed": seed, "kinds": list(KINDS)}
-    for backend in backends:
-        per: dict[str, dict] = {}
-        pooled: dict[str, list[float]] = {}
-        fams: dict[str, dict[str, list[float]]] = {}
-        for kind in KINDS:
-            errors, by_family = measure(backend, kind, steps, noise, seed)
-            for agent, errs in errors.items():
-                per.setdefault(agent, {})[kind] = summarise(errs)
-                pooled.setdefault(agent, []).extend(errs)
-                for fam, e in by_family[agent].items():
-                    per[agent].setdefault("families", {}).setdefault(fam, {})[kind] = summarise(e)
-                    fams.setdefault(agent, {}).setdefault(fam, []).extend(e)
-        for agent, errs in pooled.items():
-            per[agent]["all"] = summarise(errs)
-            for fam, e in fams.get(agent, {}).items():
-                per[agent]["families"][fam]["all"] = summarise(e)
-        out["backends"][backend] = per
+    """`measure` for every backend, kind of motion and orientation rule: ``{"backends": {backend:
+    {agent: {kind: summary, "all": summary, "families": {family: {kind: summary, "all": summary}}}}},
+    "held": {the same, with hold_orientation}, ...}``."""
+    out: dict = {"steps": steps, "noise": noise, "seed": seed, "kinds": list(KINDS),
+                 "options": {key: opts for key, opts in ORIENTATIONS.items()}}  # fmt: skip
+    for key, opts in ORIENTATIONS.items():
+        out[key] = {backend: measure_backend(backend, steps, noise, seed, opts) for backend in backends}
     return out
+
+
+def measure_backend(backend: str, steps: int, noise: float, seed: int, options: dict) -> dict:
+    """One backend's figures per agent (`measure_all`'s ``{agent: ...}``) under `options`."""
+    per: dict[str, dict] = {}
+    pooled: dict[str, list[float]] = {}
+    fams: dict[str, dict[str, list[float]]] = {}
+    for kind in KINDS:
+        errors, by_family = measure(backend, kind, steps, noise, seed, options=options)
+        for agent, errs in errors.items():
+            per.setdefault(agent, {})[kind] = summarise(errs)
+            pooled.setdefault(agent, []).extend(errs)
+            for fam, e in by_family[agent].items():
+                per[agent].setdefault("families", {}).setdefault(fam, {})[kind] = summarise(e)
+                fams.setdefault(agent, {}).setdefault(fam, []).extend(e)
+    for agent, errs in pooled.items():
+        per[agent]["all"] = summarise(errs)
+        for fam, e in fams.get(agent, {}).items():
+            per[agent]["families"][fam]["all"] = summarise(e)
+    return per
 
 
 def main(argv: list[str] | None = None) -> int:
