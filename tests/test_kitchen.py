@@ -398,3 +398,47 @@ def test_robots_driven_head_on_close_their_gap_no_faster_than_the_shield_allows(
         assert worst < 0.004, worst
     else:
         assert worst > 0.006, worst  # the test above fails with the per-agent rule
+
+
+def test_the_robosuite_shield_predicts_where_a_released_plate_comes_to_rest():
+    """robosuite's shield sees a release with the path level's rule (`KitchenWorld.release_guard`): the
+    plate let go falls straight down, and its physics puts it within a centimetre of that."""
+    core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True, randomize=False)
+    w = core.world
+    zero = torch.tensor([[0.0] * 6 + [-1.0]])
+
+    def go(target, grip, steps):
+        for _ in range(steps):
+            p = w.get_state().eef_pos["baxter"][0]
+            act = torch.cat([((target - p) / 0.02).clamp(-1, 1), torch.zeros(3), torch.tensor([grip])])
+            core.step({"jaco": zero, "baxter": act[None]})
+
+    try:
+        core.reset(seed=0)
+        grasp = w.get_state().obj("red")[0] + w.library.red_rim
+        go(grasp + torch.tensor([0.0, 0.0, 0.06]), -1.0, 40)
+        go(grasp, -1.0, 40)
+        go(grasp, 1.0, 6)
+        assert int(w.get_state().held["baxter"][0]) == OBJECTS.index("red")
+        go(grasp + torch.tensor([0.0, 0.0, 0.04]), 1.0, 30)
+        let_go = torch.tensor([[0.0] * 6 + [-1.0]])
+        for _ in range(2):  # the gripper opens to ½: the next step lets go
+            assert w.release_guard("baxter", w.get_state(), let_go) is None
+            core.step({"jaco": zero, "baxter": let_go})
+        state = w.get_state()
+        lifted = state.obj("red")[0].clone()
+        assert float(lifted[2]) > float(grasp[2] - w.library.red_rim[2]) + 0.025  # in the air
+        assert w.release_guard("baxter", state, torch.tensor([[0.0] * 7])) is None  # still held
+        rows, released, kept, keep = w.release_guard("baxter", state, let_go)
+        assert rows.tolist() == [0] and keep[0, 6] == 0.0
+        predicted = released.obj("red")[0]
+        assert float(predicted[2]) < float(lifted[2]) - 0.025  # down on the counter
+        assert torch.allclose(kept.obj("red")[0], lifted, atol=0.01)  # kept, it stays with the hand
+        for _ in range(3):
+            core.step({"jaco": zero, "baxter": let_go})
+        go(w.get_state().eef_pos["baxter"][0] + torch.tensor([0.0, 0.0, 0.05]), -1.0, 20)
+        assert int(w.get_state().held["baxter"][0]) == -1
+        rest = w.get_state().obj("red")[0]
+        assert float(torch.linalg.vector_norm(rest - predicted)) < 0.01, (rest, predicted)
+    finally:
+        w.close()

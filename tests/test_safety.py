@@ -48,6 +48,7 @@ def test_a_safety_file_keeps_the_entries_this_code_made(tmp_path):
     first = safety.run_plan(plan, out, command="test", echo=heard.append)
     entry = first["random/path"]
     assert entry["code"]["package"] and entry["command"] == "test" and entry["episodes"] == 16
+    assert entry["options"] == safety.SCENARIO_OPTIONS == {"hold_orientation": True}  # the kitchen's rule
     assert all(s["episodes"] >= 16 and s["steps"] > 0 for s in entry["agents"].values())
     safety.run_plan(plan, out, command="test", echo=heard.append)
     assert any("kept" in h for h in heard)
@@ -84,7 +85,7 @@ def test_the_stress_trace_replays_an_episode_of_the_scenario():
     import sys
     from pathlib import Path
 
-    script = Path(__file__).resolve().parent.parent / "examples" / "trace_stress.py"
+    script = Path(__file__).resolve().parent.parent / "examples" / "trace_safety.py"
     out = subprocess.run([sys.executable, str(script), "--backend", "path", "--episode", "1", "--steps", "40",
                           "--from", "30"], capture_output=True, text=True, timeout=300, check=True).stdout  # fmt: skip
     lines = [line for line in out.splitlines() if line[:4].strip().isdigit()]
@@ -157,15 +158,21 @@ def test_a_method_file_sets_the_shields_margin_and_rule():
 def test_the_kitchens_margins_come_from_its_models_measured_error():
     from tltl_bench.envs.kitchen.cook_serve import MIN_MARGIN, MODEL_ERROR, shield_margins
 
-    data = json.loads(MODEL_ERROR.read_text())["backends"]
-    for backend in ("robosuite", "path"):
-        margins = shield_margins(backend)
-        for agent, delta in margins.items():
-            p99 = data[backend][agent]["all"]["p99_m"]
-            assert delta >= max(p99, MIN_MARGIN) and delta < max(p99, MIN_MARGIN) + 0.001
-        core = make("cook_serve-v0", backend="path", num_envs=2) if backend == "path" else None
-        if core is not None:
-            assert {a: core.runtimes[a].shield.config.margin for a in core.agents} == margins
+    data = json.loads(MODEL_ERROR.read_text())
+    assert data["options"] == {"backends": {}, "held": {"hold_orientation": True}}
+    for key, held in (("backends", False), ("held", True)):
+        for backend in ("robosuite", "path"):
+            margins = shield_margins(backend, hold_orientation=held)
+            for agent, delta in margins.items():
+                p99 = data[key][backend][agent]["all"]["p99_m"]
+                assert delta >= max(p99, MIN_MARGIN) and delta < max(p99, MIN_MARGIN) + 0.001
+            if backend == "path":  # each environment takes the margins of its own orientation rule
+                core = make("cook_serve-v0", backend="path", num_envs=2, hold_orientation=held)
+                assert {a: core.runtimes[a].shield.config.margin for a in core.agents} == margins
+    # robosuite's rotation commands drag the grip site, which the model does not predict: the
+    # margins of an environment that takes them are the wider
+    free, kept = shield_margins("robosuite"), shield_margins("robosuite", hold_orientation=True)
+    assert all(kept[a] <= free[a] for a in free), (free, kept)
 
 
 def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tmp_path):

@@ -20,7 +20,12 @@ Scenarios (`SCENARIOS`), all with both robots moving at once and the shield on:
   ``Apart`` margin; the test of the coupled barrier;
 - ``random``: uniform random actions over the action box, many kitchens at once (the path backend's
   long run); an environment restarts once both robots' episodes are over;
-- ``policy``: a saved run's deterministic policy (``run=RUN_DIR``).
+- ``policy``: a saved run's deterministic policy (``run=RUN_DIR``), in the environment options of that
+  run's evaluation on the backend (`run_options`).
+
+The scripted scenarios run the kitchen with `SCENARIO_OPTIONS`: the grippers keep their orientation, as
+in every environment of the benchmark's kitchen (`tltl_bench.bench.tasks.KITCHEN`), and so the shield
+has the margins measured for that rule (`tltl_bench.envs.kitchen.cook_serve.shield_margins`).
 
 Results go to one JSON file (default ``results/safety.json``) keyed by scenario and backend, each entry
 stamped with the command, the commit and the fingerprint of the code that made it; `measure` with an
@@ -37,6 +42,9 @@ from pathlib import Path
 import torch
 
 SCENARIOS = ("expert", "stress", "random", "policy")
+SCENARIO_OPTIONS = {"hold_orientation": True}
+"""The environment options of the scripted scenarios (expert, stress, random): the benchmark kitchen's
+orientation rule."""
 STRESS_OFFSET = 0.03
 """The largest offset (metres, per axis) of each robot's stress target from the other's end effector."""
 STRESS_GAIN = 10.0
@@ -122,13 +130,16 @@ def measure(
     """Run `episodes` shielded episodes of `scenario` (each up to `steps` steps) in ``cook_serve-v0``'s
     `backend` with `num_envs` kitchens at once (``random`` counts an episode per environment restart)
     and return ``{"scenario", "backend", "episodes", "num_envs", "steps", "agents": {agent: summary}}``
-    (`Tally.summary`). `options` go to `make` (``knowledge``, ...); the shield is always on."""
+    (`Tally.summary`) and the environment ``options``. `options` go to `make` (``knowledge``, ...), over
+    `SCENARIO_OPTIONS` in a scripted scenario; the shield is always on."""
     from tltl_bench.envs import make
 
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     if scenario == "policy" and policy is None:
         raise ValueError("the policy scenario needs a policy (a saved run)")
+    if scenario != "policy":
+        options = {**SCENARIO_OPTIONS, **options}
     core = make("cook_serve-v0", backend=backend, batched=True, num_envs=num_envs, horizon=steps,
                 **{**options, "shield": True})  # fmt: skip
     agents = core.agents
@@ -155,6 +166,7 @@ def measure(
         "seed": seed,
         "seconds": time.perf_counter() - started,
         "agents": {a: t.summary() for a, t in tallies.items()},
+        "options": options,
     }
 
 
@@ -324,7 +336,7 @@ def run_plan(
         entry = measure(scenario, backend=backend, episodes=episodes, num_envs=num_envs, steps=steps,
                         noise=noise, seed=seed, policy=policy, progress=progress, **options)  # fmt: skip
         entry.update({"command": command, "commit": made_at, "code": code, "versions": versions(),
-                      "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "run": run, "options": options})  # fmt: skip
+                      "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "run": run})  # fmt: skip
         write_entry(path, key, entry)
         echo(format_table({key: entry}))
     return read_json(path) if path.is_file() else {}

@@ -111,15 +111,18 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
 - **Margins from the model's error.** The shield keeps each barrier above a margin δ per robot and
   backend (`shield_margins`): the 99th percentile of the model's measured one-step error on the barriers
   over expert and random motion (``config/model_error.json``, ``python -m tltl_bench.bench.model_error
-  --write``), rounded up to the millimetre, at least 5 mm. ``shield_options={"margin": ...}`` (one
+  --write``), rounded up to the millimetre, at least 5 mm. It is measured twice, with the grippers free
+  to turn and with ``hold_orientation``, and each environment takes the figures of its own rule: a
+  rotation command drags robosuite's grip site sideways, which the model does not predict, and only an
+  environment that takes rotation commands needs the margin for it. ``shield_options={"margin": ...}`` (one
   number, or one per robot) and a method file's ``[env.shield_options]`` replace it.
-- **Letting go.** The model carries a held object with the hand; where it is let go, it falls. At the
-  path level the world predicts where it comes to rest (`PathKitchenWorld.release_guard`), and a
-  gripper that would let go where the object at rest breaks a barrier keeps hold instead (a Baxter
-  that holds the red plate below its grasp point before the hot dog is ready, and drops it, would
-  otherwise end with the grasp point at its hand: ``Reached(red)``). The robosuite backend predicts
-  no release: there the 15 mm margin keeps Baxter's hand 4.5 cm from the plate's grasp point before
-  the hot dog is ready, the grasp radius, so it cannot take hold of the plate then.
+- **Letting go.** The model carries a held object with the hand; where it is let go, it falls. The
+  world predicts where it comes to rest (`PathKitchenWorld.release_guard`, the path level's rule:
+  straight down onto the highest surface under it; the robosuite world uses the same rule for its
+  physics, `KitchenWorld.release_guard`), and a gripper that would let go where the object at rest
+  breaks a barrier keeps hold instead (a Baxter that holds the red plate below its grasp point before
+  the hot dog is ready, and drops it, would otherwise end with the grasp point at its hand:
+  ``Reached(red)``).
 
 Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
 --------------------------------------------------------
@@ -222,13 +225,15 @@ MIN_MARGIN = 0.005
 """The least margin δ of the kitchen's shield (metres), whatever its model's measured error."""
 
 
-def shield_margins(backend: str = "robosuite") -> dict[str, float]:
+def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -> dict[str, float]:
     """The shield's margin δ per robot in `backend`: the 99th percentile of its model's optimistic
     one-step barrier error (predicted less reached, the two robots predicted at once) over expert and
     random motion, as ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error
-    --write``), rounded up to the millimetre and at least `MIN_MARGIN`. A method file's
-    ``[env.shield_options] margin`` replaces it."""
-    data = json.loads(MODEL_ERROR.read_text())["backends"][backend]
+    --write``), rounded up to the millimetre and at least `MIN_MARGIN`. With `hold_orientation` the
+    figures measured with the grippers' orientation held (the motion such an environment can make: no
+    rotation commands), else those with them free. A method file's ``[env.shield_options] margin``
+    replaces it."""
+    data = json.loads(MODEL_ERROR.read_text())["held" if hold_orientation else "backends"][backend]
     return {a: max(MIN_MARGIN, math.ceil(data[a]["all"]["p99_m"] * 1000 - 1e-9) / 1000) for a in data}
 
 
@@ -331,7 +336,7 @@ def make_cook_serve(
         knowledge=knowledge,
         horizon=horizon,
         alpha=alpha,
-        shield_options={"margin": shield_margins(backend), **(shield_options or {})},
+        shield_options={"margin": shield_margins(backend, hold_orientation), **(shield_options or {})},
         stages=bank,
         goal_features=goal_features,
         tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,

@@ -489,7 +489,7 @@ class PathKitchenWorld(BatchedWorld):
             if any_opening[i]:  # the held object (and what its plate carries) comes to rest
                 rows = torch.nonzero(opening[i] & carry).flatten()
                 if len(rows):  # the other opening hands hold nothing: their attached rows are 0 already
-                    obj_pos = self._settle(obj_pos, attached, a, rows)
+                    obj_pos = self._settle(obj_pos, attached, a, rows, s)
                     attached[a] = attached[a].index_fill(0, rows, 0.0)
                     carry = carry.index_fill(0, rows, False)
                 held[a] = held[a].masked_fill(opening[i], -1)
@@ -769,11 +769,12 @@ class PathKitchenWorld(BatchedWorld):
             target,
         )
 
-    def _settle(self, obj_pos, attached, agent, rows):
+    def _settle(self, obj_pos, attached, agent, rows, state: KitchenState):
         """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
         on the surface below it (computed on those rows only; returns `obj_pos` with those rows
         changed, a new tensor), on the highest usable surface (`_support`); a sausage let go more than
-        `DROP_LIMIT` above it rolls first (`_roll`)."""
+        `DROP_LIMIT` above it rolls first (`_roll`, in the direction of the hand's motion in `state`,
+        the state before the step)."""
         other = AGENTS[1 - AGENTS.index(agent)]
         pos = obj_pos.index_select(0, rows)
         att = attached[agent].index_select(0, rows)
@@ -787,7 +788,7 @@ class PathKitchenWorld(BatchedWorld):
         support = self._support(p, pos, held, bottom, busy)
         drops = (held == _SAUSAGE) & (bottom - support > DROP_LIMIT)
         if bool(drops.any()):  # it rolls, and comes to rest on what lies under it there
-            p, pos = self._roll(p, pos, att, drops, rows, agent)
+            p, pos = self._roll(p, pos, att, drops, rows, agent, state)
             support = self._support(p, pos, held, bottom, busy)
         dz = support + self._half_z[held] - p[:, 2]
         pos[..., 2] = pos[..., 2] + att * dz[:, None]
@@ -818,15 +819,15 @@ class PathKitchenWorld(BatchedWorld):
         )
         return torch.maximum(support, torch.where(usable, top, -math.inf).amax(dim=1))
 
-    def _roll(self, p, pos, att, drops, rows, agent):
+    def _roll(self, p, pos, att, drops, rows, agent, state):
         """The sausages let go too high (`drops`, (M,)) roll `ROLL` across their axis, towards where the
         hand was moving; returns the held object's position (M, 3) and the rows' object positions,
         moved."""
-        w, x, y, z = self._state.obj_quat.index_select(0, rows)[:, _SAUSAGE].unbind(-1)
+        w, x, y, z = state.obj_quat.index_select(0, rows)[:, _SAUSAGE].unbind(-1)
         axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z)], dim=1)  # R·(0, 1, 0), in xy
         across = torch.stack([-axis[:, 1], axis[:, 0]], dim=1)
         across = across / torch.linalg.vector_norm(across, dim=1, keepdim=True).clamp(min=1e-6)
-        vel = self._state.eef_vel[agent].index_select(0, rows)[:, :2]
+        vel = state.eef_vel[agent].index_select(0, rows)[:, :2]
         sign = torch.where((across * vel).sum(dim=1) < 0, -1.0, 1.0)
         shift = torch.where(drops[:, None], ROLL * sign[:, None] * across, torch.zeros_like(across))
         pos = pos.clone()
@@ -910,7 +911,7 @@ class PathKitchenWorld(BatchedWorld):
         `ahead`, two steps on, for its look-ahead)."""
         return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
 
-    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor):
+    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor, predict=None):
         """What letting go would do, for the shield (`BatchedWorld.release_guard`).
 
         The shield's linear model carries a held object with the hand and cannot see it let go: where
@@ -918,9 +919,10 @@ class PathKitchenWorld(BatchedWorld):
         released, kept, keep)``: those environments, the state `predict` gives there once the object
         (and what its plate carries) has come to rest as `step` puts it, the state it gives with the
         gripper held instead, and that action (the gripper command 0, the rest unchanged). None where
-        nothing is let go. `state` must be the current one (the rest pose is this step's)."""
-        if state is not self._state:
-            raise ValueError("release_guard reads the world's current state")
+        nothing is let go. `predict` (default: this world's) is the shield's model of the world whose
+        `state` it is (the robosuite world uses this rule for where a released object comes to rest,
+        `KitchenWorld.release_guard`)."""
+        predict = predict or self.predict
         lay = self.layout
         act = torch.as_tensor(action, dtype=torch.float32).clamp(-1.0, 1.0)
         g0 = state.gripper[agent]
@@ -929,15 +931,15 @@ class PathKitchenWorld(BatchedWorld):
         if not len(rows):
             return None
         attached = dict(state.attached)
-        obj_pos = self._settle(state.obj_pos, attached, agent, rows)
+        obj_pos = self._settle(state.obj_pos, attached, agent, rows, state)
         attached[agent] = attached[agent].index_fill(0, rows, 0.0)
         held = {**state.held, agent: state.held[agent].index_fill(0, rows, -1)}
         let_go = replace(state, obj_pos=obj_pos, attached=attached, held=held).rows(rows)
         act = act.index_select(0, rows)
         keep = act.clone()
         keep[:, 6] = 0.0
-        released = self.predict(agent, let_go, act)
-        return rows, released, self.predict(agent, state.rows(rows), keep), keep
+        released = predict(agent, let_go, act)
+        return rows, released, predict(agent, state.rows(rows), keep), keep
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""

@@ -112,6 +112,7 @@ class KitchenWorld(BatchedWorld):
         self.shield_dims = dict.fromkeys(AGENTS, SHIELD_DIMS)
         self.obs_low = dict.fromkeys(AGENTS, -OBS_BOUND)
         self.obs_high = dict.fromkeys(AGENTS, OBS_BOUND)
+        self._release_rules = None  # `release_guard`'s rule, made on first use
         self._clear()
         self._state = self._build_state()
         self.obs_dim = {a: int(self.observe(a).shape[1]) for a in AGENTS}
@@ -368,6 +369,17 @@ class KitchenWorld(BatchedWorld):
         other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
         `ahead`, two steps on, for its look-ahead)."""
         return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
+
+    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor):
+        """What letting go would do, for the shield (`BatchedWorld.release_guard`): the path level's rule
+        for where a released object comes to rest (`PathKitchenWorld.release_guard`: straight down onto
+        the highest surface under it) with this world's model. robosuite's physics lets it fall the
+        same way; the rule is the shield's prediction of it, as the linear model is of the arm's motion."""
+        if self._release_rules is None:
+            from tltl_bench.envs.kitchen.path import PathKitchenWorld
+
+            self._release_rules = PathKitchenWorld(self.predicate_keys, 1, self.layout, randomize=False)
+        return self._release_rules.release_guard(agent, state, action, predict=self.predict)
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""

@@ -1,0 +1,128 @@
+"""Replay one episode of a `tltl-bench safety` scenario step by step and print a robot's barriers.
+
+    .venv/bin/python examples/trace_safety.py --scenario stress --episode 5 --agent jaco --from 45
+    .venv/bin/python examples/trace_safety.py --scenario stress --episode 5 --earlier-shield
+    .venv/bin/python examples/trace_safety.py --scenario policy --run RUN_DIR --episode 12 --below 5
+    .venv/bin/python examples/trace_safety.py --scenario expert --episode 18 --agent baxter --below 8
+
+Episode K is the K-th (from 0) of the scenario's plan: the same seed (40,000 + K), the same stress
+offsets, the expert's noise and the saved policy's environment options (`safety.run_options`) as
+`tltl_bench.bench.safety` uses. Each line is one step: the robot's lowest barriers at the state reached
+(mm; a barrier is the robustness of the negation of a trap literal on an actionable predicate, and ≥ 0
+is safe) and what the shield's model predicted for the lowest (``pred``: their difference is the
+model's error on it that step), its end effector's height and vertical velocity before the step, the
+commanded and the executed linear-velocity action (the shield's output, clipped to the bounds), ‖ā‖
+and whether its QP was infeasible, the gripper, and the FSPA state. ``--below MM`` prints only the steps
+whose lowest barrier is under MM millimetres (and the one before each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from tltl_bench.bench.model_error import barrier_columns
+from tltl_bench.bench.safety import STRESS_OFFSET, _stress_actions, run_options
+from tltl_bench.envs import make
+from tltl_bench.rl.shield import correct_jointly
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="stress", choices=("stress", "expert", "policy"))
+    parser.add_argument("--run", metavar="RUN_DIR", help="a saved run (the policy scenario)")
+    parser.add_argument("--episode", type=int, default=5)
+    parser.add_argument("--agent", default="jaco", choices=("jaco", "baxter"))
+    parser.add_argument("--backend", default="robosuite", choices=("robosuite", "path"))
+    parser.add_argument("--seed", type=int, default=40_000, help="the scenario's first seed")
+    parser.add_argument("--steps", type=int, default=None, help="default: 300 (stress), 800 (the others)")
+    parser.add_argument("--noise", type=float, default=0.3, help="the expert's action noise")
+    parser.add_argument("--from", dest="start", type=int, default=0, help="print from this step on")
+    parser.add_argument("--below", type=float, default=None, metavar="MM",
+                        help="print only the steps whose lowest barrier is under MM mm, and the one before")  # fmt: skip
+    parser.add_argument("--lowest", type=int, default=3, help="how many of the lowest barriers to print")
+    parser.add_argument("--earlier-shield", action="store_true",
+                        help="each robot's shield alone, without the look-ahead (the earlier rule)")  # fmt: skip
+    args = parser.parse_args(argv)
+    if args.scenario == "policy" and not args.run:
+        parser.error("--scenario policy needs --run RUN_DIR")
+    torch.set_num_threads(1)
+    steps = args.steps or (300 if args.scenario == "stress" else 800)
+    options, policy = {}, None
+    if args.run:
+        from tltl_bench.algos.config import load_policy
+        from tltl_bench.bench.records import read_json
+
+        record = read_json(Path(args.run) / "record.json")
+        policy = load_policy(Path(args.run) / "checkpoint.pt", record["config"]["algorithm"],
+                             record["config"]["hyperparameters"]).act  # fmt: skip
+        options = run_options(record, {args.backend})[args.backend]
+    earlier = {"coupling": "per-agent", "lookahead": False} if args.earlier_shield else {}
+    shield_options = {**options.get("shield_options", {}), **earlier}
+    core = make("cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=steps,
+                **{**options, "shield": True, "shield_options": shield_options})  # fmt: skip
+    generator = torch.Generator().manual_seed(args.seed)
+    for _ in range(args.episode + 1):  # the scenario draws one set of offsets per episode, in order
+        offsets = {a: (torch.rand(1, 3, generator=generator) * 2 - 1) * STRESS_OFFSET for a in core.agents}
+    seed = args.seed + args.episode
+    obs, _ = core.reset(seed=seed)
+    expert = None
+    if args.scenario == "expert":
+        from tltl_bench.envs.kitchen.expert import KitchenExpert
+
+        expert = KitchenExpert(core, noise=args.noise, seed=seed)
+    compiled = core.runtimes[args.agent].compiled
+    cols = barrier_columns(compiled)
+    names = [compiled.predicates[int(c)] for c in cols]
+    # a barrier is the robustness of the trap literal's negation: −value where the literal is positive
+    trap = compiled.trap_mask.any(dim=0)[:, None] & (compiled.lit_sign != 0)
+    sign = {int(c): -float(s) for c, s in zip(compiled.lit_index[trap], compiled.lit_sign[trap])}
+    signs = torch.tensor([sign[int(c)] for c in cols])
+    previous, printed = None, -1
+    try:
+        for t in range(steps):
+            state = core.world.get_state()
+            z, vz = state.eef_pos[args.agent][0, 2].item(), state.eef_vel[args.agent][0, 2].item()
+            g = float(state.gripper[args.agent][0])
+            with torch.no_grad():
+                if expert is not None:
+                    acts = expert.actions()
+                elif args.scenario == "stress":
+                    acts = _stress_actions(core, offsets)
+                else:
+                    acts = {a: policy(a, obs[a]) for a in core.agents}
+                # the shield's corrected actions, posed as `SpecCore.step` poses them (it then does the same)
+                calls, cross = core.shield_calls(state, acts)
+                executed = dict(
+                    zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls, cross)))
+                )
+                predicted = core.shield_prediction(args.agent, state, executed)[0][0, cols] * signs
+                obs, _r, term, trunc, info = core.step(acts)
+            values = (core.world_values(args.agent)[0, cols] * signs).tolist()
+            low = sorted(zip(values, range(len(names))))[: args.lowest]
+            i = info[args.agent]
+            barriers = ", ".join(f"{names[k]} {v * 1000:.1f}" for v, k in low)
+            cmd = ", ".join(f"{x:+.2f}" for x in acts[args.agent][0, :3].tolist())
+            out = ", ".join(f"{x:+.2f}" for x in executed[args.agent][0, :3].tolist())
+            line = (f"{t:4d}  {barriers} (pred {float(predicted[low[0][1]]) * 1000:.1f})  |  z {z:.3f} "
+                    f"vz {vz:+.3f}  command ({cmd}) executed ({out})  ‖ā‖ {float(i.shield_correction[0]):.2f} "
+                    f"infeasible {bool(i.shield_fallback[0])}  g {g:.2f}  q {int(i.fspa_state[0])}")  # fmt: skip
+            if t >= args.start and (args.below is None or low[0][0] * 1000 < args.below):
+                if args.below is not None and previous is not None and previous[0] == t - 1 > printed:
+                    print(previous[1])
+                print(line)
+                printed = t
+            previous = (t, line)
+            if bool(term[args.agent][0] or trunc[args.agent][0]):
+                print(f"the episode of {args.agent} ended at step {t}")
+                break
+    finally:
+        core.world.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
