@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from tltl_bench.bench.model_error import barrier_columns
-from tltl_bench.bench.safety import STRESS_OFFSET, _stress_actions, run_options
+from tltl_bench.bench.safety import SCENARIO_OPTIONS, STRESS_OFFSET, _stress_actions, run_options
 from tltl_bench.envs import make
 from tltl_bench.rl.shield import correct_jointly
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--scenario policy needs --run RUN_DIR")
     torch.set_num_threads(1)
     steps = args.steps or (300 if args.scenario == "stress" else 800)
-    options, policy = {}, None
+    options, policy = dict(SCENARIO_OPTIONS), None
     if args.run:
         from tltl_bench.algos.config import load_policy
         from tltl_bench.bench.records import read_json

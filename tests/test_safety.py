@@ -93,7 +93,7 @@ def test_the_stress_trace_replays_an_episode_of_the_scenario():
     # pressed together, the lowest barrier of a path robot is Apart, held at the margin
     from tltl_bench.envs.kitchen.cook_serve import shield_margins
 
-    delta = shield_margins("path")["jaco"] * 1000
+    delta = shield_margins("path")["jaco"]["Apart"] * 1000
     apart = [float(line.split("Apart ")[1].split()[0].rstrip(",")) for line in lines if "Apart" in line]
     assert apart and all(delta - 0.05 <= v < 20.0 for v in apart), (delta, apart)
     assert min(apart) < delta + 1.0  # held at the margin, not short of it
@@ -146,8 +146,27 @@ def test_a_method_file_sets_the_shields_margin_and_rule():
         and core.runtimes["baxter"].shield.config.margin == 0.01
     )
     assert core._coupled is None  # the per-agent rule
+    # a margin by predicate, for one agent or for both
+    for margin, jaco in (
+        ({"jaco": {"Apart": 0.02, "*": 0.01}, "baxter": 0.01}, 0.02),
+        ({"Apart": 0.03, "*": 0.01}, 0.03),
+    ):
+        method = MethodConfig.from_dict(
+            {**base, "env": {**base["env"], "shield_options": {"margin": margin}}}
+        )
+        core = make("cook_serve-v0", backend="path", num_envs=2, **method.env_options())
+        shields = {a: core.runtimes[a].shield for a in core.agents}
+        assert shields["jaco"].config.margin_of("Apart") == jaco
+        assert (
+            shields["jaco"].config.margin_of("SafeBox(zmin)")
+            == shields["baxter"].config.margin_of("SafeBox(zmin)")
+            == 0.01
+        )
+    with pytest.raises(ValueError, match="needs '\\*'"):  # by predicate, without the others' margin
+        make("cook_serve-v0", backend="path", num_envs=2, shield_options={"margin": {"Apart": 0.02}})
     for bad, match in (
         ({"margin": -1}, "margin"),
+        ({"margin": {"jaco": {"Apart": 0.02}}}, "margin"),
         ({"coupling": "both"}, "coupling"),
         ({"alpha": 0.2}, "unknown"),
     ):
@@ -156,23 +175,42 @@ def test_a_method_file_sets_the_shields_margin_and_rule():
 
 
 def test_the_kitchens_margins_come_from_its_models_measured_error():
-    from tltl_bench.envs.kitchen.cook_serve import MIN_MARGIN, MODEL_ERROR, shield_margins
+    from tltl_bench.envs.kitchen.cook_serve import COUPLED, MIN_MARGIN, MODEL_ERROR, shield_margins
 
     data = json.loads(MODEL_ERROR.read_text())
     assert data["options"] == {"backends": {}, "held": {"hold_orientation": True}}
+
+    def near(delta, p99):  # rounded up to the millimetre, at least the least margin
+        return max(p99, MIN_MARGIN) <= delta < max(p99, MIN_MARGIN) + 0.001
+
     for key, held in (("backends", False), ("held", True)):
         for backend in ("robosuite", "path"):
             margins = shield_margins(backend, hold_orientation=held)
-            for agent, delta in margins.items():
-                p99 = data[key][backend][agent]["all"]["p99_m"]
-                assert delta >= max(p99, MIN_MARGIN) and delta < max(p99, MIN_MARGIN) + 0.001
+            for agent, by_family in margins.items():
+                fig = data[key][backend][agent]
+                assert near(by_family["*"], fig["all"]["p99_m"])
+                assert set(by_family) == {*fig["families"], "*"}
+                for family, delta in by_family.items():
+                    if family in COUPLED:  # the wider of the two measurements
+                        widest = max(
+                            data[k][backend][agent]["families"][family]["all"]["p99_m"]
+                            for k in ("backends", "held")
+                        )
+                        assert near(delta, widest), (backend, agent, family)
+                    elif family != "*":
+                        assert near(delta, fig["families"][family]["all"]["p99_m"]), (backend, agent, family)
             if backend == "path":  # each environment takes the margins of its own orientation rule
                 core = make("cook_serve-v0", backend="path", num_envs=2, hold_orientation=held)
-                assert {a: core.runtimes[a].shield.config.margin for a in core.agents} == margins
+                for a in core.agents:
+                    cfg = core.runtimes[a].shield.config
+                    assert cfg.margin == margins[a]
+                    assert cfg.margin_of("Apart") == margins[a]["Apart"]
+                    assert cfg.margin_of("SafeBox(zmin)") == margins[a]["SafeBox"]
     # robosuite's rotation commands drag the grip site, which the model does not predict: the
     # margins of an environment that takes them are the wider
     free, kept = shield_margins("robosuite"), shield_margins("robosuite", hold_orientation=True)
-    assert all(kept[a] <= free[a] for a in free), (free, kept)
+    assert all(kept[a][f] <= free[a][f] for a in free for f in free[a]), (free, kept)
+    assert all(kept[a]["Apart"] == free[a]["Apart"] for a in free)
 
 
 def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tmp_path):

@@ -58,6 +58,42 @@ def test_correction_is_the_qp_optimum_and_keeps_the_barrier():
     assert res.correction[0].numpy() == pytest.approx(x, abs=1e-4)
 
 
+@pytest.mark.parametrize("clauses", ["all", "argmax"])
+def test_a_margin_by_predicate_keeps_each_barrier_above_its_own(clauses):
+    c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
+    lows = {}
+    for margin in (0.001, {"In(D)": 0.08, "*": 0.001}):
+        shield = CBFShield(c, ShieldConfig(alpha=0.5, clauses=clauses, margin=margin))
+        p, q, low = torch.tensor([[0.0, 0.60]]), c.initial(1), []
+        for _ in range(40):  # straight down at D, 0.25 above its edge
+            res, *_ = shield_step(shield, q, p, torch.tensor([[0.0, -1.0]]))
+            p = dyn(p, res.action)
+            low.append(float(-preds(p)[0, 3]))  # D's barrier
+        lows[isinstance(margin, dict)] = min(low)
+    assert 0.001 - 1e-5 <= lows[False] < 0.002  # pressed down to the one margin
+    assert 0.08 - 1e-5 <= lows[True] < 0.081  # and to D's own
+
+
+def test_the_kitchens_per_state_barrier_tables_keep_a_margin_by_predicate():
+    from tltl_bench.bench import safety
+
+    margin = {"Apart": 0.02, "*": 0.005}
+    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield_options={"margin": margin})
+    assert all(rt.shield._static for rt in core.runtimes.values())  # the compiled tables
+    out = safety.measure("stress", backend="path", episodes=1, steps=120, shield_options={"margin": margin})
+    for agent, s in out["agents"].items():  # pressed together: Apart, at its own margin
+        assert 0.02 - 1e-4 <= s["cbf_min"] < 0.021 and s["traps"] == 0, (agent, s["cbf_min"])
+
+
+def test_a_margin_is_given_by_predicate_key_then_name_then_star():
+    cfg = ShieldConfig(margin={"Reached(red)": 0.03, "Reached": 0.02, "*": 0.01})
+    assert cfg.margin_of("Reached(red)") == 0.03 and cfg.margin_of("Reached(blue)") == 0.02
+    assert cfg.margin_of("Apart") == 0.01 and ShieldConfig(margin=0.004).margin_of("Apart") == 0.004
+    for bad in ({"Apart": 0.02}, {"*": -1.0}, -0.1):
+        with pytest.raises(ValueError, match="margin"):
+            ShieldConfig(margin=bad)
+
+
 def test_no_correction_when_the_action_is_already_safe():
     c = CompiledFSPA(build_fspa(NAV), predicates=KEYS)
     shield = CBFShield(c)
@@ -199,7 +235,8 @@ def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
     cfg, dims = shield.config, torch.tensor(shield.config.dims)
     cols, sign, sel, _ = shield._barriers(q, vt)
     h_t, h_p = vt.gather(1, cols) * sign, vp.gather(1, cols) * sign
-    rhs = (h_p - cfg.margin) - (1 - cfg.alpha) * (h_t - cfg.margin)
+    delta = torch.tensor([cfg.margin_of(k) for k in shield.fspa.predicates])[cols]  # by predicate
+    rhs = (h_p - delta) - (1 - cfg.alpha) * (h_t - delta)
     G = -(jac[..., dims].gather(1, cols[..., None].expand(-1, -1, len(dims))) * sign[..., None])
     lb, ub = -1 - a[:, dims], 1 - a[:, dims]
     every = solve_batch(G, rhs, lb, ub, mask=sel, fallback=(-a[:, dims]).clamp(lb, ub))

@@ -113,13 +113,16 @@ class MethodConfig:
             from tltl_bench.rl.shield import ShieldConfig
 
             margin = self.shield_options.get("margin")
-            values = (
-                margin.values() if isinstance(margin, Mapping) else [margin] if margin is not None else []
-            )
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in values):
-                raise ValueError(
-                    f"{where}: env.shield_options.margin must be a number >= 0 or a table of them by agent, got {margin!r}"
-                )
+            # one margin, a table by predicate (with "*"), or a table of either by agent
+            by_agent = isinstance(margin, Mapping) and "*" not in margin
+            for m in margin.values() if by_agent else [margin] if margin is not None else []:
+                try:
+                    ShieldConfig(margin=m)
+                except (TypeError, ValueError):
+                    raise ValueError(
+                        f"{where}: env.shield_options.margin must be a number >= 0, a table of them by "
+                        f'predicate with "*" for the others, or a table of either by agent, got {margin!r}'
+                    ) from None
             try:
                 ShieldConfig(**{k: v for k, v in self.shield_options.items() if k != "margin"})
             except (TypeError, ValueError) as err:

@@ -226,9 +226,11 @@ class SpecCore:
         self.knowledge = bool(knowledge)
         self.runtimes: dict[str, AgentRuntime] = {}
         for agent in self.agents:
-            # An option given as a mapping by agent is that agent's (the kitchen's margins).
+            # An option given as a mapping by agent is that agent's (the kitchen's margins); any other
+            # mapping (a margin by predicate) is every agent's.
             options = {
-                k: (v[agent] if isinstance(v, Mapping) else v) for k, v in (shield_options or {}).items()
+                k: (v[agent] if isinstance(v, Mapping) and set(v) <= set(self.agents) else v)
+                for k, v in (shield_options or {}).items()
             }
             config = ShieldConfig(
                 alpha=alpha,
@@ -641,7 +643,8 @@ class SpecCore:
             now = self.predicates(a, self.world.state_rows(state, rows))
             h_go, _ = shield.barrier_values(q, self.predicates(a, released), now)
             h_keep, _ = shield.barrier_values(q, self.predicates(a, kept), now)
-            bad = (h_go < h_keep.clamp(max=shield.config.margin)).any(dim=1)  # NaN: no barrier there
+            delta = shield.barrier_margins(q, now)
+            bad = (h_go < torch.minimum(h_keep, delta)).any(dim=1)  # NaN: no barrier there
             if bool(bad.any()):
                 rows, keep = rows[bad], keep[bad].to(executed[a].dtype)
                 executed[a] = executed[a].index_copy(0, rows, keep)

@@ -18,7 +18,8 @@ under the RL action, ŝ = W1 s_t + W2 a_rl (exact for affine h):
 
     ā* = argmin ‖ā‖²   s.t.   h(ŝ) + ∇_a h(ŝ) ā ≥ (1 − α) h(s_t),    a_min − a_rl ≤ ā ≤ a_max − a_rl
 
-(applied to h − δ for a small margin δ, `ShieldConfig.margin`, so that barriers stay at least δ > 0)
+(applied to h − δ for a small margin δ, `ShieldConfig.margin`, so that barriers stay at least δ > 0; δ
+may differ by predicate, e.g. by how far the model is off on it)
 
 solved for the whole batch by `tltl_bench.rl.qp.solve_batch` (checked against piqp). Environments whose
 RL action already satisfies every condition are not sent to the solver (ā = 0), and only the rows sent
@@ -47,7 +48,7 @@ supplies them (`linearize` computes them by autograd from torch predicate and dy
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numba
@@ -74,7 +75,9 @@ class ShieldConfig:
             (ā = −a_rl: zero commanded velocity); see the module docstring.
         margin: the shield keeps each barrier above this small δ ≥ 0 rather than above 0, i.e. it
             enforces the CBF condition on h − δ. With δ = 0 a barrier may decay geometrically towards 0
-            and, in floating point, reach it exactly (a robot pressed against a wall).
+            and, in floating point, reach it exactly (a robot pressed against a wall). A mapping gives
+            δ by predicate: a predicate's key (``"Reached(red)"``) or its name (``"Apart"``, every
+            predicate of that name) to δ, ``"*"`` (required) for the others (`margin_of`).
         piqp_below: when fewer QPs than this need solving in a step, each goes to piqp directly (the
             batched solver has a fixed cost of about 0.3 ms per call, piqp about 0.07-0.3 ms per problem
             with the conversions; `make perf` measures both, `benchmarks/bench_qp.py`).
@@ -94,7 +97,7 @@ class ShieldConfig:
     dims: Sequence[int] | None = None
     clauses: str = "all"
     literals: str = "decisive"
-    margin: float = 1e-3
+    margin: float | Mapping[str, float] = 1e-3
     piqp_below: int = 8
     fallback: str = "recover"
     coupling: str = "joint"
@@ -111,6 +114,23 @@ class ShieldConfig:
             raise ValueError(f"fallback must be 'recover' or 'hold', got {self.fallback!r}")
         if self.coupling not in ("joint", "per-agent"):
             raise ValueError(f"coupling must be 'joint' or 'per-agent', got {self.coupling!r}")
+        margins = self.margin.values() if isinstance(self.margin, Mapping) else [self.margin]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in margins):
+            raise ValueError(
+                f"margin must be a number >= 0 or a mapping of them by predicate, got {self.margin!r}"
+            )
+        if isinstance(self.margin, Mapping) and "*" not in self.margin:
+            raise ValueError(
+                f"a margin by predicate needs '*' (the margin of the other predicates), got {self.margin!r}"
+            )
+
+    def margin_of(self, key: str) -> float:
+        """δ of the predicate `key` (``"Apart"``, ``"Reached(red)"``): `margin` by its key, else by its
+        name, else ``"*"``; a number is every predicate's."""
+        m = self.margin
+        if not isinstance(m, Mapping):
+            return float(m)
+        return float(m.get(key, m.get(key.split("(")[0], m["*"])))
 
 
 @dataclass
@@ -161,6 +181,12 @@ class CBFShield:
         act_any = compiled.lit_actionable.any(dim=1) if compiled.clauses else torch.zeros(0, dtype=torch.bool)
         if compiled.clauses:
             self.trap_valid &= act_any[self.trap_clause]
+        # δ of each predicate column (`ShieldConfig.margin_of`); one number for all, where it is one
+        self._delta = torch.tensor(
+            [self.config.margin_of(k) for k in compiled.predicates], dtype=compiled.dtype
+        )
+        self._delta = self._delta.to(dev)
+        self._uniform = not isinstance(self.config.margin, Mapping)
         self._compile_barriers()
         self._dims: dict[int, torch.Tensor] = {}
 
@@ -228,6 +254,7 @@ class CBFShield:
         self._slots = slots
         self._static = True
         self._host_tables = None  # numpy views of _long and _float, made on first use
+        self._delta_used = None  # δ of the `_used` columns, as numpy in each dtype, made on first use
 
     def _barriers(self, q: torch.Tensor, values_t: torch.Tensor):
         """(cols, sign, sel, pos) of the barriers at q_t; pos is None in the `_select` layout."""
@@ -278,6 +305,12 @@ class CBFShield:
         """(N, K) barrier values at `values` for the barriers chosen at `values_t` (default the same)."""
         cols, sign, sel, pos = self._barriers(q, values if values_t is None else values_t)
         return self._layout(values.gather(1, cols) * sign, sel, pos, torch.nan)
+
+    def barrier_margins(self, q: torch.Tensor, values_t: torch.Tensor) -> torch.Tensor:
+        """(N, K) the margin δ of each barrier chosen at `values_t`, in `barrier_values`' layout (NaN in
+        unused slots)."""
+        cols, _sign, sel, pos = self._barriers(q, values_t)
+        return self._layout(self._delta.to(values_t.dtype)[cols], sel, pos, torch.nan)[0]
 
     def barriers_at(self, q: torch.Tensor, values: torch.Tensor, lazy: bool = False):
         """`barrier_values` (NaN in unused slots) and `cbf_min` at once, each barrier read once; with
@@ -339,9 +372,11 @@ class CBFShield:
         h_t, rhs = np.empty((n, b), dtype=vt.dtype), np.empty((n, b), dtype=vt.dtype)
         need, cbf_min = np.empty(n, dtype=np.bool_), np.empty(n, dtype=vt.dtype)
         one = vt.dtype.type  # the constants in the values' dtype, as the tensor formulas have them
+        if self._delta_used is None or self._delta_used.dtype != vt.dtype:
+            self._delta_used = compiled.host(self._delta.index_select(0, self._used).cpu()).astype(vt.dtype)
         _barrier_test(
             compiled.host(q, np.int64), *self._tables(), b, vt, vp, compiled.host(lb),
-            compiled.host(ub), one(cfg.margin), one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
+            compiled.host(ub), self._delta_used, one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
         )  # fmt: skip
         return compiled.back(h_t, rhs, need, cbf_min, like=values_t)
 
@@ -423,7 +458,6 @@ class CBFShield:
         a_sub = action.index_select(1, dims)
         lb = low - a_sub
         ub = high - a_sub
-        delta = cfg.margin
         if self._static:
             # Only the barriers' columns of the predicted values are read; lazy values (an
             # environment's, e.g. the kitchen's) compute just those.
@@ -439,6 +473,7 @@ class CBFShield:
                 (cols, sign, sel), pos = slots, None
             h_t = values_t.gather(1, cols) * sign
             h_pred = values_pred.gather(1, cols) * sign
+            delta = float(cfg.margin) if self._uniform else self._delta.to(h_t.dtype)[cols]
             rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
             need = (sel & (rhs < 0)).any(dim=1)
             # Actions out of their own bounds are clipped as part of the shield's correction.
@@ -893,7 +928,7 @@ def _barrier_values(q, long, flt, b, values, h, cbf_min):
 @numba.njit(cache=True, nogil=True)
 def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs, need, cbf_min):
     """`_barrier_values` at s_t, and per row i the linearised conditions: barrier k's column of `sub`
-    (the predicted values' barrier columns) is in slot b + k of `long`;
+    (the predicted values' barrier columns) is in slot b + k of `long`, its margin δ there in `delta`;
     rhs = (h_pred − δ) − (1 − α)(h_t − δ) (0 in unused slots). Row i needs the QP if some rhs < 0 or its action is out of its own bounds
     (lb > 0 or ub < 0)."""
     _barrier_values(q, long, flt, b, values_t, h_t, cbf_min)
@@ -904,8 +939,8 @@ def _barrier_test(q, long, flt, b, values_t, sub, lb, ub, delta, keep, h_t, rhs,
             if flt[qi, b + k] != 0:
                 rhs[i, k] = 0
                 continue
-            s = flt[qi, k]
-            r = (sub[i, long[qi, b + k]] * s - delta) - keep * (h_t[i, k] - delta)
+            s, c = flt[qi, k], long[qi, b + k]
+            r = (sub[i, c] * s - delta[c]) - keep * (h_t[i, k] - delta[c])
             rhs[i, k] = r
             broken = broken or r < 0
         for d in range(lb.shape[1]):

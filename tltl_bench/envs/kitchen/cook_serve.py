@@ -108,14 +108,18 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
   fitted by ``calibrate.py``). Each barrier's condition is also kept after a further step of zero action
   (`layout.Dynamics.ahead`), so that holding still stays a feasible answer at the next step
   (``shield_options={"lookahead": False}`` turns it off).
-- **Margins from the model's error.** The shield keeps each barrier above a margin δ per robot and
-  backend (`shield_margins`): the 99th percentile of the model's measured one-step error on the barriers
-  over expert and random motion (``config/model_error.json``, ``python -m tltl_bench.bench.model_error
-  --write``), rounded up to the millimetre, at least 5 mm. It is measured twice, with the grippers free
-  to turn and with ``hold_orientation``, and each environment takes the figures of its own rule: a
-  rotation command drags robosuite's grip site sideways, which the model does not predict, and only an
-  environment that takes rotation commands needs the margin for it. ``shield_options={"margin": ...}`` (one
-  number, or one per robot) and a method file's ``[env.shield_options]`` replace it.
+- **Margins from the model's error.** The shield keeps each barrier above a margin δ per robot,
+  backend and predicate family (`shield_margins`): the 99th percentile of the model's measured one-step
+  error on that family's barriers over expert and random motion (``config/model_error.json``,
+  ``python -m tltl_bench.bench.model_error --write``), rounded up to the millimetre, at least 5 mm. It
+  is measured twice, with the grippers free to turn and with ``hold_orientation``, and each
+  environment takes the figures of its own rule: a rotation command drags robosuite's grip site
+  sideways, which the model does not predict, and only an environment that takes rotation commands
+  needs the margin for it. The coupled barrier ``Apart`` takes the wider of the two: near it the robots
+  and what they hold can touch (a bottle held by Jaco pushed 5.7 mm off its predicted step by
+  Baxter's plate), which no end-effector model predicts. ``shield_options={"margin": ...}`` (one
+  number, a mapping by predicate name with ``"*"`` for the rest, or either per robot) and a method
+  file's ``[env.shield_options]`` replace it.
 - **Letting go.** The model carries a held object with the hand; where it is let go, it falls. The
   world predicts where it comes to rest (`PathKitchenWorld.release_guard`, the path level's rule:
   straight down onto the highest surface under it; the robosuite world uses the same rule for its
@@ -225,16 +229,39 @@ MIN_MARGIN = 0.005
 """The least margin δ of the kitchen's shield (metres), whatever its model's measured error."""
 
 
-def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -> dict[str, float]:
-    """The shield's margin δ per robot in `backend`: the 99th percentile of its model's optimistic
-    one-step barrier error (predicted less reached, the two robots predicted at once) over expert and
-    random motion, as ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error
-    --write``), rounded up to the millimetre and at least `MIN_MARGIN`. With `hold_orientation` the
-    figures measured with the grippers' orientation held (the motion such an environment can make: no
-    rotation commands), else those with them free. A method file's ``[env.shield_options] margin``
-    replaces it."""
-    data = json.loads(MODEL_ERROR.read_text())["held" if hold_orientation else "backends"][backend]
-    return {a: max(MIN_MARGIN, math.ceil(data[a]["all"]["p99_m"] * 1000 - 1e-9) / 1000) for a in data}
+COUPLED = ("Apart",)
+"""The barrier families that couple the robots: their margin is the widest measured for them (see
+`shield_margins`)."""
+
+
+def _mm(value: float) -> float:
+    return max(MIN_MARGIN, math.ceil(value * 1000 - 1e-9) / 1000)
+
+
+def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -> dict[str, dict[str, float]]:
+    """The shield's margin δ per robot in `backend`, by predicate family (a `ShieldConfig.margin`
+    mapping): the 99th percentile of the model's optimistic one-step error on that family's barriers
+    (predicted less reached, the two robots predicted at once) over expert and random motion, as
+    ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error --write``), rounded
+    up to the millimetre and at least `MIN_MARGIN`; ``"*"`` (a predicate of no measured family) the
+    robot's figure over all its barriers. With `hold_orientation` the figures measured with the
+    grippers' orientation held (the motion such an environment can make: no rotation commands), else
+    those with them free. A coupled family (`COUPLED`, ``Apart``) takes the wider of the two
+    measurements: near it the robots, and what they hold, can touch, which no end-effector model
+    predicts and neither measurement reaches (README, "Safety figures"). A method file's
+    ``[env.shield_options] margin`` replaces it."""
+    data = json.loads(MODEL_ERROR.read_text())
+    figures = data["held" if hold_orientation else "backends"][backend]
+    out = {}
+    for agent, fig in figures.items():
+        margins = {f: _mm(y["all"]["p99_m"]) for f, y in sorted(fig["families"].items())}
+        for f in COUPLED:
+            if f in margins:
+                margins[f] = max(
+                    _mm(data[k][backend][agent]["families"][f]["all"]["p99_m"]) for k in ("backends", "held")
+                )
+        out[agent] = {**margins, "*": _mm(fig["all"]["p99_m"])}
+    return out
 
 
 @register(ENV_ID)
