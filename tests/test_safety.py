@@ -236,6 +236,12 @@ def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tm
     options = safety.run_options(record, ["robosuite", "path"])
     assert options["robosuite"] == {"goal_features": True, "tighten": 0.015, "catch_up": 10}
     assert options["path"] == {"goal_features": True, "tighten": 0.015}  # the training's, on the path
+    # a run evaluated at the path level only: robosuite gets the training's, less the path level's own
+    trained = {"config": {"env_options": {"backend": "path", "goal_features": True, "gain_noise": 0.25}}}
+    assert safety.run_options(trained, ["robosuite", "path"]) == {
+        "robosuite": {"goal_features": True},
+        "path": {"goal_features": True, "gain_noise": 0.25},
+    }
     core = make("cook_serve-v0", backend="path", batched=True, goal_features=True)
     want = {a: core.obs_dim(a) for a in core.agents}
     seen = {}

@@ -234,19 +234,23 @@ def _random_run(core, tallies, episodes, generator, seed, progress) -> None:
 
 RUN_OPTION_DROP = ("backend", "shield", "horizon", "num_envs", "batched")
 """Options of a run's evaluation that the safety scenario sets itself."""
+PATH_ONLY = ("gain_noise",)
+"""Training options that only the path backend takes (`run_options`)."""
 
 
 def run_options(record: dict, backends) -> dict[str, dict]:
     """By backend, the environment options a saved run's policy was evaluated with there (its record's
     evaluation entries: the observation it reads, ``goal_features``, the automata's ``tighten`` and
     ``catch_up``, ``hold_orientation``, the knowledge base), less those the scenario sets itself
-    (`RUN_OPTION_DROP`); the training options, on the path backend, where no evaluation has them."""
+    (`RUN_OPTION_DROP`); where no evaluation has them, the training options (less the path level's
+    own, `PATH_ONLY`, on another backend)."""
     out = {}
     for backend in backends:
         found = [e.get("options", {}) for e in record.get("evaluation", [])
                  if e.get("options", {}).get("backend", "robosuite") == backend]  # fmt: skip
         options = found[0] if found else record.get("config", {}).get("env_options", {})
-        out[backend] = {k: v for k, v in options.items() if k not in RUN_OPTION_DROP}
+        drop = RUN_OPTION_DROP + (PATH_ONLY if not found and backend != "path" else ())
+        out[backend] = {k: v for k, v in options.items() if k not in drop}
     return out
 
 

@@ -115,9 +115,10 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
   is measured twice, with the grippers free to turn and with ``hold_orientation``, and each
   environment takes the figures of its own rule: a rotation command drags robosuite's grip site
   sideways, which the model does not predict, and only an environment that takes rotation commands
-  needs the margin for it. The coupled barrier ``Apart`` takes the wider of the two: near it the robots
-  and what they hold can touch (a bottle held by Jaco pushed 5.7 mm off its predicted step by
-  Baxter's plate), which no end-effector model predicts. ``shield_options={"margin": ...}`` (one
+  needs the margin for it. The coupled barrier ``Apart`` takes the wider of the two: it is kept where
+  the arms reach towards each other, at the edge of their workspace, where a joint can reach its
+  limit and the controller stops following the command (Jaco's hand 5.7 mm off its predicted step
+  there), which the model does not predict. ``shield_options={"margin": ...}`` (one
   number, a mapping by predicate name with ``"*"`` for the rest, or either per robot) and a method
   file's ``[env.shield_options]`` replace it.
 - **Letting go.** The model carries a held object with the hand; where it is let go, it falls. The
@@ -247,8 +248,9 @@ def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -
     robot's figure over all its barriers. With `hold_orientation` the figures measured with the
     grippers' orientation held (the motion such an environment can make: no rotation commands), else
     those with them free. A coupled family (`COUPLED`, ``Apart``) takes the wider of the two
-    measurements: near it the robots, and what they hold, can touch, which no end-effector model
-    predicts and neither measurement reaches (README, "Safety figures"). A method file's
+    measurements: it is kept where the arms reach towards each other, at the edge of their workspace,
+    where a joint can reach its limit (which the model does not know) and neither unshielded
+    measurement goes (README, "Safety figures"). A method file's
     ``[env.shield_options] margin`` replaces it."""
     data = json.loads(MODEL_ERROR.read_text())
     figures = data["held" if hold_orientation else "backends"][backend]
