@@ -403,7 +403,9 @@ def test_robots_driven_head_on_close_their_gap_no_faster_than_the_shield_allows(
 def test_the_robosuite_shield_predicts_where_a_released_plate_comes_to_rest():
     """robosuite's shield sees a release with the path level's rule (`KitchenWorld.release_guard`): the
     plate let go falls straight down, and its physics puts it within a centimetre of that."""
-    core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True, randomize=False)
+    core = make(
+        "cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True, randomize=False
+    )
     w = core.world
     zero = torch.tensor([[0.0] * 6 + [-1.0]])
 
