@@ -13,7 +13,10 @@ is safe) and what the shield's model predicted for the lowest (``pred``: their d
 model's error on it that step), its end effector's height and vertical velocity before the step, the
 commanded and the executed linear-velocity action (the shield's output, clipped to the bounds), ‖ā‖
 and whether its QP was infeasible, the gripper, and the FSPA state. ``--below MM`` prints only the steps
-whose lowest barrier is under MM millimetres (and the one before each).
+whose lowest barrier is under MM millimetres (and the one before each). ``--detail`` (robosuite) adds
+a second line per step: the end effector's landing off its predicted step (mm per axis, reached less
+predicted), its velocity, the robots' joints within 0.15 rad of a limit, the robots' actuators at a
+bound, and the contacts that involve a robot's body.
 """
 
 from __future__ import annotations
@@ -43,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--from", dest="start", type=int, default=0, help="print from this step on")
     parser.add_argument("--below", type=float, default=None, metavar="MM",
                         help="print only the steps whose lowest barrier is under MM mm, and the one before")  # fmt: skip
+    parser.add_argument("--margin", type=float, default=None, metavar="MM",
+                        help="one shield margin for every barrier of both robots (default: the kitchen's)")  # fmt: skip
+    parser.add_argument("--detail", action="store_true",
+                        help="robosuite: the prediction error per axis, joints near limits, saturated actuators, contacts")  # fmt: skip
     parser.add_argument("--lowest", type=int, default=3, help="how many of the lowest barriers to print")
     parser.add_argument("--earlier-shield", action="store_true",
                         help="each robot's shield alone, without the look-ahead (the earlier rule)")  # fmt: skip
@@ -62,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         options = run_options(record, {args.backend})[args.backend]
     earlier = {"coupling": "per-agent", "lookahead": False} if args.earlier_shield else {}
     shield_options = {**options.get("shield_options", {}), **earlier}
+    if args.margin is not None:
+        shield_options["margin"] = args.margin / 1000
     core = make("cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=steps,
                 **{**options, "shield": True, "shield_options": shield_options})  # fmt: skip
     generator = torch.Generator().manual_seed(args.seed)
@@ -100,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                     zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls, cross)))
                 )
                 predicted = core.shield_prediction(args.agent, state, executed)[0][0, cols] * signs
+                eef = core.world.predict(args.agent, state, executed[args.agent]).eef_pos[args.agent][0]
                 obs, _r, term, trunc, info = core.step(acts)
             values = (core.world_values(args.agent)[0, cols] * signs).tolist()
             low = sorted(zip(values, range(len(names))))[: args.lowest]
@@ -110,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
             line = (f"{t:4d}  {barriers} (pred {float(predicted[low[0][1]]) * 1000:.1f})  |  z {z:.3f} "
                     f"vz {vz:+.3f}  command ({cmd}) executed ({out})  ‖ā‖ {float(i.shield_correction[0]):.2f} "
                     f"infeasible {bool(i.shield_fallback[0])}  g {g:.2f}  q {int(i.fspa_state[0])}")  # fmt: skip
+            if args.detail:
+                new = core.world.get_state()
+                off = ((new.eef_pos[args.agent][0] - eef) * 1000).tolist()
+                vel = ", ".join(f"{x:+.3f}" for x in new.eef_vel[args.agent][0].tolist())
+                line += (f"\n      off ({', '.join(f'{x:+.1f}' for x in off)}) mm  velocity ({vel})  "
+                         + _limits(core.world))  # fmt: skip
             if t >= args.start and (args.below is None or low[0][0] * 1000 < args.below):
                 if args.below is not None and previous is not None and previous[0] == t - 1 > printed:
                     print(previous[1])
@@ -122,6 +138,31 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         core.world.close()
     return 0
+
+
+def _limits(world) -> str:
+    """The robots' joints near a limit, their actuators at a bound (not the fingers') and the contacts
+    that involve a robot's body, in the robosuite world's simulator now."""
+    import mujoco
+
+    m, d = world.scene.sim.model._model, world.scene.sim.data._data
+    name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or ""  # noqa: E731
+    near = []
+    for j in range(m.njnt):
+        if name(mujoco.mjtObj.mjOBJ_JOINT, j).startswith("robot") and m.jnt_limited[j]:
+            q, (lo, hi) = d.qpos[m.jnt_qposadr[j]], m.jnt_range[j]
+            if min(q - lo, hi - q) < 0.15:
+                near.append(f"{name(mujoco.mjtObj.mjOBJ_JOINT, j)} {q:.3f} in [{lo:.3f}, {hi:.3f}]")
+    bound = [
+        f"{name(mujoco.mjtObj.mjOBJ_ACTUATOR, k)} {d.ctrl[k]:+.1f}"
+        for k in range(m.nu)
+        if m.actuator_ctrllimited[k] and "finger" not in name(mujoco.mjtObj.mjOBJ_ACTUATOR, k)
+        and min(abs(d.ctrl[k] - m.actuator_ctrlrange[k][0]), abs(d.ctrl[k] - m.actuator_ctrlrange[k][1])) < 1e-3
+    ]  # fmt: skip
+    body = lambda g: name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])  # noqa: E731
+    touch = sorted({f"{body(c.geom1)}–{body(c.geom2)}" for c in d.contact[: d.ncon]
+                    if any(body(g).startswith(("robot", "gripper")) for g in (c.geom1, c.geom2))})  # fmt: skip
+    return f"near limits [{'; '.join(near)}]  at bounds [{'; '.join(bound)}]  contacts [{'; '.join(touch)}]"
 
 
 if __name__ == "__main__":
