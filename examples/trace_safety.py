@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="print only the steps whose lowest barrier is under MM mm, and the one before")  # fmt: skip
     parser.add_argument("--margin", type=float, default=None, metavar="MM",
                         help="one shield margin for every barrier of both robots (default: the kitchen's)")  # fmt: skip
+    parser.add_argument(
+        "--alpha", type=float, default=None, help="the CBF rate α (default: the environment's)"
+    )
     parser.add_argument("--detail", action="store_true",
                         help="robosuite: the prediction error per axis, joints near limits, saturated actuators, contacts")  # fmt: skip
     parser.add_argument("--lowest", type=int, default=3, help="how many of the lowest barriers to print")
@@ -71,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     shield_options = {**options.get("shield_options", {}), **earlier}
     if args.margin is not None:
         shield_options["margin"] = args.margin / 1000
+    if args.alpha is not None:
+        options["alpha"] = args.alpha
     core = make("cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=steps,
                 **{**options, "shield": True, "shield_options": shield_options})  # fmt: skip
     generator = torch.Generator().manual_seed(args.seed)

@@ -33,7 +33,7 @@ from tltl_bench.rl.shield import linearize
 
 from conftest import TASKS
 
-HOMES = {"jaco": (-0.163, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
+HOMES = {"jaco": (-0.203, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
 NON_ACTIONABLE = {"Holding", "Cooked", "KetchupApplied", "HotDogReady", "CustomerPresent"}
 
 
@@ -274,6 +274,19 @@ def drive(env, agent, target, grip, steps):
         acts[agent] = np.r_[np.clip((target - p) / 0.02, -1, 1), np.zeros(3), grip].astype(np.float32)
         env.step(acts)
     return w.get_state()
+
+
+def test_the_path_level_starts_each_hand_where_robosuite_does(env):
+    """`path.HOMES` and `path.HOME_QUATS` are measured in the robosuite kitchen: they must follow its
+    layout (a robot's base moved moves its home)."""
+    from tltl_bench.envs.kitchen.path import HOME_QUATS, HOMES
+
+    env.reset(seed=0)
+    scene = env.core.world.scene
+    reading = scene.read()
+    for a in AGENTS:
+        np.testing.assert_allclose(scene.home[a], HOMES[a], atol=1e-5)
+        np.testing.assert_allclose(reading[f"{a}_quat"], HOME_QUATS[a], atol=1e-5)
 
 
 def test_held_orientation_turns_the_grippers_back_to_their_reset_orientation():

@@ -21,7 +21,7 @@ from tltl_bench.logic.spec import load_spec
 
 from conftest import TASKS
 
-HOMES = {"jaco": (-0.163, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
+HOMES = {"jaco": (-0.203, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
 KNOB = (-0.175, -0.33, 0.826)
 
 

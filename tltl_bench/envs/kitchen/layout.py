@@ -36,7 +36,10 @@ class Layout:
 
     Attributes:
         table_size, table_top: the counter (full size) and the height of its top.
-        jaco_base, baxter_base: robot base positions; Baxter faces -x (yaw π).
+        jaco_base, baxter_base: robot base positions; Baxter faces -x (yaw π). Jaco's base stands 25 cm
+            behind its safe box's back face (x = −0.35 m; 21 cm until this release): nearer, the arm
+            folds so far to work at that face that, lifting there, its hand drifts backwards 1–4 mm a
+            step whatever it is told (the elbow near its limit), and the shield's model cannot see it.
         grill_pos: the grill's base (its body is a 0.20 × 0.24 × 0.06 box on the counter).
         grill_top: height of the grill's hot plate.
         grill_ellipsoid: centre offset from `grill_pos` and semi-axes of the grill's collision region.
@@ -47,7 +50,7 @@ class Layout:
             ((x_lo, x_hi), (y_lo, y_hi)); the bun starts on the red plate, the sausage on the blue one.
         serve_centre, serve_half: the serve region (a rectangle on the counter).
         serve_spot: where the red plate is served; customer_range: where the customer puts the green plate.
-        safe_box: per agent, the end effector's safe region. Jaco's stops 5 cm short of the pedestal
+        safe_box: per agent, the end effector's safe region. Jaco's stops 7 cm short of the pedestal
             its arm stands on (a cylinder of 18 cm radius about its base, up to 14 cm above the
             counter): in robosuite a hand sent further back jams its palm against it.
         reach_radius, home_radius, grasp_radius: Reached(o) radius, Reached(home) radius, and the radius
@@ -62,7 +65,7 @@ class Layout:
 
     table_size: Vec3 = (0.8, 1.3, 0.05)
     table_top: float = 0.8
-    jaco_base: Vec3 = (-0.56, -0.25, 0.0)
+    jaco_base: Vec3 = (-0.60, -0.25, 0.0)
     baxter_base: Vec3 = (0.70, 0.0, 0.0)
     grill_pos: Vec3 = (0.0, -0.40, 0.8)
     grill_top: float = 0.866

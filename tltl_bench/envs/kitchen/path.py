@@ -116,7 +116,7 @@ ROT_SCALE = 10.0
 SWITCH_RATE = math.pi / 6
 """The dial turns at most this much per step towards its target (π/3 in two steps)."""
 
-HOMES = {"jaco": (-0.16266, -0.268393, 1.007346), "baxter": (0.010387, 0.203726, 0.984809)}
+HOMES = {"jaco": (-0.20266, -0.268393, 1.007346), "baxter": (0.010387, 0.203726, 0.984809)}
 """Each end effector at its initial pose, as measured in the robosuite kitchen (`KitchenScene.home`)."""
 
 HOME_QUATS = {
