@@ -214,7 +214,8 @@ def test_baxter_serves_once_its_automaton_lets_it(specs):
 
 def test_noise_is_seeded(specs):
     core = stub_core(specs)
-    s = core.world.state  # Jaco near the switch's knob, its first goal: a reach below full speed, so the noise shows
+    # Jaco near the switch's knob, its first goal: a reach below full speed, so the noise shows
+    s = core.world.state
     core.world.state = replace(s, eef_pos={**s.eef_pos, "jaco": torch.tensor([KNOB]) + 0.01})
     a, b = KitchenExpert(core, noise=0.3, seed=1), KitchenExpert(core, noise=0.3, seed=1)
     assert torch.equal(a.act("jaco"), b.act("jaco"))
