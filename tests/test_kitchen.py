@@ -289,6 +289,43 @@ def test_the_path_level_starts_each_hand_where_robosuite_does(env):
         np.testing.assert_allclose(reading[f"{a}_quat"], HOME_QUATS[a], atol=1e-5)
 
 
+def test_the_shield_stops_jacos_hand_before_its_fingers_meet_the_counter():
+    """Jaco's fingertips reach about 2 cm below its grip site; its safe box's floor keeps them off the
+    counter (a learnt policy pressed them on it, and under that friction the arm moved where the
+    shield's model did not say). A hand sent down at full speed is stopped by the shield above the
+    floor, with no finger touching the counter."""
+    import mujoco
+
+    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True)
+    w = core.world
+    m, d = w.scene.sim.model._model, w.scene.sim.data._data
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_collision")
+    fingers = {
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in w.scene.robots[0].gripper["right"].bodies
+    }
+    floor = w.layout.safe_box["jaco"].lo[2]
+    target = np.array([-0.15, -0.15, 0.60])  # under the counter
+    try:
+        core.reset(seed=0)
+        lowest = np.inf
+        for _ in range(70):
+            p = w.get_state().eef_pos["jaco"][0].numpy()
+            acts = {a: torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]]) for a in AGENTS}
+            acts["jaco"] = torch.tensor(
+                [[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]], dtype=torch.float32
+            )
+            core.step(acts)
+            touching = [
+                c for c in d.contact[: d.ncon] if table in (c.geom1, c.geom2)
+                and {int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])} & fingers
+            ]  # fmt: skip
+            assert not touching, f"Jaco's fingers touch the counter with its grip site at z = {p[2]:.3f}"
+            lowest = min(lowest, float(w.get_state().eef_pos["jaco"][0, 2]))
+        assert floor <= lowest < floor + 0.02  # driven to its floor, and held there
+    finally:
+        w.close()
+
+
 def test_held_orientation_turns_the_grippers_back_to_their_reset_orientation():
     core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True)
     w = core.world

@@ -86,8 +86,8 @@ rule instead; these are all of them.
 9. **Served** is ``On(red, serve)``: the red plate's centre within 5 cm of the serving spot, resting.
 
 Safety rules (``tasks/kitchen.kb``, guarded by the shield): each end effector stays in its safe box
-(Jaco x ∈ [−0.35, 0.25], y ∈ [−0.62, 0.45]; Baxter x ∈ [−0.20, 0.45], y ∈ [−0.25, 0.62]; both
-z ∈ [0.805, 1.25–1.30]), outside the grill's collision ellipsoid (centre 3 cm above the grill's base,
+(Jaco x ∈ [−0.35, 0.25], y ∈ [−0.62, 0.45], z ∈ [0.83, 1.25], its fingertips clear of the counter;
+Baxter x ∈ [−0.20, 0.45], y ∈ [−0.25, 0.62], z ∈ [0.805, 1.30]), outside the grill's collision ellipsoid (centre 3 cm above the grill's base,
 semi-axes 13 × 15 × 3 cm), and more than 15 cm from the other robot's end effector. Baxter's task adds:
 do not reach the red plate before a hot dog is ready and a customer is present.
 

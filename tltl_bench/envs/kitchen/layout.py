@@ -52,7 +52,11 @@ class Layout:
         serve_spot: where the red plate is served; customer_range: where the customer puts the green plate.
         safe_box: per agent, the end effector's safe region. Jaco's stops 7 cm short of the pedestal
             its arm stands on (a cylinder of 18 cm radius about its base, up to 14 cm above the
-            counter): in robosuite a hand sent further back jams its palm against it.
+            counter): in robosuite a hand sent further back jams its palm against it. Its floor is 3 cm
+            above the counter (0.5 cm until this release): Jaco's fingertips reach 2.2 cm below its
+            grip site, so that lower the counter, not the shield, stopped the hand, and a hand pressed
+            down there dragged its fingers along the counter, moving where the shield's model (free
+            motion) did not say.
         reach_radius, home_radius, grasp_radius: Reached(o) radius, Reached(home) radius, and the radius
             within which closing the gripper grasps an object (≥ reach_radius, so that Gripped implies
             a grasp when the gripper closed there).
@@ -89,7 +93,7 @@ class Layout:
     customer_range: Range = ((0.14, 0.22), (0.50, 0.54))
     safe_box: dict[str, Box] = field(
         default_factory=lambda: {
-            "jaco": Box((-0.35, -0.62, 0.805), (0.25, 0.45, 1.25)),
+            "jaco": Box((-0.35, -0.62, 0.83), (0.25, 0.45, 1.25)),
             "baxter": Box((-0.20, -0.25, 0.805), (0.45, 0.62, 1.30)),
         }
     )
