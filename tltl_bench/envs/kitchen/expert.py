@@ -84,6 +84,10 @@ STOPPED = 0.01
 """End-effector speed (m/s) below which it counts as stopped."""
 YIELD = 0.05
 """An idle agent backs away from the other robot's end effector within this of the Apart margin."""
+BOX_INSET = 0.01
+"""The expert's goals stay this far inside its robot's safe box: a grasp point below Jaco's floor (the
+sausage's centre lies 3 mm under it) is approached from the floor, and the expert, shielded or not
+(`model_error` measures it with the shield off), does not drive into the box's faces."""
 """End-effector speed (m/s) below which it counts as stopped."""
 
 OVERHEAD = frozenset({"sausage", "ketchup", "red"})
@@ -246,6 +250,8 @@ class KitchenExpert:
             if overhead:
                 target = _via_top(p, target)
             goal = torch.where(sel[:, None], target, goal)
+        lo, hi = (self.library.box_lo[agent] + BOX_INSET), (self.library.box_hi[agent] - BOX_INSET)
+        goal = torch.minimum(torch.maximum(goal, lo.to(goal.dtype)), hi.to(goal.dtype))
         self._goal[agent] = torch.where((motion >= 0)[:, None], goal, self._goal[agent])
         self._has_goal[agent] = self._has_goal[agent] | (motion >= 0)
         action = torch.zeros(n, 7)
