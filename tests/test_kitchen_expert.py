@@ -241,3 +241,29 @@ def test_many_expert_episodes_on_the_path_backend():
     r = run_expert("cook_serve-v0", episodes=64, backend="path", seed=0)
     assert all(r["successes"][a] == 64 for a in AGENTS), r["successes"]  # README: 64/64 both tasks
     assert all(r["traps"][a] == 0 for a in AGENTS)
+
+
+def test_the_unshielded_expert_keeps_inside_its_safe_box():
+    """`model_error` measures the model on the expert's motion with the shield off: the expert has to
+    stay inside the safe boxes itself (its goals inset, `BOX_INSET`, and braked, `BRAKE`), Jaco's
+    grasp points at its floor included; what it leaves to the shield is the robots' `Apart`."""
+    from tltl_bench.bench.model_error import barrier_columns
+    from tltl_bench.envs import make
+    from tltl_bench.logic.ast import parse_key
+
+    core = make("cook_serve-v0", backend="path", batched=True, num_envs=16, shield=False)
+    core.reset(seed=1)
+    expert = KitchenExpert(core, seed=1)
+    seen = {a: torch.zeros(16, dtype=torch.bool) for a in AGENTS}
+    causes = []
+    for _ in range(800):
+        core.step(expert.actions())
+        for a in AGENTS:
+            c = core.runtimes[a].compiled
+            cols = barrier_columns(c)
+            trap = c.is_trap[core.q[a]]
+            for i in torch.nonzero(trap & ~seen[a]).flatten().tolist():
+                lowest = cols[int(torch.argmin(core.world_values(a)[i, cols]))]
+                causes.append(parse_key(c.predicates[int(lowest)])[0])
+            seen[a] |= trap
+    assert "SafeBox" not in causes, causes

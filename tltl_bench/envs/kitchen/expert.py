@@ -68,6 +68,10 @@ SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart"})
 
 GAIN = 1.0 / 0.02
 """P gain: full speed (a 5 cm OSC offset) beyond 2 cm of error."""
+BRAKE = 2.0
+"""Velocity feedback (action per m/s): the expert slows down over the last few centimetres to a goal,
+overshooting a full-speed descent by about 4 mm at the path level instead of 11 mm, so that unshielded
+it stops above a goal at its safe box's floor (`BOX_INSET`)."""
 CLEARANCE = 0.08
 """Height above a target at which the end effector travels to it."""
 XY_TOL = 0.02
@@ -255,7 +259,7 @@ class KitchenExpert:
         self._goal[agent] = torch.where((motion >= 0)[:, None], goal, self._goal[agent])
         self._has_goal[agent] = self._has_goal[agent] | (motion >= 0)
         action = torch.zeros(n, 7)
-        action[:, :3] = ((goal - p) * GAIN).clamp(-1.0, 1.0)
+        action[:, :3] = ((goal - p) * GAIN - state.eef_vel[agent] * BRAKE).clamp(-1.0, 1.0)
         # An agent with nowhere to go makes way: within YIELD of the Apart margin of the other robot's
         # end effector it backs away from it (the other's shield would otherwise stop it short).
         others = [o for o in core.agents if o != agent]
