@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from tltl_bench.envs.core import BatchedWorld, SpecCore
-from tltl_bench.envs.kitchen.expert import KitchenExpert, run_expert
+from tltl_bench.envs.kitchen.expert import BOX_INSET, KitchenExpert, run_expert
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable
 from tltl_bench.envs.kitchen.state import KitchenState
@@ -141,9 +141,12 @@ def test_the_expert_turns_the_grill_on_first(specs):
     a = KitchenExpert(core).act("jaco")[0]
     toward = torch.tensor(KNOB) - torch.tensor(HOMES["jaco"])
     assert float(a[:3] @ toward) > 0 and a[6] == 0  # towards the dial; the gripper waits (it is open)
-    # at the dial with the gripper open: close it there (Gripped(switch)), without moving
+    # at the dial with the gripper open: close it there (Gripped(switch)), without moving; the dial lies
+    # at Jaco's floor, so the expert's goal is the point above it inside its box (`BOX_INSET`)
     s = core.world.state
-    core.world.state = replace(s, eef_pos={**s.eef_pos, "jaco": torch.tensor([KNOB])})
+    floor = Layout().safe_box["jaco"].lo[2] + BOX_INSET
+    at_dial = torch.tensor([[KNOB[0], KNOB[1], max(KNOB[2], floor)]])
+    core.world.state = replace(s, eef_pos={**s.eef_pos, "jaco": at_dial})
     core.q["jaco"] = torch.tensor([1])
     a = KitchenExpert(core).act("jaco")[0]
     assert edge_of(core, "jaco") == (1, 2) and a[6] == 1 and a[:3].abs().max() < 1e-4

@@ -531,12 +531,14 @@ def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_gri
     pos[0, OBJECTS.index("sausage")] = grill
     w._state = replace(s, obj_pos=pos)
     knob = s.knob_pos[0]
-    dr.go("jaco", knob, -1)
+    at = knob.clone()  # the dial lies at Jaco's floor: the hand works from 1 cm above it
+    at[2] = max(float(at[2]), lay.safe_box["jaco"].lo[2] + 0.01)
+    dr.go("jaco", at, -1)
     assert float(w.get_state().cook_time[0]) == 0
     angles = []
     dr.grip["jaco"] = 1.0
     for _ in range(4):
-        dr.step("jaco", knob)
+        dr.step("jaco", at)
         angles.append(float(w.get_state().switch_angle[0]))
     # g: 0.25, 0.5 (closes: toggles), then the dial turns π/6 a step to π/3
     assert angles[0] == 0 and angles[1] == pytest.approx(lay.switch_on_angle / 2)
@@ -544,18 +546,18 @@ def test_the_switch_toggles_in_two_steps_and_the_timer_cooks_only_on_the_hot_gri
     assert torch.equal(w.get_state().knob_pos[0], knob)  # the knob stays put
     cooked = float(w.get_state().cook_time[0])
     assert cooked == 2  # counted from the step the angle passed π/6
-    dr.step("jaco", knob)
+    dr.step("jaco", at)
     assert float(w.get_state().cook_time[0]) == cooked + 1
     # taken off the grill, the timer stops
     s = w.get_state()
     pos = s.obj_pos.clone()
     pos[0, OBJECTS.index("sausage")] = grill + up(0.2)
     w._state = replace(s, obj_pos=pos)
-    dr.step("jaco", knob)
+    dr.step("jaco", at)
     assert float(w.get_state().cook_time[0]) == cooked + 1
     # closing again at the dial turns it off
-    dr.go("jaco", knob, -1)
-    dr.go("jaco", knob, 1, hold=3)
+    dr.go("jaco", at, -1)
+    dr.go("jaco", at, 1, hold=3)
     assert float(w.get_state().switch_angle[0]) == 0
 
 
