@@ -16,8 +16,8 @@ import argparse
 
 import numpy as np
 import torch
+from trace_safety import barrier_table  # examples/, beside this script
 
-from tltl_bench.bench.model_error import barrier_columns
 from tltl_bench.envs import make
 from tltl_bench.envs.kitchen.layout import AGENTS
 
@@ -33,11 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     core = make("cook_serve-v0", backend=args.backend, batched=True, stages=None, hold_orientation=True)
     compiled = core.runtimes[args.agent].compiled
-    cols = barrier_columns(compiled)
-    names = [compiled.predicates[int(c)] for c in cols]
-    trap = compiled.trap_mask.any(dim=0)[:, None] & (compiled.lit_sign != 0)
-    sign = {int(c): -float(s) for c, s in zip(compiled.lit_index[trap], compiled.lit_sign[trap])}
-    signs = torch.tensor([sign[int(c)] for c in cols])
+    cols, names, signs = barrier_table(compiled)
     target = np.asarray(args.to)
     try:
         core.reset(seed=args.seed)

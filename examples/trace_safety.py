@@ -14,7 +14,7 @@ model's error on it that step), its end effector's height and vertical velocity 
 commanded and the executed linear-velocity action (the shield's output, clipped to the bounds), ‖ā‖
 and whether its QP was infeasible, the gripper, and the FSPA state. ``--below MM`` prints only the steps
 whose lowest barrier is under MM millimetres (and the one before each). ``--detail`` (robosuite) adds
-a second line per step: the end effector's landing off its predicted step (mm per axis, reached less
+a second line per step: where the end effector lands, and how far off its predicted step (mm per axis, reached less
 predicted), its velocity, the robots' joints within 0.15 rad of a limit, the robots' actuators at a
 bound, and the contacts that involve a robot's body.
 """
@@ -31,6 +31,16 @@ from tltl_bench.bench.model_error import barrier_columns
 from tltl_bench.bench.safety import SCENARIO_OPTIONS, STRESS_OFFSET, _stress_actions, run_options
 from tltl_bench.envs import make
 from tltl_bench.rl.shield import correct_jointly
+
+
+def barrier_table(compiled) -> tuple[torch.Tensor, list[str], torch.Tensor]:
+    """A robot's barrier columns (`barrier_columns`), their predicates' names and the sign that makes
+    each a barrier: the robustness of the trap literal's negation, −value where the literal is positive."""
+    cols = barrier_columns(compiled)
+    names = [compiled.predicates[int(c)] for c in cols]
+    trap = compiled.trap_mask.any(dim=0)[:, None] & (compiled.lit_sign != 0)
+    sign = {int(c): -float(s) for c, s in zip(compiled.lit_index[trap], compiled.lit_sign[trap])}
+    return cols, names, torch.tensor([sign[int(c)] for c in cols])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,13 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         from tltl_bench.envs.kitchen.expert import KitchenExpert
 
         expert = KitchenExpert(core, noise=args.noise, seed=seed)
-    compiled = core.runtimes[args.agent].compiled
-    cols = barrier_columns(compiled)
-    names = [compiled.predicates[int(c)] for c in cols]
-    # a barrier is the robustness of the trap literal's negation: −value where the literal is positive
-    trap = compiled.trap_mask.any(dim=0)[:, None] & (compiled.lit_sign != 0)
-    sign = {int(c): -float(s) for c, s in zip(compiled.lit_index[trap], compiled.lit_sign[trap])}
-    signs = torch.tensor([sign[int(c)] for c in cols])
+    cols, names, signs = barrier_table(core.runtimes[args.agent].compiled)
     previous, printed = None, -1
     try:
         for t in range(steps):
@@ -129,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
                 new = core.world.get_state()
                 off = ((new.eef_pos[args.agent][0] - eef) * 1000).tolist()
                 vel = ", ".join(f"{x:+.3f}" for x in new.eef_vel[args.agent][0].tolist())
-                line += (f"\n      off ({', '.join(f'{x:+.1f}' for x in off)}) mm  velocity ({vel})  "
+                hand = ", ".join(f"{x:+.3f}" for x in new.eef_pos[args.agent][0].tolist())
+                line += (f"\n      hand ({hand})  off ({', '.join(f'{x:+.1f}' for x in off)}) mm  velocity ({vel})  "
                          + _limits(core.world))  # fmt: skip
             if t >= args.start and (args.below is None or low[0][0] * 1000 < args.below):
                 if args.below is not None and previous is not None and previous[0] == t - 1 > printed:
