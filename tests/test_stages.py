@@ -75,6 +75,22 @@ def test_the_expert_finishes_the_task_from_any_stage(path_core):
         assert bool(c.accepting[core.q["jaco"]].all()), (q, core.q["jaco"])
 
 
+def test_a_start_at_rest_leaves_the_hands_where_the_expert_left_them_but_still(path_core):
+    core = path_core
+    moving = 0
+    for q in core.stage_bank.states("jaco"):
+        core.reset(seed=2, initial_states={"jaco": torch.tensor(q)}, strict=True)
+        moving += sum(int((core.world.get_state().eef_vel[a].norm(dim=1) > 1e-3).sum()) for a in core.agents)
+        core.reset(seed=2, initial_states={"jaco": torch.tensor(q)}, strict=True, at_rest=True)
+        before = core.world.get_state()
+        assert all(float(before.eef_vel[a].abs().max()) == 0.0 for a in core.agents)
+        core.step({a: torch.zeros(core.num_envs, core.world.action_dim[a]) for a in core.agents})
+        after = core.world.get_state()
+        for a in core.agents:  # nothing commanded, nothing carried on: the hands hold still
+            assert torch.allclose(after.eef_pos[a], before.eef_pos[a], atol=1e-6)
+    assert moving > 0  # the bank's snapshots do move: the start at rest is what stills them
+
+
 def test_snapshot_and_restore_round_trip(path_core):
     core = path_core
     core.reset(seed=3)
@@ -154,6 +170,10 @@ def test_robosuite_restore_is_exact_after_a_reset():
         core.world.step(action)
         again = core.world.snapshot()
         assert all(torch.equal(again[k], after[k]) for k in after)
+        assert float(after["sim/qvel"].abs().max()) > 0.0
+        core.world.restore(torch.ones(1, dtype=torch.bool), core.world.at_rest(after))
+        still = core.world.get_state()
+        assert all(float(still.eef_vel[a].abs().max()) == 0.0 for a in core.agents)
     finally:
         core.world.close()
 

@@ -2,7 +2,9 @@
 
 For each agent and each FSPA state q that is neither the trap nor accepting (and that the environment
 can start in: `SpecCore.start_states`), `probe` starts `trials` randomised episodes in q with the world
-consistent with it (the stage bank of `tltl_bench.envs.stages`), runs the policy for `steps` steps
+consistent with it (the stage bank of `tltl_bench.envs.stages`) and at rest (a snapshot the expert left
+mid-motion would otherwise carry the hand on, and a policy that does nothing could leave q by the
+expert's momentum), runs the policy for `steps` steps
 (paper: 200 for Jaco, 100 for Baxter) and records
 
 * **success**: the share of trials that leave q for a state other than the trap, i.e. where the
@@ -81,7 +83,7 @@ def _probe_agent(core, policy, agent, states, trials, horizon, seed, effort_thre
     compiled = core.runtimes[agent].compiled
     n = core.num_envs
     start = torch.tensor(states, dtype=torch.long).repeat_interleave(trials)
-    obs, _ = core.reset(seed=seed, initial_states={agent: start}, strict=True)
+    obs, _ = core.reset(seed=seed, initial_states={agent: start}, strict=True, at_rest=True)
     left_at = torch.full((n,), -1, dtype=torch.long)
     effort = torch.zeros(n)
     inside = torch.zeros(n)

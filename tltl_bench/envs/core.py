@@ -112,7 +112,8 @@ class BatchedWorld:
     #
     # Optional, for starts in the middle of a task from a `tltl_bench.envs.stages.StageBank`:
     # `snapshot() -> dict[str, Tensor]` (the whole state, leading dimension N) and
-    # `restore(mask, rows)` (set the environments in `mask`, in order, to those rows).
+    # `restore(mask, rows)` (set the environments in `mask`, in order, to those rows); and, for starts at
+    # rest (`SpecCore.reset(at_rest=True)`), `at_rest(rows) -> rows`: those rows with every velocity zero.
 
 
 def act_until_done(act, agents, done: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -452,14 +453,16 @@ class SpecCore:
             self.generator.manual_seed(int(seed))
 
     def reset(self, seed: int | None = None, mask: torch.Tensor | None = None,
-              initial_states: Mapping[str, torch.Tensor] | None = None, strict: bool = False):  # fmt: skip
+              initial_states: Mapping[str, torch.Tensor] | None = None, strict: bool = False,
+              at_rest: bool = False):  # fmt: skip
         """Reset the environments in `mask` (default all); returns observations and info.
 
         `initial_states` maps agents to the FSPA states (scalar or (N,); −1: the state read from s_0)
         their episodes start in. With a stage bank the world is restored to a snapshot where those
         states hold (every agent then starts in the snapshot's state); an environment the bank has no
         snapshot for starts from a plain reset in the state it reads from s_0, or raises ValueError
-        when `strict`.
+        when `strict`. A snapshot is taken as the expert left it, moving; with `at_rest` every body in
+        it starts still (the world's ``at_rest``), so that what follows is the policy's doing alone.
         """
         self.seed(seed)
         n = self.num_envs
@@ -469,7 +472,7 @@ class SpecCore:
                 a: torch.as_tensor(q, dtype=torch.long).expand(n) for a, q in initial_states.items()
             }
             if self._stages is not None:
-                initial_states = self._reset_from_bank(mask, initial_states, strict)
+                initial_states = self._reset_from_bank(mask, initial_states, strict, at_rest)
             else:
                 self.world.consistent_reset(mask, self.generator, initial_states)
         else:
@@ -532,7 +535,7 @@ class SpecCore:
         return torch.nonzero(~c.is_trap & ~c.accepting).flatten().tolist()
 
     def _reset_from_bank(
-        self, mask: torch.Tensor, want: Mapping[str, torch.Tensor], strict: bool
+        self, mask: torch.Tensor, want: Mapping[str, torch.Tensor], strict: bool, at_rest: bool = False
     ) -> dict[str, torch.Tensor]:
         """Plain reset, then restore a bank snapshot wherever a requested state differs from the one the
         automaton reads from s_0; returns every agent's start state."""
@@ -568,7 +571,12 @@ class SpecCore:
                     + " (not every combination: the bank holds the joint states the expert passed through)"
                 )
         if bool(hit.any()):
-            self.world.restore(hit, bank.take(idx[hit]))
+            rows = bank.take(idx[hit])
+            if at_rest:
+                if not hasattr(self.world, "at_rest"):
+                    raise ValueError(f"{type(self.world).__name__} cannot start its snapshots at rest")
+                rows = self.world.at_rest(rows)
+            self.world.restore(hit, rows)
         k = idx.clamp(min=0)
         return {a: torch.where(hit, bank.q[k, bank.agents.index(a)], natural[a]) for a in self.agents}
 

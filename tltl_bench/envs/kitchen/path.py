@@ -875,6 +875,13 @@ class PathKitchenWorld(BatchedWorld):
         self._customer_spot = put(self._customer_spot, rows["customer_spot"])
         self._ang_vel = {a: put(self._ang_vel[a], rows[f"ang_vel/{a}"]) for a in AGENTS}
 
+    @staticmethod
+    def at_rest(rows: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Snapshot `rows` with the hands' linear and angular velocities zero (the objects move only
+        with a hand here)."""
+        still = ("eef_vel/", "ang_vel/")
+        return {k: torch.zeros_like(v) if k.startswith(still) else v for k, v in rows.items()}
+
     # -- the world's interface -----------------------------------------------------------------------
     def get_state(self) -> KitchenState:
         return self._state

@@ -291,6 +291,12 @@ class KitchenWorld(BatchedWorld):
         out["stand"] = np.asarray(self.stand, float).copy()
         return {k: torch.as_tensor(np.asarray(v, dtype=np.float64))[None] for k, v in out.items()}
 
+    @staticmethod
+    def at_rest(rows: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Snapshot `rows` with every joint still (MuJoCo's qvel and its solver's warm start zero)."""
+        still = ("sim/qvel", "sim/qacc_warmstart")
+        return {k: torch.zeros_like(v) if k in still else v for k, v in rows.items()}
+
     def restore(self, mask: torch.Tensor, rows: Mapping[str, torch.Tensor]) -> None:
         """Set the environment to snapshot `rows` (each (1, ...)) if `mask` selects it."""
         if not bool(torch.as_tensor(mask).reshape(-1)[0]):
