@@ -326,6 +326,32 @@ def test_the_shield_stops_jacos_hand_before_its_fingers_meet_the_counter():
         w.close()
 
 
+def test_a_full_speed_drive_into_jacos_back_corner_stays_inside_its_box():
+    """Sent down and back at full speed into the corner of its safe box's back face and floor, Jaco's
+    hand is stopped inside (the promise: every barrier ≥ 0 at every step). With the orientation held
+    at the position's stiffness the wrist's torque saturated low at that face and the hand kept moving
+    back under the shield's forward correction, crossing `SafeBox(xmin)` at step 17."""
+    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True)
+    w = core.world
+    compiled = core.runtimes["jaco"].compiled
+    target = np.array([-0.33, -0.20, 0.60])  # behind the back face, under the counter
+    try:
+        core.reset(seed=0)
+        least = np.inf
+        for _ in range(30):
+            p = w.get_state().eef_pos["jaco"][0].numpy()
+            acts = {a: torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]]) for a in AGENTS}
+            acts["jaco"] = torch.tensor(
+                [[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]], dtype=torch.float32
+            )
+            _, _, _, _, info = core.step(acts)
+            least = min(least, float(info["jaco"].cbf_min[0]))
+            assert not bool(compiled.is_trap[core.q["jaco"]][0]), f"a barrier crossed: {least * 1000:.1f} mm"
+        assert 0.0 <= least < 0.01  # driven to the corner, and held inside it
+    finally:
+        w.close()
+
+
 def test_held_orientation_turns_the_grippers_back_to_their_reset_orientation():
     core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True)
     w = core.world
