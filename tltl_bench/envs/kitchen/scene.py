@@ -4,7 +4,11 @@
 each other across a counter (robosuite's `TableArena`), a grill with a hinged switch (`assets/grill.xml`),
 a sausage, a bun, a ketchup bottle and three plates (robosuite primitives). Both robots run robosuite's
 `BASIC` composite controller with an `OSC_POSE` arm controller in the world frame; the gains are in
-`config/*.json`. Weld equality constraints, declared inactive in the model, implement grasps.
+`config/*.json`. Jaco's orientation gain (40) is below its position gain (150): the kitchen's methods
+hold the grippers' orientation, and where the held pose needs Jaco's wrist (joint 6) past its limit, a
+stiff orientation saturated the wrist's torque and pulled the hand off its commanded path, where the
+shield's model could not follow it. Weld equality constraints, declared inactive in the model,
+implement grasps.
 
 The scene knows MuJoCo and robosuite; it knows nothing of predicates or specifications. The modelling
 rules (when a grasp happens, when the switch flips, how long cooking takes) live in `world.py`, which
