@@ -191,9 +191,9 @@ def test_the_kitchens_margins_come_from_its_models_measured_error():
                 assert near(by_family["*"], fig["all"]["p99_m"])
                 assert set(by_family) == {*fig["families"], "*"}
                 for family, delta in by_family.items():
-                    if family in COUPLED:  # the wider of the two measurements
+                    if family in COUPLED:  # the largest error measured under either rule
                         widest = max(
-                            data[k][backend][agent]["families"][family]["all"]["p99_m"]
+                            data[k][backend][agent]["families"][family]["all"]["max_m"]
                             for k in ("backends", "held")
                         )
                         assert near(delta, widest), (backend, agent, family)

@@ -231,8 +231,8 @@ MIN_MARGIN = 0.005
 
 
 COUPLED = ("Apart",)
-"""The barrier families that couple the robots: their margin is the widest measured for them (see
-`shield_margins`)."""
+"""The barrier families that couple the robots: their margin is the largest error measured on them
+(see `shield_margins`)."""
 
 
 def _mm(value: float) -> float:
@@ -247,10 +247,11 @@ def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -
     up to the millimetre and at least `MIN_MARGIN`; ``"*"`` (a predicate of no measured family) the
     robot's figure over all its barriers. With `hold_orientation` the figures measured with the
     grippers' orientation held (the motion such an environment can make: no rotation commands), else
-    those with them free. A coupled family (`COUPLED`, ``Apart``) takes the wider of the two
-    measurements: it is kept where the arms reach towards each other, at the edge of their workspace,
-    where a joint can reach its limit (which the model does not know) and neither unshielded
-    measurement goes (README, "Safety figures"). A method file's
+    those with them free. A coupled family (`COUPLED`, ``Apart``) takes the largest error measured
+    on it under either rule, not a percentile: its error is two arms' at once, and it is kept where
+    the arms reach towards each other, at the edge of their workspace, where a wrist can reach its
+    limit (which the model does not know) and the hand leave its path by more than any unshielded
+    measurement's 99th percentile (README, "The wrist's mend"). A method file's
     ``[env.shield_options] margin`` replaces it."""
     data = json.loads(MODEL_ERROR.read_text())
     figures = data["held" if hold_orientation else "backends"][backend]
@@ -260,7 +261,7 @@ def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -
         for f in COUPLED:
             if f in margins:
                 margins[f] = max(
-                    _mm(data[k][backend][agent]["families"][f]["all"]["p99_m"]) for k in ("backends", "held")
+                    _mm(data[k][backend][agent]["families"][f]["all"]["max_m"]) for k in ("backends", "held")
                 )
         out[agent] = {**margins, "*": _mm(fig["all"]["p99_m"])}
     return out
