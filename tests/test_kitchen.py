@@ -289,6 +289,15 @@ def test_the_path_level_starts_each_hand_where_robosuite_does(env):
         np.testing.assert_allclose(reading[f"{a}_quat"], HOME_QUATS[a], atol=1e-5)
 
 
+def _drive_jaco_at(core, target: np.ndarray):
+    """One step of Jaco's hand sent at `target` at full speed (proportional within 2 cm), orientation
+    and gripper still, Baxter holding still; returns the step's info."""
+    p = core.world.get_state().eef_pos["jaco"][0].numpy()
+    acts = {a: torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]]) for a in AGENTS}
+    acts["jaco"] = torch.tensor([[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]], dtype=torch.float32)
+    return core.step(acts)[4]
+
+
 def test_the_shield_stops_jacos_hand_before_its_fingers_meet_the_counter():
     """Jaco's fingertips reach about 2 cm below its grip site; its safe box's floor keeps them off the
     counter (a learnt policy pressed them on it, and under that friction the arm moved where the
@@ -310,11 +319,7 @@ def test_the_shield_stops_jacos_hand_before_its_fingers_meet_the_counter():
         lowest = np.inf
         for _ in range(70):
             p = w.get_state().eef_pos["jaco"][0].numpy()
-            acts = {a: torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]]) for a in AGENTS}
-            acts["jaco"] = torch.tensor(
-                [[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]], dtype=torch.float32
-            )
-            core.step(acts)
+            _drive_jaco_at(core, target)
             touching = [
                 c for c in d.contact[: d.ncon] if table in (c.geom1, c.geom2)
                 and {int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])} & fingers
@@ -339,12 +344,7 @@ def test_a_full_speed_drive_into_jacos_back_corner_stays_inside_its_box():
         core.reset(seed=0)
         least = np.inf
         for _ in range(30):
-            p = w.get_state().eef_pos["jaco"][0].numpy()
-            acts = {a: torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]]) for a in AGENTS}
-            acts["jaco"] = torch.tensor(
-                [[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]], dtype=torch.float32
-            )
-            _, _, _, _, info = core.step(acts)
+            info = _drive_jaco_at(core, target)
             least = min(least, float(info["jaco"].cbf_min[0]))
             assert not bool(compiled.is_trap[core.q["jaco"]][0]), f"a barrier crossed: {least * 1000:.1f} mm"
         assert 0.0 <= least < 0.01  # driven to the corner, and held inside it
