@@ -67,6 +67,22 @@ def test_probing_a_folder_that_is_not_a_run_is_a_clear_error(tmp_path, capsys):
     assert "not a run folder" in capsys.readouterr().err
 
 
+def test_a_checkpoint_that_is_not_the_records_is_refused(tmp_path, capsys):
+    import shutil
+
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        run_one("nav2d", "ppo-fspa-cbf-kb", seed, runs, frames=256)
+    run_dir = runs / "nav2d" / "ppo-fspa-cbf-kb" / "seed0"
+    shutil.copy(runs / "nav2d" / "ppo-fspa-cbf-kb" / "seed1" / "checkpoint.pt", run_dir / "checkpoint.pt")
+    for command in (["probe", str(run_dir), "--trials", "1"],
+                    ["safety", "--run", str(run_dir), "--out", str(tmp_path / "safety.json")]):  # fmt: skip
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert "is not the checkpoint" in err and "record.json" in err and "Traceback" not in err
+    assert not (run_dir / "probe_saved.json").exists() and not (tmp_path / "safety.json").exists()
+
+
 def test_a_per_task_table_for_an_unknown_task_is_refused(tmp_path):
     import pytest
 

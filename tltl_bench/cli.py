@@ -349,6 +349,34 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _saved_run(run_dir) -> tuple[dict, Path]:
+    """A run folder's record and the path of its checkpoint, checked to belong together: the checkpoint's
+    last iteration (its frames and training wall time) is the record's last curve point. A checkpoint of
+    another run, or of the same run at another point (copied over, or trained on after the record was
+    written), is refused rather than measured under the record's name."""
+    import torch
+
+    from tltl_bench.bench.records import read_json
+
+    run = Path(run_dir)
+    rec_path, ckpt = run / "record.json", run / "checkpoint.pt"
+    if not rec_path.is_file() or not ckpt.is_file():
+        raise UsageError(f"{run} is not a run folder with record.json and checkpoint.pt")
+    record = read_json(rec_path)
+    saved = torch.load(ckpt, weights_only=False, map_location="cpu")
+    curves = record.get("curves") or []
+    if curves and "frames" in saved:
+        last = curves[-1]
+        if (saved["frames"], saved.get("wall_time")) != (last.get("frames"), last.get("wall_time")):
+            raise UsageError(
+                f"{ckpt} is not the checkpoint {rec_path} was written from: it holds "
+                f"{saved['frames']:,} frames after {saved.get('wall_time') or 0:.1f} s of training, the "
+                f"record's training ended at {last.get('frames') or 0:,} frames after "
+                f"{last.get('wall_time') or 0:.1f} s (copy the checkpoint from the folder the run was made in)"
+            )
+    return record, ckpt
+
+
 def cmd_probe(args) -> int:
     """Probe a saved policy FSPA state by FSPA state; write the probe and its heat map."""
     import torch
@@ -360,10 +388,7 @@ def cmd_probe(args) -> int:
 
     torch.set_num_threads(1)
     run = Path(args.run)
-    rec_path, ckpt = run / "record.json", run / "checkpoint.pt"
-    if not rec_path.is_file() or not ckpt.is_file():
-        raise UsageError(f"{run} is not a run folder with record.json and checkpoint.pt")
-    record = json.loads(rec_path.read_text())
+    record, ckpt = _saved_run(run)
     result = load_policy(ckpt, record["config"]["algorithm"], record["config"]["hyperparameters"])
     rows = probe(result.act, result.env_id, result.env_options, trials=args.trials, seed=args.seed)
     point = {"iteration": len(result.history), "frames": result.frames, "wall_time": result.wall_time,
@@ -393,8 +418,8 @@ def cmd_transfer(args) -> int:
     argv = ["--episodes", str(args.episodes), "--seed", str(args.seed), "--steps", str(args.steps)]
     argv += ["--out", args.out] if args.out else []
     argv += ["--run", args.run] if args.run else []
-    if args.run and not (Path(args.run) / "checkpoint.pt").is_file():
-        raise UsageError(f"{args.run} is not a run folder with record.json and checkpoint.pt")
+    if args.run:
+        _saved_run(args.run)
     from tltl_bench.bench.records import commit, fingerprint, read_json, versions, write_json_atomic
 
     made_at, code = commit(), fingerprint("")  # the code as the check starts, as a record's parts have it
@@ -414,8 +439,7 @@ def cmd_safety(args) -> int:
 
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.run and not (Path(args.run) / "checkpoint.pt").is_file():
-        raise UsageError(f"{args.run} is not a run folder with record.json and checkpoint.pt")
+    record, ckpt = _saved_run(args.run) if args.run else (None, None)
     if "policy" in (args.scenario or []) and not args.run:
         raise UsageError("--scenario policy needs --run RUN_DIR (a saved run)")
     scenarios = args.scenario or (["policy"] if args.run else None)
@@ -431,10 +455,8 @@ def cmd_safety(args) -> int:
     policy, options = None, None
     if args.run:
         from tltl_bench.algos.config import load_policy
-        from tltl_bench.bench.records import read_json
 
-        record = read_json(Path(args.run) / "record.json")
-        policy = load_policy(Path(args.run) / "checkpoint.pt", record["config"]["algorithm"],
+        policy = load_policy(ckpt, record["config"]["algorithm"],
                              record["config"]["hyperparameters"]).act  # fmt: skip
         options = safety.run_options(record, {entry[1] for entry in plan})  # the policy's observation
     data = safety.run_plan(plan, args.out, command="tltl-bench " + " ".join(args.argv), noise=args.noise,
