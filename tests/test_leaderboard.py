@@ -72,6 +72,9 @@ def test_write_leaderboard_files(tmp_path):
     assert (out / "stages_nav2d.png").stat().st_size > 0  # the stage-survival curves
     assert (out / "progress_training.png").stat().st_size > 0  # task-start progress during training
     assert "| 2 / 2 |" in md  # the median stage of ppo-fspa-cbf-kb's trials
+    # seed by seed: each seed's successes over its trials, and all seeds together
+    assert "| nav2d | default | robot | ppo-fspa-cbf-kb | 29/30 | 28/30 | 57/60 (95%) |" in md
+    assert "| task | eval | agent | method | seed 0 | seed 1 | all seeds |" in md
     assert "Safety and cost" in md and "IQM" in md
     with open(out / "aggregate.csv") as f:
         assert [r["method"] for r in csv.DictReader(f)] == ["ppo-fspa", "ppo-fspa-cbf-kb"]
@@ -193,3 +196,14 @@ def test_the_shields_check_of_each_seed_comes_from_the_safety_file(tmp_path):
     )
     with open(out / "leaderboard.csv") as f:
         assert next(csv.reader(f)) == COLUMNS
+
+
+def test_the_seed_by_seed_table_marks_a_seed_a_method_has_no_record_of():
+    from tltl_bench.bench.leaderboard import by_seed_table
+
+    recs = [record("ppo-fspa", 0, 12), record("ppo-fspa", 2, 15), record("bc", 1, 30)]
+    lines = by_seed_table(recs)
+    assert "| task | eval | agent | method | seed 0 | seed 1 | seed 2 | all seeds |" in lines
+    assert "| nav2d | default | robot | bc | — | 30/30 | — | 30/30 (100%) |" in lines
+    assert "| nav2d | default | robot | ppo-fspa | 12/30 | — | 15/30 | 27/60 (45%) |" in lines
+    assert by_seed_table([]) == []

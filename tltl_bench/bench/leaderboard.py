@@ -299,6 +299,36 @@ def write_leaderboard(runs: str | Path | list, out: str | Path, command: str | N
     return rows
 
 
+def by_seed_table(records: list[dict]) -> list[str]:
+    """The markdown lines of the successes of each row seed by seed (successes / trials of each seed's
+    evaluation, then all seeds together), in the order of `rows_from_records`."""
+    groups: dict[tuple, dict[int, tuple[int, int]]] = defaultdict(dict)
+    for rec in records:
+        for ev in rec.get("evaluation", []):
+            for agent, res in ev["agents"].items():
+                key = (rec["task"], ev["label"], agent, rec["method"])
+                groups[key][int(rec["seed"])] = (int(res["successes"]), int(res["trials"]))
+    if not groups:
+        return []
+    seeds = sorted({seed for by in groups.values() for seed in by})
+    lines = [
+        "",
+        "Successes seed by seed (successful trials / trials of each seed's evaluation; — where the seed has "
+        "no record), and over all seeds:",
+        "",
+        "| task | eval | agent | method | " + " | ".join(f"seed {s}" for s in seeds) + " | all seeds |",
+        "|---|---|---|---|" + "---:|" * (len(seeds) + 1),
+    ]
+    for (task, label, agent, method), by in sorted(groups.items()):
+        cells = [f"{by[s][0]}/{by[s][1]}" if s in by else "—" for s in seeds]
+        k, n = sum(v[0] for v in by.values()), sum(v[1] for v in by.values())
+        share = f" ({k / n:.0%})" if n else ""
+        lines.append(
+            f"| {task} | {label} | {agent} | {method} | " + " | ".join(cells) + f" | {k}/{n}{share} |"
+        )
+    return lines
+
+
 def markdown(rows: list[dict], records: list[dict], command: str | None = None,
              left_out: list[dict] | None = None, aggregate: list[dict] | None = None,
              checks: dict | None = None, stale_checks: dict | None = None, strict: bool = False) -> str:  # fmt: skip
@@ -331,6 +361,7 @@ def markdown(rows: list[dict], records: list[dict], command: str | None = None,
             f"{r['success_mean']:.0%} ± {r['success_std']:.0%} | [{r['ci_low']:.0%}, {r['ci_high']:.0%}] "
             f"| {progress} | {stage} | {r['min_cbf']} | {r['violations']} | {r['frames']:,} | {r['train_minutes']} |"
         )
+    lines += by_seed_table(records)
     lines += [
         "",
         "Safety and cost: violations per trial (a violation ends its trial, so this is also the failure rate, "
