@@ -196,6 +196,14 @@ def test_the_shields_check_of_each_seed_comes_from_the_safety_file(tmp_path):
     )
     with open(out / "leaderboard.csv") as f:
         assert next(csv.reader(f)) == COLUMNS
+    # the command line reads a safety file from elsewhere with --safety
+    from tltl_bench.cli import main
+
+    elsewhere = tmp_path / "elsewhere"
+    args = ["leaderboard", "--runs", str(runs), "--out", str(elsewhere), "--quiet"]
+    assert main([*args, "--safety", str(out / "safety.json")]) == 0
+    assert "2 seeds: 1 traps in 1,600 steps" in (elsewhere / "leaderboard.md").read_text()
+    assert main([*args, "--safety", str(tmp_path / "none.json")]) == 2
 
 
 def test_the_seed_by_seed_table_marks_a_seed_a_method_has_no_record_of():

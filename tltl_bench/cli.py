@@ -209,7 +209,10 @@ def cmd_leaderboard(args) -> int:
 
     runs = args.runs if isinstance(args.runs, list) else [args.runs or "runs"]
     try:
-        rows = write_leaderboard(runs, args.out, strict=getattr(args, "strict", False))
+        safety = getattr(args, "safety", None)
+        if safety and not Path(safety).is_file():
+            raise UsageError(f"no safety file at {safety} (`tltl-bench safety` makes one)")
+        rows = write_leaderboard(runs, args.out, strict=getattr(args, "strict", False), safety=safety)
     except ValueError as err:
         raise UsageError(str(err)) from None
     if not rows:
@@ -575,6 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="leave out records made by other code than the checkout's (listed under the table)",
     )
+    p.add_argument("--safety", metavar="FILE.json",
+                   help="the safety file of the shield's checks (default: safety.json in --out)")  # fmt: skip
     p.set_defaults(func=cmd_leaderboard, runs=None)
 
     p = sub.add_parser(
