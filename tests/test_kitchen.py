@@ -289,6 +289,16 @@ def test_the_path_level_starts_each_hand_where_robosuite_does(env):
         np.testing.assert_allclose(reading[f"{a}_quat"], HOME_QUATS[a], atol=1e-5)
 
 
+def test_the_forearms_apart_reads_are_the_robots_own(env):
+    """`Layout.forearm` is measured in this scene: at reset each robot's wrist body lies there from its
+    grip site, and in every pose on the grip site's approach axis (so the held orientation keeps it)."""
+    env.reset(seed=0)
+    layout = env.core.world.layout
+    for a, (world, local) in env.core.world.scene.forearms().items():
+        np.testing.assert_allclose(world, layout.forearm[a], atol=2e-4)
+        np.testing.assert_allclose(local[:2], 0.0, atol=1e-6)
+
+
 def _drive_jaco_at(core, target: np.ndarray):
     """One step of Jaco's hand sent at `target` at full speed (proportional within 2 cm), orientation
     and gripper still, Baxter holding still; returns the step's info."""
@@ -440,13 +450,12 @@ def test_the_shield_keeps_both_robots_inside_their_safe_boxes(env):
 def head_on(env, steps: int = 60) -> float:
     """Both robots driven at each other at full speed through the PettingZoo front; returns the worst
     shortfall (metres) of the CBF condition on ``Apart``: how much faster than the shield allows,
-    (1 − α)(h_t − δ) − (h_{t+1} − δ), the gap between the end effectors closed in one step."""
+    (1 − α)(h_t − δ) − (h_{t+1} − δ), the gap between the forearms closed in one step."""
     env.reset(seed=0)
     core = env.core
     cfg = core.runtimes["jaco"].shield.config
     delta = max(core.runtimes[a].shield.config.margin_of("Apart") for a in AGENTS)
-    margin = core.world.layout.apart_margin
-    gap = lambda s: float(torch.linalg.vector_norm(s.eef_pos["jaco"] - s.eef_pos["baxter"])) - margin  # noqa: E731
+    gap = lambda s: float(core.world.library.evaluate(s, "jaco", ["Apart"])[0, 0])  # noqa: E731
     worst = -math.inf
     for _ in range(steps):
         s = core.world.get_state()

@@ -591,6 +591,44 @@ def test_scripted_waypoints_reach_acceptance_for_both_agents():
     assert lib.evaluate(s, "baxter", ["On(red, serve)", "On(sausage, bun)"]).gt(0).all()  # served with it
 
 
+def test_apart_is_the_distance_between_the_two_forearms():
+    """``Apart`` + 15 cm is the least distance between the two forearms (`Layout.forearm`: grip site to
+    wrist), checked against a dense sampling of both segments, and its gradient is that of the gap's
+    length; hands 17 cm apart with one at the other's wrist are not apart (the robosuite contact that
+    pressed Jaco's hand through its floor)."""
+    from tltl_bench.envs.kitchen.predicates import FAMILIES
+
+    n = 32
+    core = path_core(n, shield=False)
+    core.reset(seed=0)
+    lib = core.world.library
+    s = core.world.get_state()
+    g = torch.Generator().manual_seed(0)
+    pos = {a: s.eef_pos[a] + (torch.rand(n, 3, generator=g) - 0.5) * 0.6 for a in AGENTS}
+    s = replace(s, eef_pos=pos)
+    fine = torch.linspace(0, 1, 401)
+    seg = {a: pos[a][:, None, :] + fine[None, :, None] * lib.forearm[a] for a in AGENTS}  # (N, 401, 3)
+    brute = torch.cdist(seg["jaco"], seg["baxter"]).flatten(1).amin(1)
+    for a in AGENTS:
+        value = lib.evaluate(s, a, ["Apart"])[:, 0] + lib.layout.apart_margin
+        assert torch.allclose(value, brute, atol=1.5e-3), (value - brute).abs().max()
+        grad = FAMILIES["Apart"].grad(lib, s, a, [()])[:, 0, :3]
+        eps = 1e-3
+        for k in range(3):
+            step = torch.zeros(3)
+            step[k] = eps
+            hi = lib.evaluate(replace(s, eef_pos={**pos, a: pos[a] + step}), a, ["Apart"])[:, 0]
+            lo = lib.evaluate(replace(s, eef_pos={**pos, a: pos[a] - step}), a, ["Apart"])[:, 0]
+            assert torch.allclose((hi - lo) / (2 * eps), grad[:, k], atol=2e-2)
+    # Baxter's hand at Jaco's wrist, 17 cm from Jaco's hand: apart by the hands, not by the forearms
+    jaco = s.eef_pos["jaco"][:1]
+    wrist = jaco + lib.forearm["jaco"] * (0.17 / float(lib.forearm["jaco"].norm()))
+    one = core.world.state_rows(s, torch.tensor([0]))
+    one = replace(one, eef_pos={"jaco": jaco, "baxter": wrist})
+    assert float(torch.linalg.vector_norm(wrist - jaco)) > lib.layout.apart_margin
+    assert float(lib.evaluate(one, "baxter", ["Apart"])[0, 0]) < -0.1
+
+
 def test_the_shield_keeps_both_robots_in_their_safe_boxes_under_a_random_policy():
     def run(shield: bool) -> dict[str, float]:
         n = 24

@@ -10,6 +10,10 @@ reports the residual; and the same for the velocity at the end of the step, ``v'
 vel_gain·a`` (the shield's look-ahead, `layout.Dynamics.ahead`). Run it after changing a controller's gains (``config/*_osc_pose.json``)::
 
     .venv/bin/python -m tltl_bench.envs.kitchen.calibrate --write
+
+``--forearm`` instead prints each robot's forearm, the segment ``Apart`` keeps apart (`Layout.forearm`):
+its wrist from its grip site at the reset pose, and in the grip site's frame over random motion (on the
+site's approach axis, in every pose).
 """
 
 from __future__ import annotations
@@ -109,12 +113,64 @@ def fit(steps: int = 4000, holds: tuple[int, ...] = HOLDS, seed: int = 0, retarg
     return out
 
 
+def forearms(steps: int = 200, seed: int = 0) -> dict[str, dict]:
+    """Per agent, its forearm as ``Apart`` reads it (`Layout.forearm`): the vector from the grip site to
+    the wrist at the reset pose, and the wrist's place in the grip site's frame over `steps` random
+    steps, orientation commands included (its mean and largest deviation: on the site's axis)."""
+    from tltl_bench.envs.kitchen.scene import KitchenScene
+
+    scene = KitchenScene()
+    scene.reset()
+    rng = np.random.default_rng(seed)
+    reset = {a: v for a, (v, _local) in scene.forearms().items()}
+    rows: dict[str, list] = {a: [] for a in AGENTS}
+    try:
+        for _ in range(steps):
+            scene.step(scene.action_vector({a: np.r_[rng.uniform(-1, 1, 6), -1.0] for a in AGENTS}))
+            for a, (_world, local) in scene.forearms().items():
+                rows[a].append(local)
+    finally:
+        scene.close()
+    out = {}
+    for a in AGENTS:
+        local = np.array(rows[a])
+        out[a] = {
+            "reset": reset[a],
+            "local": local.mean(0),
+            "deviation": float(np.abs(local - local.mean(0)).max()),
+        }
+    return out
+
+
+def print_forearms() -> int:
+    from tltl_bench.envs.kitchen.layout import Layout
+
+    layout = Layout()
+    fmt = lambda v: "(" + ", ".join(f"{x:+.4f}" for x in v) + ")"  # noqa: E731
+    print(
+        "| robot | wrist − grip site at reset (m) | Layout.forearm (m) | in the grip site's frame (m) | largest deviation (m) |"
+    )
+    print("|---|---|---|---|---:|")
+    for a, f in forearms().items():
+        print(
+            f"| {a} | {fmt(f['reset'])} | {fmt(layout.forearm[a])} | {fmt(f['local'])} | {f['deviation']:.1e} |"
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write", action="store_true", help=f"write {OUT.name}")
+    parser.add_argument(
+        "--forearm",
+        action="store_true",
+        help="print each robot's forearm as Apart reads it (Layout.forearm), and stop",
+    )
     args = parser.parse_args(argv)
+    if args.forearm:
+        return print_forearms()
     result = fit(args.steps, seed=args.seed)
     print(json.dumps(result, indent=2))
     if args.write:

@@ -61,7 +61,7 @@ import torch
 
 from tltl_bench.envs.core import act_until_done
 from tltl_bench.envs.kitchen.layout import OBJECTS
-from tltl_bench.envs.kitchen.predicates import PredicateLibrary, _point, _rest, parse_key
+from tltl_bench.envs.kitchen.predicates import PredicateLibrary, _point, _rest, forearm_gap, parse_key
 
 SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart"})
 """Predicates the expert leaves to the shield."""
@@ -261,10 +261,10 @@ class KitchenExpert:
         action = torch.zeros(n, 7)
         action[:, :3] = ((goal - p) * GAIN - state.eef_vel[agent] * BRAKE).clamp(-1.0, 1.0)
         # An agent with nowhere to go makes way: within YIELD of the Apart margin of the other robot's
-        # end effector it backs away from it (the other's shield would otherwise stop it short).
+        # forearm it backs away from it (the other's shield would otherwise stop it short).
         others = [o for o in core.agents if o != agent]
         if others:
-            d = p - state.eef_pos[others[0]]
+            d = forearm_gap(self.library, state, agent)
             dist = torch.linalg.vector_norm(d, dim=1, keepdim=True).clamp(min=1e-6)
             push = ((self.library.layout.apart_margin + YIELD - dist) * GAIN).clamp(0.0, 1.0)
             idle = (motion < 0)[:, None] & (push > 0)

@@ -60,7 +60,14 @@ class Layout:
         reach_radius, home_radius, grasp_radius: Reached(o) radius, Reached(home) radius, and the radius
             within which closing the gripper grasps an object (≥ reach_radius, so that Gripped implies
             a grasp when the gripper closed there).
-        apart_margin: the robots' end effectors stay farther apart than this.
+        apart_margin: the robots' forearms stay farther apart than this (``Apart``).
+        forearm: per agent, its forearm as ``Apart`` reads it: the segment from the grip site to the
+            wrist (Jaco's link 6, Baxter's lower forearm), the vector here, in the held orientation
+            (the reset pose's: every kitchen of the benchmark holds it). The wrist lies on the grip
+            site's approach axis in every pose, 28.1 cm (Jaco) and 33.9 cm (Baxter) back; measured in
+            the robosuite scene by ``python -m tltl_bench.envs.kitchen.calibrate --forearm``. Kept apart
+            by their end effectors alone, the robots met hand to wrist: Baxter's fingers pushed Jaco's
+            link 6 with the hands 17 cm apart, and Jaco's hand, pressed down, crossed its floor.
         gripper_rate: g changes by this much per step at full gripper action.
         cook_steps, ketchup_steps: the cooking time and the ketchup time, in steps.
         customer_steps: the customer's arrival step is uniform in this range.
@@ -101,6 +108,9 @@ class Layout:
     home_radius: float = 0.05
     grasp_radius: float = 0.045
     apart_margin: float = 0.15
+    forearm: dict[str, Vec3] = field(
+        default_factory=lambda: {"jaco": (-0.0035, 0.0083, 0.2811), "baxter": (-0.0057, 0.2480, 0.2304)}
+    )
     gripper_rate: float = 0.25
     cook_steps: int = 40
     ketchup_steps: int = 10

@@ -31,7 +31,8 @@ CustomerPresent                   min over the serve rectangle's edges of the gr
                                   signed distance to it
 SafeBox(f), f ∈ xmin … zmax       signed distance of p to face f of the agent's safe box       yes
 AwayFromGrill                     min(a)·(‖(p − c)/a‖ − 1), the grill's collision ellipsoid    yes
-Apart                             ‖p − p_other‖ − 15 cm                                        yes
+Apart                             the two robots' forearms' distance − 15 cm (a forearm: the   yes
+                                  segment from the grip site to the wrist, `Layout.forearm`)
 ================================  =========================================================  ==========
 """
 
@@ -142,6 +143,8 @@ class PredicateLibrary:
         self.obj_index = {o: i for i, o in enumerate(OBJECTS)}
         self.red_rim = t([layout.plate_radius - 0.01, 0.0, 0.036])
         self.on_bun = t([0.0, 0.0, layout.bun_half[2] + layout.sausage_radius])
+        self.forearm = {a: t(list(layout.forearm[a])) for a in AGENTS}
+        self.forearm_sq = {a: float(v @ v) for a, v in self.forearm.items()}
         self._constants: dict[object, torch.Tensor] = {}
         self._tiles: dict[object, torch.Tensor] = {}
 
@@ -715,10 +718,37 @@ def away_from_grill(lib, state, agent, args):
     return (lib.grill_scale * (torch.linalg.vector_norm(e, dim=1) - 1.0))[:, None]
 
 
+def forearm_gap(lib: PredicateLibrary, state: KitchenState, agent: str) -> torch.Tensor:
+    """(N, 3) the vector between the nearest points of the two robots' forearms, from the other's to
+    `agent`'s.
+
+    A robot's forearm is the segment from its grip site to its wrist, `Layout.forearm` (the wrist in the
+    grip site's held orientation: every benchmark kitchen holds it). It is a function of the two end
+    effectors alone, so the shield's model predicts it as exactly as it does them, and the derivative of
+    the gap's length by either end effector's displacement is ± the unit vector of this difference. The
+    nearest points are those of two segments (Ericson, *Real-Time Collision Detection*, 5.1.9), for
+    every environment at once."""
+    other = _other(agent)
+    p1, p2 = state.eef_pos[agent], state.eef_pos[other]
+    n = p1.shape[0]
+    d1 = lib.tiled(("forearm", agent), lib.forearm[agent], n)
+    d2 = lib.tiled(("forearm", other), lib.forearm[other], n)
+    a, e = lib.forearm_sq[agent], lib.forearm_sq[other]
+    b = float(lib.forearm[agent] @ lib.forearm[other])
+    r = p1 - p2
+    c, f = (r * d1).sum(1), (r * d2).sum(1)
+    denom = a * e - b * b  # > 0: the two forearms are not parallel
+    s = ((b * f - c * e) / denom).clamp(0.0, 1.0)
+    t = (b * s + f) / e
+    s = torch.where(t < 0, (-c / a).clamp(0.0, 1.0), torch.where(t > 1, ((b - c) / a).clamp(0.0, 1.0), s))
+    t = t.clamp(0.0, 1.0)
+    return torch.addcmul(torch.addcmul(r, s[:, None], d1), t[:, None], d2, value=-1.0)
+
+
 @family("Apart", couples=True)
 def apart(lib, state, agent, args):
-    d = state.eef_pos[agent] - state.eef_pos[_other(agent)]
-    return (torch.linalg.vector_norm(d, dim=1) - lib.layout.apart_margin)[:, None]
+    gap = forearm_gap(lib, state, agent)
+    return (torch.linalg.vector_norm(gap, dim=1) - lib.layout.apart_margin)[:, None]
 
 
 # -- exact derivatives by z = (Δp, g') (the agent's end effector moves, with what it holds) --------------
@@ -780,7 +810,7 @@ def _away_from_grill_grad(lib, state, agent, args):
 @gradient("Apart")
 def _apart_grad(lib, state, agent, args):
     g = _zeros_grad(state, 1, lib.dtype)
-    g[:, 0, :3] = _unit(state.eef_pos[agent] - state.eef_pos[_other(agent)])
+    g[:, 0, :3] = _unit(forearm_gap(lib, state, agent))
     return g
 
 

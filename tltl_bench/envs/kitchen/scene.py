@@ -53,7 +53,7 @@ from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject 
 from robosuite.models.tasks import ManipulationTask  # noqa: E402
 from robosuite.utils.mjcf_utils import array_to_string, new_element  # noqa: E402
 
-from tltl_bench.envs.kitchen.layout import CONFIG, OBJECTS, Layout  # noqa: E402
+from tltl_bench.envs.kitchen.layout import AGENTS, CONFIG, OBJECTS, Layout  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 ASSETS = HERE / "assets"
@@ -61,6 +61,9 @@ ASSETS = HERE / "assets"
 # Which gripper may hold which object (a weld each), and which objects a held plate carries.
 GRASPABLE = {"jaco": ("sausage", "ketchup"), "baxter": ("red",)}
 CARRIED_BY = {"red": ("bun", "sausage")}
+FOREARM_BODIES = {"jaco": "j2s7s300_link_6", "baxter": "right_lower_forearm"}
+"""The body at the far end of each robot's forearm as ``Apart`` reads it (`Layout.forearm`), less the
+robot's naming prefix."""
 _WELD_SOLREF = "0.004 1"
 
 
@@ -248,6 +251,17 @@ class KitchenScene(ManipulationEnv):
             self.sim.data.set_joint_qvel(self.objects[name].joints[0], np.zeros(6))
 
     # -- the world's interface ---------------------------------------------------------------------
+    def forearms(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per agent, the vector from its grip site to its wrist body (`FOREARM_BODIES`), now, in the
+        world's frame and in the grip site's (m): the latter is (0, 0, −length) in every pose."""
+        d, m = self.sim.data._data, self.sim.model
+        out = {}
+        for agent, site in self.eef_site.items():
+            prefix = self.robots[AGENTS.index(agent)].robot_model.naming_prefix
+            v = d.xpos[m.body_name2id(prefix + FOREARM_BODIES[agent])] - d.site_xpos[site]
+            out[agent] = (v.copy(), d.site_xmat[site].reshape(3, 3).T @ v)
+        return out
+
     @property
     def home(self) -> dict[str, np.ndarray]:
         """Each agent's end-effector position at its initial pose (valid after a reset)."""
