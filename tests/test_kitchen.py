@@ -299,6 +299,20 @@ def test_the_forearms_apart_reads_are_the_robots_own(env):
         np.testing.assert_allclose(local[:2], 0.0, atol=1e-6)
 
 
+def test_jacos_reach_sphere_is_centred_on_its_shoulder(env):
+    """`Layout.reach`'s centre is Jaco's second joint (link 2's origin, on its base's vertical axis), a
+    fixed point: where it is at reset and after the arm has moved."""
+    import mujoco
+
+    w = env.core.world
+    m, d = w.scene.sim.model._model, w.scene.sim.data._data
+    body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot0_j2s7s300_link_2")
+    env.reset(seed=0)
+    np.testing.assert_allclose(d.xpos[body], w.layout.reach["jaco"][0], atol=2e-4)
+    drive(env, "jaco", np.asarray(w.homes["jaco"]) + np.array([0.1, 0.15, -0.05]), -1.0, 20)
+    np.testing.assert_allclose(d.xpos[body], w.layout.reach["jaco"][0], atol=1e-3)  # within a millimetre
+
+
 def _drive_jaco_at(core, target: np.ndarray):
     """One step of Jaco's hand sent at `target` at full speed (proportional within 2 cm), orientation
     and gripper still, Baxter holding still; returns the step's info."""

@@ -629,6 +629,33 @@ def test_apart_is_the_distance_between_the_two_forearms():
     assert float(lib.evaluate(one, "baxter", ["Apart"])[0, 0]) < -0.1
 
 
+def test_in_reach_is_jacos_distance_inside_its_reach_sphere():
+    """``InReach`` is R − ‖p − shoulder‖ for Jaco (`Layout.reach`), with the gradient of that distance;
+    Baxter, whose arm follows its commands over its whole box, has none: always true."""
+    from tltl_bench.envs.kitchen.predicates import BOUND, FAMILIES
+
+    core = path_core(16, shield=False)
+    core.reset(seed=0)
+    lib = core.world.library
+    s = core.world.get_state()
+    g = torch.Generator().manual_seed(1)
+    pos = {a: s.eef_pos[a] + (torch.rand(16, 3, generator=g) - 0.5) * 0.6 for a in AGENTS}
+    s = replace(s, eef_pos=pos)
+    shoulder, radius = lib.layout.reach["jaco"]
+    want = radius - torch.linalg.vector_norm(pos["jaco"] - torch.tensor(shoulder), dim=1)
+    assert torch.allclose(lib.evaluate(s, "jaco", ["InReach"])[:, 0], want, atol=1e-5)
+    grad = FAMILIES["InReach"].grad(lib, s, "jaco", [()])[:, 0, :3]
+    assert torch.allclose(grad, -(pos["jaco"] - torch.tensor(shoulder)) / (radius - want)[:, None], atol=1e-5)
+    assert lib.layout.reach["baxter"] is None
+    assert (lib.evaluate(s, "baxter", ["InReach"]) == BOUND).all()
+    assert (FAMILIES["InReach"].grad(lib, s, "baxter", [()]) == 0).all()
+    # every start of the kitchen is in reach, and the bun's far corner with the sausage on it too
+    lay = lib.layout
+    far = torch.tensor([[lay.red_range[0][1], lay.red_range[1][1], 0.857]])
+    assert float(radius - torch.linalg.vector_norm(far - torch.tensor(shoulder))) > 0.01
+    assert (lib.evaluate(core.world.get_state(), "jaco", ["InReach"]) > 0).all()
+
+
 def test_the_shield_keeps_both_robots_in_their_safe_boxes_under_a_random_policy():
     def run(shield: bool) -> dict[str, float]:
         n = 24

@@ -180,8 +180,10 @@ def test_the_kitchens_margins_come_from_its_models_measured_error():
     data = json.loads(MODEL_ERROR.read_text())
     assert data["options"] == {"backends": {}, "held": {"hold_orientation": True}}
 
-    def near(delta, p99):  # rounded up to the millimetre, at least the least margin
-        return max(p99, MIN_MARGIN) <= delta < max(p99, MIN_MARGIN) + 0.001
+    alpha = 0.5  # the kitchen's CBF rate: a persistent error e settles the barrier at δ − e/α
+
+    def near(delta, p99):  # e/α rounded up to the millimetre, at least the least margin
+        return max(p99 / alpha, MIN_MARGIN) <= delta < max(p99 / alpha, MIN_MARGIN) + 0.001
 
     for key, held in (("backends", False), ("held", True)):
         for backend in ("robosuite", "path"):
@@ -191,12 +193,14 @@ def test_the_kitchens_margins_come_from_its_models_measured_error():
                 assert near(by_family["*"], fig["all"]["p99_m"])
                 assert set(by_family) == {*fig["families"], "*"}
                 for family, delta in by_family.items():
-                    if family in COUPLED:  # the largest error measured under either rule
+                    if family in COUPLED:  # and at least the largest error measured under either rule
                         widest = max(
                             data[k][backend][agent]["families"][family]["all"]["max_m"]
                             for k in ("backends", "held")
                         )
-                        assert near(delta, widest), (backend, agent, family)
+                        p99 = fig["families"][family]["all"]["p99_m"]
+                        assert max(widest, MIN_MARGIN, p99 / alpha) <= delta, (backend, agent, family)
+                        assert delta < max(widest, MIN_MARGIN, p99 / alpha) + 0.001, (backend, agent, family)
                     elif family != "*":
                         assert near(delta, fig["families"][family]["all"]["p99_m"]), (backend, agent, family)
             if backend == "path":  # each environment takes the margins of its own orientation rule
@@ -210,7 +214,6 @@ def test_the_kitchens_margins_come_from_its_models_measured_error():
     # margins of an environment that takes them are the wider
     free, kept = shield_margins("robosuite"), shield_margins("robosuite", hold_orientation=True)
     assert all(kept[a][f] <= free[a][f] for a in free for f in free[a]), (free, kept)
-    assert all(kept[a]["Apart"] == free[a]["Apart"] for a in free)
 
 
 def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tmp_path):

@@ -143,7 +143,7 @@ def _guard_text(compiled, exits: torch.Tensor) -> str:
     return " or ".join(dict.fromkeys(parts)) if parts else "(none)"
 
 
-_SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart", "Safe", "Inside"})
+_SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart", "InReach", "Safe", "Inside"})
 """Predicates of the knowledge base's safety rules, left out of the guard labels (every clause has them)."""
 
 

@@ -13,7 +13,8 @@ vel_gain·a`` (the shield's look-ahead, `layout.Dynamics.ahead`). Run it after c
 
 ``--forearm`` instead prints each robot's forearm, the segment ``Apart`` keeps apart (`Layout.forearm`):
 its wrist from its grip site at the reset pose, and in the grip site's frame over random motion (on the
-site's approach axis, in every pose).
+site's approach axis, in every pose). ``--reach`` prints where Jaco's outstretched arm still follows its
+commands low over the counter: the radius of ``InReach`` about its shoulder (`Layout.reach`).
 """
 
 from __future__ import annotations
@@ -142,6 +143,87 @@ def forearms(steps: int = 200, seed: int = 0) -> dict[str, dict]:
     return out
 
 
+REACH_RADII = (0.70, 0.74, 0.78, 0.80, 0.82, 0.84, 0.86)
+REACH_ANGLES = (20.0, 30.0, 40.0, 50.0, 60.0)
+
+
+def reach(
+    agent: str = "jaco", radii=REACH_RADII, angles=REACH_ANGLES, steps: int = 100, sweep: int = 6
+) -> list[dict]:
+    """Where `agent`'s outstretched arm still follows its commands low over the counter (`Layout.reach`).
+
+    For each direction (degrees about the shoulder from +x, towards +y) and distance from the shoulder
+    (in 3-D, at the height of the box's floor + 1.5 cm), the hand is driven to the point (orientation
+    held, the shield off, `steps` steps), then sent at full speed along +y and up for `sweep` steps, as a
+    policy sweeping low across the counter does: per step the sag, how far the hand ends below the shield
+    model's prediction (mm, the largest of the sweep), and whether the target was reached within 1 cm."""
+    import torch
+
+    from tltl_bench.envs import make
+    from tltl_bench.envs.kitchen.layout import Layout
+
+    layout = Layout()
+    shoulder, _ = layout.reach[agent]
+    height = layout.safe_box[agent].lo[2] + 0.015
+    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True, shield=False)
+    w = core.world
+    idle = torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]])
+    rows = []
+    try:
+        for angle in angles:
+            for r in radii:
+                flat = (r**2 - (height - shoulder[2]) ** 2) ** 0.5
+                a = np.deg2rad(angle)
+                target = np.array([shoulder[0] + flat * np.cos(a), shoulder[1] + flat * np.sin(a), height])
+                core.reset(seed=0)
+                for _ in range(steps):
+                    p = w.get_state().eef_pos[agent][0].numpy()
+                    acts = dict.fromkeys(AGENTS, idle)
+                    acts[agent] = torch.tensor([[*np.clip((target - p) / 0.02, -1, 1), 0, 0, 0, -1.0]])
+                    core.step(acts)
+                miss = float(np.linalg.norm(w.get_state().eef_pos[agent][0].numpy() - target))
+                sag = 0.0
+                for _ in range(sweep):
+                    state = w.get_state()
+                    act = torch.tensor([[0.0, 1.0, 1.0, 0, 0, 0, -1.0]])
+                    predicted = w.predict(agent, state, act).eef_pos[agent][0, 2]
+                    acts = dict.fromkeys(AGENTS, idle)
+                    acts[agent] = act
+                    core.step(acts)
+                    sag = max(sag, float(predicted - w.get_state().eef_pos[agent][0, 2]))
+                rows.append({"angle": angle, "r": r, "reached": miss < 0.01, "miss_m": miss, "sag_m": sag})
+    finally:
+        w.close()
+    return rows
+
+
+def print_reach() -> int:
+    from tltl_bench.envs.kitchen.layout import Layout
+
+    rows = reach()
+    radius = Layout().reach["jaco"][1]
+    radii = sorted({r["r"] for r in rows})
+    print(
+        f"Jaco, 1.5 cm above its floor: the hand's largest sag below the model's prediction in a full-speed"
+        f" sweep (mm), or how far short of the point it stalled ('short 14 mm'); Layout.reach radius {radius:.2f} m"
+    )
+    print("| angle | " + " | ".join(f"{r:.2f} m" for r in radii) + " |")
+    print("|---|" + "---:|" * len(radii))
+    for angle in sorted({r["angle"] for r in rows}):
+        cells = {r["r"]: r for r in rows if r["angle"] == angle}
+        print(
+            f"| {angle:.0f}° | "
+            + " | ".join(
+                f"{cells[x]['sag_m'] * 1000:.1f}"
+                if cells[x]["reached"]
+                else f"short {cells[x]['miss_m'] * 1000:.0f} mm"
+                for x in radii
+            )
+            + " |"
+        )
+    return 0
+
+
 def print_forearms() -> int:
     from tltl_bench.envs.kitchen.layout import Layout
 
@@ -168,9 +250,16 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="print each robot's forearm as Apart reads it (Layout.forearm), and stop",
     )
+    parser.add_argument(
+        "--reach",
+        action="store_true",
+        help="print where Jaco's arm follows its commands low over the counter (Layout.reach), and stop",
+    )
     args = parser.parse_args(argv)
     if args.forearm:
         return print_forearms()
+    if args.reach:
+        return print_reach()
     result = fit(args.steps, seed=args.seed)
     print(json.dumps(result, indent=2))
     if args.write:

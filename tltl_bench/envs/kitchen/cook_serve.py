@@ -110,9 +110,10 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
   (`layout.Dynamics.ahead`), so that holding still stays a feasible answer at the next step
   (``shield_options={"lookahead": False}`` turns it off).
 - **Margins from the model's error.** The shield keeps each barrier above a margin δ per robot,
-  backend and predicate family (`shield_margins`): the 99th percentile of the model's measured one-step
+  backend and predicate family (`shield_margins`): the 99th percentile e of the model's measured one-step
   error on that family's barriers over expert and random motion (``config/model_error.json``,
-  ``python -m tltl_bench.bench.model_error --write``), rounded up to the millimetre, at least 5 mm. It
+  ``python -m tltl_bench.bench.model_error --write``) over the CBF rate α (a persistent error settles
+  the barrier at δ − e/α), rounded up to the millimetre, at least 5 mm. It
   is measured twice, with the grippers free to turn and with ``hold_orientation``, and each
   environment takes the figures of its own rule: a rotation command drags robosuite's grip site
   sideways, which the model does not predict, and only an environment that takes rotation commands
@@ -240,31 +241,41 @@ def _mm(value: float) -> float:
     return max(MIN_MARGIN, math.ceil(value * 1000 - 1e-9) / 1000)
 
 
-def shield_margins(backend: str = "robosuite", hold_orientation: bool = False) -> dict[str, dict[str, float]]:
+def shield_margins(
+    backend: str = "robosuite", hold_orientation: bool = False, alpha: float = 0.5
+) -> dict[str, dict[str, float]]:
     """The shield's margin δ per robot in `backend`, by predicate family (a `ShieldConfig.margin`
-    mapping): the 99th percentile of the model's optimistic one-step error on that family's barriers
-    (predicted less reached, the two robots predicted at once) over expert and random motion, as
-    ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error --write``), rounded
-    up to the millimetre and at least `MIN_MARGIN`; ``"*"`` (a predicate of no measured family) the
-    robot's figure over all its barriers. With `hold_orientation` the figures measured with the
-    grippers' orientation held (the motion such an environment can make: no rotation commands), else
-    those with them free. A coupled family (`COUPLED`, ``Apart``) takes the largest error measured
-    on it under either rule, not a percentile: its error is two arms' at once, and it is kept where
-    the arms reach towards each other, at the edge of their workspace, where a wrist can reach its
-    limit (which the model does not know) and the hand leave its path by more than any unshielded
-    measurement's 99th percentile (README, "The wrist's mend"). A method file's
-    ``[env.shield_options] margin`` replaces it."""
+    mapping), from the model's optimistic one-step error on that family's barriers (predicted less
+    reached, the two robots predicted at once) over expert and random motion, as
+    ``config/model_error.json`` holds it (``python -m tltl_bench.bench.model_error --write``): its
+    99th percentile e divided by the CBF rate `alpha`, rounded up to the millimetre and at least
+    `MIN_MARGIN`. Under an error e that persists from step to step (an arm that sags or drifts where
+    the model says it holds), the condition h' − δ ≥ (1 − α)(h − δ) settles at h = δ − e/α, not
+    δ − e: at δ = e the barrier would settle e/α − e below zero (Jaco's floor, crossed by 0.6 mm with
+    the margin at the 99th percentile). ``"*"`` (a predicate of no measured family) takes the robot's
+    figure over all its barriers. With `hold_orientation` the figures measured with the grippers'
+    orientation held (the motion such an environment can make: no rotation commands), else those with
+    them free. A coupled family (`COUPLED`, ``Apart``) takes the larger of that and the largest error
+    measured on it under either rule: its error is two arms' at once, and it is kept where the arms
+    reach towards each other, at the edge of their workspace, where a wrist can reach its limit (which
+    the model does not know) and the hand leave its path by more than any unshielded measurement's 99th
+    percentile (README, "The wrist's mend"). A method file's ``[env.shield_options] margin`` replaces
+    it."""
     data = json.loads(MODEL_ERROR.read_text())
     figures = data["held" if hold_orientation else "backends"][backend]
     out = {}
     for agent, fig in figures.items():
-        margins = {f: _mm(y["all"]["p99_m"]) for f, y in sorted(fig["families"].items())}
+        margins = {f: _mm(y["all"]["p99_m"] / alpha) for f, y in sorted(fig["families"].items())}
         for f in COUPLED:
             if f in margins:
                 margins[f] = max(
-                    _mm(data[k][backend][agent]["families"][f]["all"]["max_m"]) for k in ("backends", "held")
+                    margins[f],
+                    *(
+                        _mm(data[k][backend][agent]["families"][f]["all"]["max_m"])
+                        for k in ("backends", "held")
+                    ),
                 )
-        out[agent] = {**margins, "*": _mm(fig["all"]["p99_m"])}
+        out[agent] = {**margins, "*": _mm(fig["all"]["p99_m"] / alpha)}
     return out
 
 
@@ -367,7 +378,7 @@ def make_cook_serve(
         knowledge=knowledge,
         horizon=horizon,
         alpha=alpha,
-        shield_options={"margin": shield_margins(backend, hold_orientation), **(shield_options or {})},
+        shield_options={"margin": shield_margins(backend, hold_orientation, alpha), **(shield_options or {})},
         stages=bank,
         goal_features=goal_features,
         tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,

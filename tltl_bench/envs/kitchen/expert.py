@@ -63,7 +63,7 @@ from tltl_bench.envs.core import act_until_done
 from tltl_bench.envs.kitchen.layout import OBJECTS
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, _point, _rest, forearm_gap, parse_key
 
-SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart"})
+SAFETY = frozenset({"SafeBox", "AwayFromGrill", "Apart", "InReach"})
 """Predicates the expert leaves to the shield."""
 
 GAIN = 1.0 / 0.02

@@ -68,6 +68,13 @@ class Layout:
             the robosuite scene by ``python -m tltl_bench.envs.kitchen.calibrate --forearm``. Kept apart
             by their end effectors alone, the robots met hand to wrist: Baxter's fingers pushed Jaco's
             link 6 with the hands 17 cm apart, and Jaco's hand, pressed down, crossed its floor.
+        reach: per agent, (shoulder, R): the end effector stays within R of the shoulder (``InReach``; the
+            centre is Jaco's second joint, on its base's axis, fixed in the world); None for an arm that
+            follows its commands over its whole safe box (Baxter: ``InReach`` is then always true). Beyond it, low over the
+            counter at the far side of its box, Jaco's outstretched arm no longer follows its commands:
+            its shoulder's torque saturates and the hand sinks and drifts outwards several millimetres a
+            step whatever the shield commands (the trained policies' floor crossings, "The reach's
+            mend" in the README). Measured by ``python -m tltl_bench.envs.kitchen.calibrate --reach``.
         gripper_rate: g changes by this much per step at full gripper action.
         cook_steps, ketchup_steps: the cooking time and the ketchup time, in steps.
         customer_steps: the customer's arrival step is uniform in this range.
@@ -110,6 +117,9 @@ class Layout:
     apart_margin: float = 0.15
     forearm: dict[str, Vec3] = field(
         default_factory=lambda: {"jaco": (-0.0035, 0.0083, 0.2811), "baxter": (-0.0057, 0.2480, 0.2304)}
+    )
+    reach: dict[str, tuple[Vec3, float] | None] = field(
+        default_factory=lambda: {"jaco": ((-0.6001, -0.2516, 1.1875), 0.83), "baxter": None}
     )
     gripper_rate: float = 0.25
     cook_steps: int = 40

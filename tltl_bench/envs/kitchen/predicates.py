@@ -31,6 +31,8 @@ CustomerPresent                   min over the serve rectangle's edges of the gr
                                   signed distance to it
 SafeBox(f), f ∈ xmin … zmax       signed distance of p to face f of the agent's safe box       yes
 AwayFromGrill                     min(a)·(‖(p − c)/a‖ − 1), the grill's collision ellipsoid    yes
+InReach                           R − ‖p − shoulder‖: within the sphere where the arm follows  yes
+                                  its commands (`Layout.reach`)
 Apart                             the two robots' forearms' distance − 15 cm (a forearm: the   yes
                                   segment from the grip site to the wrist, `Layout.forearm`)
 ================================  =========================================================  ==========
@@ -144,6 +146,7 @@ class PredicateLibrary:
         self.red_rim = t([layout.plate_radius - 0.01, 0.0, 0.036])
         self.on_bun = t([0.0, 0.0, layout.bun_half[2] + layout.sausage_radius])
         self.forearm = {a: t(list(layout.forearm[a])) for a in AGENTS}
+        self.shoulder = {a: t(list(r[0])) for a, r in layout.reach.items() if r is not None}
         self.forearm_sq = {a: float(v @ v) for a, v in self.forearm.items()}
         self._constants: dict[object, torch.Tensor] = {}
         self._tiles: dict[object, torch.Tensor] = {}
@@ -712,6 +715,15 @@ def _grill_frame(lib: PredicateLibrary, p: torch.Tensor) -> torch.Tensor:
     return (p - lib.tiled("grill-c", lib.grill_c, n)) / lib.tiled("grill-axes", lib.grill_axes, n)
 
 
+@family("InReach")
+def in_reach(lib, state, agent, args):
+    reach = lib.layout.reach.get(agent)
+    if reach is None:  # an arm that follows its commands over its whole safe box
+        return torch.full((state.num_envs, 1), BOUND, dtype=lib.dtype)
+    d = state.eef_pos[agent] - lib.tiled(("shoulder", agent), lib.shoulder[agent], state.num_envs)
+    return (reach[1] - torch.linalg.vector_norm(d, dim=1))[:, None]
+
+
 @family("AwayFromGrill")
 def away_from_grill(lib, state, agent, args):
     e = _grill_frame(lib, state.eef_pos[agent])
@@ -797,6 +809,16 @@ def _safe_box_grad(lib, state, agent, args):
     order = {"xmin": (0, 1.0), "ymin": (1, 1.0), "zmin": (2, 1.0), "xmax": (0, -1.0), "ymax": (1, -1.0), "zmax": (2, -1.0)}  # fmt: skip
     rows = lib.constant(("box-grad", args), lambda: [[order[a[0]][1] * (k == order[a[0]][0]) for k in range(4)] for a in args])  # fmt: skip
     return rows.expand(state.num_envs, len(args), 4)
+
+
+@gradient("InReach")
+def _in_reach_grad(lib, state, agent, args):
+    g = _zeros_grad(state, 1, lib.dtype)
+    if agent in lib.shoulder:
+        g[:, 0, :3] = -_unit(
+            state.eef_pos[agent] - lib.tiled(("shoulder", agent), lib.shoulder[agent], state.num_envs)
+        )
+    return g
 
 
 @gradient("AwayFromGrill")
