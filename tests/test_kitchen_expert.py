@@ -183,6 +183,30 @@ def test_the_expert_goes_over_the_top_to_the_sausage_and_carries_it_to_the_grill
     assert float(a[:2] @ (grill - sausage[0])[:2]) > 0
 
 
+def test_an_object_in_hand_off_its_grasp_point_is_let_go_and_gripped_again(specs):
+    """Gripped(sausage) with the sausage in hand but pushed off its grasp point (the physics kitchen's
+    fingers): moving cannot bring it closer (it moves with the hand), so the expert holds still and
+    opens; with the sausage in hand at its grasp point it holds still and closes."""
+    core = stub_core(specs)
+    s = core.world.state
+    k = OBJECTS.index("sausage")
+    attached = torch.zeros(1, len(OBJECTS))
+    attached[0, k] = 1.0
+    sausage = s.obj_pos[:, k]
+    held = dict(gripper={**s.gripper, "jaco": torch.full((1,), 0.6)}, attached={**s.attached, "jaco": attached},
+                held={**s.held, "jaco": torch.tensor([k])})  # fmt: skip
+    core.q["jaco"] = torch.tensor([4])  # Approached(sausage) held: Gripped(sausage) next
+    off = sausage + torch.tensor([0.0, 0.05, 0.02])  # 5 cm off its grasp point, the sausage in hand
+    core.world.state = replace(s, eef_pos={**s.eef_pos, "jaco": off}, **held)
+    assert edge_of(core, "jaco") == (4, 5)
+    a = KitchenExpert(core).act("jaco")[0]
+    assert a[6] == -1 and a[:3].abs().max() < 1e-6
+    at = sausage + torch.tensor([0.0, 0.0, 0.02])  # above its floor (`BOX_INSET`)
+    core.world.state = replace(s, eef_pos={**s.eef_pos, "jaco": at}, **held)
+    a = KitchenExpert(core).act("jaco")[0]
+    assert a[6] == 1 and a[:3].abs().max() < 1e-6
+
+
 def test_waiting_states_wait_and_ketchup_is_held_over_the_bun(specs):
     core = stub_core(specs)
     core.q["jaco"] = torch.tensor([8])  # home: wait until the sausage is cooked

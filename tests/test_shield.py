@@ -310,6 +310,50 @@ def test_a_coupled_barrier_is_kept_by_one_qp_over_both_actions(piqp_below):
     assert float(apart([r.action for r in alone])[0]) < float(need[0]) - 1e-3
 
 
+def _alone(p, a, i, dt=0.05):
+    """Agent i's `alone` entry of `correct_jointly` in `_apart_calls`' world: Apart and its Jacobian by
+    agent i's action at the state predicted with the other robot held still."""
+    d = (p[i] + dt * a[i]) - p[1 - i]
+    norm = torch.linalg.vector_norm(d, dim=1, keepdim=True)
+    return (norm - GAP), dt * (d / norm)[:, None, :], torch.tensor([0])
+
+
+@pytest.mark.parametrize("piqp_below", [1_000, 0])
+def test_each_share_of_a_coupled_barrier_is_kept_alone(piqp_below):
+    """One robot makes way at full speed while the other comes on at full speed: the stacked condition
+    holds as commanded (the gap stays), but a robot stopped where it stands (a contact, a joint limit)
+    would leave the other's approach unguarded. With each share alone, the robot that comes on brakes
+    so that the condition holds with the other held still; the one making way is left alone."""
+    from tltl_bench.rl.shield import correct_jointly
+
+    alpha = 0.5
+    c = CompiledFSPA(build_fspa(APART), predicates=("Apart",))
+    shields = [CBFShield(c, ShieldConfig(alpha=alpha, piqp_below=piqp_below)) for _ in range(2)]
+    delta = shields[0].config.margin
+    p = torch.tensor([[[-0.10, 0.0]], [[0.10, 0.0]]])  # 5 cm outside the gap
+    a = torch.tensor([[[-1.0, 0.0]], [[-1.0, 0.0]]])  # robot 0 makes way, robot 1 comes on
+    calls, cross, vt = _apart_calls(shields, p, a)
+    need = float((1 - alpha) * (vt[0, 0] - delta) + delta)
+    stacked = correct_jointly(calls, cross)
+    assert float(stacked[0].correction_norm[0]) == 0.0 and float(stacked[1].correction_norm[0]) == 0.0
+    held = lambda r: float(torch.linalg.vector_norm(p[1] + 0.05 * r.action - p[0], dim=1)[0]) - GAP  # noqa: E731
+    assert held(stacked[1]) < need - 0.01  # robot 0 stopped: robot 1 breaks the condition
+    calls = [(*call, None, _alone(p, a, i)) for i, call in enumerate(calls)]
+    shared = correct_jointly(calls, cross)
+    assert float(shared[0].correction_norm[0]) < 1e-5
+    # robot 0 stopped: the condition holds, on the margin's kept part (`ShieldConfig.alone_margin`)
+    kept = shields[0].config.alone_margin * delta
+    alone = float((1 - alpha) * (vt[0, 0] - kept) + kept)
+    assert 0 < kept < delta and held(shared[1]) >= alone - 1e-4
+    assert held(shared[1]) == pytest.approx(alone, abs=1e-3)  # and robot 1 brakes no more than that
+    both = torch.linalg.vector_norm(
+        (p[0] + 0.05 * shared[0].action) - (p[1] + 0.05 * shared[1].action), dim=1
+    )
+    assert float(both[0]) - GAP >= need - 1e-4  # as commanded, too
+
+
 def test_coupling_is_validated():
     with pytest.raises(ValueError, match="coupling"):
         ShieldConfig(coupling="both")
+    with pytest.raises(ValueError, match="alone_margin"):
+        ShieldConfig(alone_margin=1.5)

@@ -364,15 +364,19 @@ class SpecCore:
         calls, cross = [], {}
         for i, a in enumerate(self.agents):
             vals_pred, jac, others = self.shield_prediction(a, state, actions)
-            ahead, others_ahead = None, {}
+            ahead, others_ahead, alone = None, {}, None
             if self._ahead:
                 vals_ahead, jac_ahead, others_ahead = self.shield_prediction(a, state, actions, ahead=True)
                 ahead = (vals_ahead, jac_ahead)
             for b, jac_b in others.items():
                 cross[(i, self.agents.index(b))] = (self._coupled[a][b], jac_b, others_ahead.get(b))
-            calls.append(
-                (self.runtimes[a].shield, self.q[a], actions[a], self.values[a], vals_pred, jac, ahead)
-            )
+            shield = self.runtimes[a].shield
+            if others and shield.config.alone:
+                # Each agent's share of a coupled barrier, with the others held still.
+                vals_alone, jac_alone, _ = self.shield_prediction(a, state, actions, joint=False)
+                columns = torch.unique(torch.cat([self._coupled[a][b] for b in others]))
+                alone = (vals_alone, jac_alone, columns)
+            calls.append((shield, self.q[a], actions[a], self.values[a], vals_pred, jac, ahead, alone))
         return calls, cross
 
     def shield_prediction(

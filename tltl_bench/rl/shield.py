@@ -86,6 +86,14 @@ class ShieldConfig:
             barriers"), where the world gives the other agents' Jacobians; ``"per-agent"``: each
             agent's shield treats the other agents as standing still (the earlier rule). A world
             without joint predictions is shielded per agent either way.
+        alone: with ``"joint"`` coupling, each agent's share of a coupled barrier must also keep its
+            condition with the other agents held still (`correct_jointly`, "Each share alone"), so that
+            an agent that moves less than its command (stopped by a contact, slowed at a joint limit)
+            cannot leave the other's approach unguarded.
+        alone_margin: the alone conditions keep a coupled barrier above this fraction of its margin δ
+            (0 to 1): an agent that does not move as the stacked QP counted on lets the barrier into
+            the part of its margin kept for the model's error, never to 0 by the model; and one agent
+            may still make the other give way (at the rate α(1 − alone_margin)δ a step at the margin).
         lookahead: where the world predicts two steps on (the kitchen), also keep each barrier's
             condition after a further step of zero action (`correct_jointly`, "Look-ahead"), so that
             holding still stays a feasible answer at the next step.
@@ -101,6 +109,8 @@ class ShieldConfig:
     piqp_below: int = 8
     fallback: str = "recover"
     coupling: str = "joint"
+    alone: bool = True
+    alone_margin: float = 0.5
     lookahead: bool = True
 
     def __post_init__(self) -> None:
@@ -114,6 +124,8 @@ class ShieldConfig:
             raise ValueError(f"fallback must be 'recover' or 'hold', got {self.fallback!r}")
         if self.coupling not in ("joint", "per-agent"):
             raise ValueError(f"coupling must be 'joint' or 'per-agent', got {self.coupling!r}")
+        if not 0.0 <= self.alone_margin <= 1.0:
+            raise ValueError(f"alone_margin must be in [0, 1], got {self.alone_margin}")
         margins = self.margin.values() if isinstance(self.margin, Mapping) else [self.margin]
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in margins):
             raise ValueError(
@@ -362,10 +374,11 @@ class CBFShield:
         )  # fmt: skip
         return compiled.back(*out, like=rows)
 
-    def _test(self, q, values_t, sub, lb, ub):
+    def _test(self, q, values_t, sub, lb, ub, scale: float = 1.0):
         """The static layout's barrier test, in one compiled pass: (N, B) h(s_t) and the linearised
         condition's right side rhs (jac·ā ≥ −rhs; 0 in unused slots), and (N,) whether a row needs
-        the QP (a condition broken, or the action out of its own bounds) and its smallest barrier."""
+        the QP (a condition broken, or the action out of its own bounds) and its smallest barrier; the
+        margins δ times `scale`."""
         cfg, b = self.config, self._width
         vt, vp = compiled.host(values_t), compiled.host(sub.to(values_t.dtype))
         n = vt.shape[0]
@@ -376,7 +389,8 @@ class CBFShield:
             self._delta_used = compiled.host(self._delta.index_select(0, self._used).cpu()).astype(vt.dtype)
         _barrier_test(
             compiled.host(q, np.int64), *self._tables(), b, vt, vp, compiled.host(lb),
-            compiled.host(ub), self._delta_used, one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
+            compiled.host(ub), self._delta_used * one(scale) if scale != 1.0 else self._delta_used,
+            one(1.0 - cfg.alpha), h_t, rhs, need, cbf_min,
         )  # fmt: skip
         return compiled.back(h_t, rhs, need, cbf_min, like=values_t)
 
@@ -419,11 +433,18 @@ class CBFShield:
         """
         return correct_jointly([(self, q, action, values_t, values_pred, jac_pred, ahead)])[0]
 
-    def _pose(self, q, action, values_t, values_pred, jac_pred, ahead=None) -> _Posed:
+    def _pose(self, q, action, values_t, values_pred, jac_pred, ahead=None, alone=None) -> _Posed:
         """The barrier test of every row: which rows' RL action breaks a linearised barrier condition
         (or its bounds), and what `_rows` needs to pose the QP of any row; with `ahead`, the
-        look-ahead conditions too (`correct_jointly`)."""
+        look-ahead conditions too, and with `alone` the coupled barriers' conditions with the other
+        agents held still (`correct_jointly`)."""
         posed = self._pose_rows(q, action, values_t, values_pred, jac_pred)
+        if alone is not None:
+            values_alone, jac_alone, columns = alone
+            posed.alone = self._pose_rows(q, action, values_t, values_alone, jac_alone, slots=posed.slots,
+                                          scale=self.config.alone_margin)  # fmt: skip
+            posed.alone_columns = torch.as_tensor(columns, dtype=torch.long)
+            posed.need = posed.need | posed.alone.need
         if ahead is None:
             return posed
         values_ahead, jac_ahead = ahead
@@ -443,9 +464,11 @@ class CBFShield:
         posed.need = posed.need | posed.ahead.need
         return posed
 
-    def _pose_rows(self, q, action, values_t, values_pred, jac_pred, slots=None) -> _Posed:
+    def _pose_rows(
+        self, q, action, values_t, values_pred, jac_pred, slots=None, scale: float = 1.0
+    ) -> _Posed:
         """`_pose` of one set of conditions; `slots` (the general layout's barriers) fixes which
-        barriers they are, else they are chosen at `values_t`."""
+        barriers they are, else they are chosen at `values_t`; the margins δ times `scale`."""
         cfg = self.config
         a_dim = action.shape[1]
         dims = self._dims.get(a_dim)
@@ -463,7 +486,7 @@ class CBFShield:
             # environment's, e.g. the kitchen's) compute just those.
             sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
             sub = values_pred.index_select(1, self._used) if sub is None else sub
-            h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub)  # need: jac·ā ≥ −rhs
+            h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub, scale)  # need: jac·ā ≥ −rhs
             h_show = lambda: self._scatter_at(h_t, q)  # noqa: E731
             slots = None
         else:
@@ -473,7 +496,7 @@ class CBFShield:
                 (cols, sign, sel), pos = slots, None
             h_t = values_t.gather(1, cols) * sign
             h_pred = values_pred.gather(1, cols) * sign
-            delta = float(cfg.margin) if self._uniform else self._delta.to(h_t.dtype)[cols]
+            delta = (float(cfg.margin) if self._uniform else self._delta.to(h_t.dtype)[cols]) * scale
             rhs = (h_pred - delta) - (1.0 - cfg.alpha) * (h_t - delta)  # need: jac·ā ≥ −rhs
             need = (sel & (rhs < 0)).any(dim=1)
             # Actions out of their own bounds are clipped as part of the shield's correction.
@@ -489,17 +512,18 @@ class CBFShield:
         rows of G (B, K) and the fallback hold = −a_rl clipped to the bounds (B, D); in the order
         `solve_batch` and `recover` take."""
         G, h, lb, ub, sel, hold = self._rows_of(posed, ix)
-        if posed.ahead is None:
+        if posed.ahead is None and posed.alone is None:
             return G, h, lb, ub, sel, hold
-        G2, h2, _lb, _ub, sel2, _hold = self._rows_of(posed.ahead, ix)
-        return (
-            torch.cat([G, G2], dim=1),
-            torch.cat([h, h2], dim=1),
-            lb,
-            ub,
-            torch.cat([sel, sel2], dim=1),
-            hold,
-        )
+        Gs, hs, sels = [G], [h], [sel]
+        if posed.ahead is not None:
+            G2, h2, _lb, _ub, sel2, _hold = self._rows_of(posed.ahead, ix)
+            Gs.append(G2), hs.append(h2), sels.append(sel2)
+        if posed.alone is not None:
+            G3, h3, _lb, _ub, sel3, _hold = self._rows_of(posed.alone, ix)
+            # Only the coupled barriers' conditions: the others' are the first set's, repeated.
+            cols = self._slots_of(posed.alone, ix)[0]
+            Gs.append(G3), hs.append(h3), sels.append(sel3 & torch.isin(cols, posed.alone_columns))
+        return torch.cat(Gs, dim=1), torch.cat(hs, dim=1), lb, ub, torch.cat(sels, dim=1), hold
 
     def _rows_of(self, posed: _Posed, ix: torch.Tensor):
         p = posed
@@ -525,11 +549,13 @@ class CBFShield:
 
     def _barrier_slots(self, posed: _Posed, ix: torch.Tensor | None = None):
         """(predicate column, sign of h, real) (B, K) of each barrier slot of rows `ix` (all rows by
-        default), in the order of `_rows`' G (the look-ahead conditions repeat the barriers)."""
+        default), in the order of `_rows`' G (the look-ahead and the alone conditions repeat the
+        barriers)."""
         one = self._slots_of(posed, ix)
-        if posed.ahead is None:
+        times = 1 + (posed.ahead is not None) + (posed.alone is not None)
+        if times == 1:
             return one
-        return tuple(torch.cat([t, t], dim=1) for t in one)
+        return tuple(torch.cat([t] * times, dim=1) for t in one)
 
     def _slots_of(self, posed: _Posed, ix: torch.Tensor | None = None):
         if self._static:
@@ -586,10 +612,14 @@ class _Posed:
     jac: object
     slots: tuple | None
     ahead: _Posed | None = None
+    alone: _Posed | None = None
+    alone_columns: torch.Tensor | None = None
 
     def all_rhs(self) -> torch.Tensor:
-        """(N, K) the conditions' right sides in `CBFShield._rows`' order (the look-ahead ones last)."""
-        return self.rhs if self.ahead is None else torch.cat([self.rhs, self.ahead.rhs], dim=1)
+        """(N, K) the conditions' right sides in `CBFShield._rows`' order (the look-ahead ones, then
+        the alone ones, last)."""
+        parts = [p.rhs for p in (self, self.ahead, self.alone) if p is not None]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
 class _Ahead:
@@ -655,8 +685,8 @@ def _recovered(problem, x: torch.Tensor, ok: torch.Tensor, fallback: str) -> tor
 def correct_jointly(calls, cross=None) -> list[ShieldResult]:
     """Several shields' corrections of one step (one per agent), with as few QP solves as they need.
 
-    `calls` holds ``(shield, q, action, values_t, values_pred, jac_pred[, ahead])`` tuples, the
-    arguments of `CBFShield.correct`. Without `cross`, each agent's QPs are its own and the results are the same as
+    `calls` holds ``(shield, q, action, values_t, values_pred, jac_pred[, ahead[, alone]])`` tuples, the
+    arguments of `CBFShield.correct` (and `alone`, below). Without `cross`, each agent's QPs are its own and the results are the same as
     separate calls give (to the solver's tolerance), but the batched solver's fixed cost is paid once.
     When fewer rows than the smallest ``piqp_below`` of the shields need a correction, each goes to
     piqp directly.
@@ -672,6 +702,17 @@ def correct_jointly(calls, cross=None) -> list[ShieldResult]:
     coupled one with its terms in every agent's correction, each agent's bounds. Everything else stays
     per agent. Infeasible joint QPs get the same fallback, on the stacked problem. With look-ahead
     conditions, a `cross` entry holds their Jacobian third (``(columns, jacobian, jacobian_ahead)``).
+
+    **Each share alone.** The stacked condition trusts every agent to move as commanded: one robot
+    may make room for the other's approach. Where it moves less (its hand stopped by a contact, its
+    arm slowed at a joint limit), the other's approach is left unguarded. With ``alone = (values,
+    jacobian, columns)`` in an agent's call, its predicates and their Jacobian by its own action at the
+    state predicted with the other agents held still, and the coupled predicate columns, each coupled
+    barrier also gets the condition ``h(ŝ_i) + ∇_{a_i} h ā_i ≥ (1 − α) h(s_t)`` (the per-agent rule,
+    no terms in the other agents' corrections). Together with the stacked one, the condition then
+    holds to first order whether each agent moves as commanded or stays where it is, so each agent's
+    share is safe on its own; one agent may still take a larger share of the correction than the
+    other where the other's own motion allows it.
 
     **Look-ahead.** With ``ahead = (values, jacobian)``, the predicate values at the state two steps on
     (this step's action, then zero action: ŝ₂) and their Jacobian by this step's action, each barrier
@@ -742,6 +783,8 @@ def _cross_block(p: _Posed, rows: torch.Tensor, entry, dims: torch.Tensor) -> to
         ahead = entry[2] if len(entry) > 2 else None
         keep = 1.0 - p.shield.config.alpha
         parts.append((p.shield._slots_of(p.ahead, rows), None if ahead is None else _Ahead(ahead, jac, keep)))
+    if p.alone is not None:  # the other agents held still: no terms in their corrections
+        parts.append((p.shield._slots_of(p.alone, rows), None))
     blocks = []
     for (slot_col, sign, real), j in parts:
         d = len(dims)

@@ -32,7 +32,7 @@ q (``core.q[agent]``) and the predicate values of the current world state, and
    8 cm above the target, then travels, then descends (the fingers and held objects clear the grill,
    the bun and the plates). The switch and home are approached straight.
 
-   Three rules of execution (not of sequencing) keep every stage satisfied with a margin and the two
+   Four rules of execution (not of sequencing) keep every stage satisfied with a margin and the two
    robots out of each other's way:
 
    * *move, then grip*: in a clause with a motion literal and a gripper literal (``Gripped(o) =
@@ -47,7 +47,12 @@ q (``core.q[agent]``) and the predicate values of the current world state, and
      margin of the other robot backs away from it, and returns to its goal once the other has gone.
      The shield shares the correction that keeps ``Apart`` between the two robots' actions; without
      this, a robot that holds still would leave its share to the other, and Jaco could not reach a bun
-     at the far end of its range while Baxter waits at home.
+     at the far end of its range while Baxter waits at home;
+   * *let go, then grip again*: ``Reached(o)`` of an object o the agent holds cannot be brought
+     closer by moving (the hand carries o along), so the expert holds still: it closes the gripper
+     where the literal holds, and where closing the fingers pushed o off its grasp point (the physics
+     kitchen) it opens the gripper until o is let go, then approaches it again. Without this it chases
+     the object in its own hand until the shield stops it at the edge of its reach.
 
 The expert reads only `KitchenState` (through ``core.world.get_state()``), the predicate library and
 the compiled automaton, so it works on any backend of this world with N ≥ 1 environments.
@@ -92,7 +97,6 @@ BOX_INSET = 0.01
 """The expert's goals stay this far inside its robot's safe box: a grasp point below Jaco's floor (the
 sausage's centre lies 3 mm under it) is approached from the floor, and the expert, shielded or not
 (`model_error` measures it with the shield off), does not drive into the box's faces."""
-"""End-effector speed (m/s) below which it counts as stopped."""
 
 OVERHEAD = frozenset({"sausage", "ketchup", "red"})
 """Grasp points approached from above."""
@@ -238,8 +242,16 @@ class KitchenExpert:
         # or once it holds at all and the end effector has stopped (it can get no closer).
         value = values.gather(1, plan["motion_col"][c][:, None])[:, 0]
         stopped = torch.linalg.vector_norm(state.eef_vel[agent], dim=1) < STOPPED
-        moving = (motion >= 0) & (value < GRIP_MARGIN) & ~((value > 0) & stopped)
+        # Reached(o) of an object in this hand: moving cannot bring it closer (let go, then grip again).
+        carrying = torch.zeros(n, dtype=torch.bool)
+        for m, key in enumerate(plan["motions"]):
+            name, args = parse_key(key)
+            if name == "Reached" and args[0] in OBJECTS:
+                held = state.attached[agent][:, OBJECTS.index(args[0])] > 0.5
+                carrying |= (motion == m) & held
+        moving = (motion >= 0) & (value < GRIP_MARGIN) & ~((value > 0) & (stopped | carrying))
         grip = torch.where(moving, torch.zeros_like(grip), grip)
+        grip = torch.where(carrying & (value <= 0), torch.full_like(grip, -1.0), grip)
         p = state.eef_pos[agent]
         fresh = self.core.t == 0  # a new episode: the last goal is the post it starts at
         self._goal[agent] = torch.where(fresh[:, None], p, self._goal[agent])
@@ -254,6 +266,7 @@ class KitchenExpert:
             if overhead:
                 target = _via_top(p, target)
             goal = torch.where(sel[:, None], target, goal)
+        goal = torch.where(carrying[:, None], p, goal)
         lo, hi = (self.library.box_lo[agent] + BOX_INSET), (self.library.box_hi[agent] - BOX_INSET)
         goal = torch.minimum(torch.maximum(goal, lo.to(goal.dtype)), hi.to(goal.dtype))
         self._goal[agent] = torch.where((motion >= 0)[:, None], goal, self._goal[agent])
