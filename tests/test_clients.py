@@ -1,6 +1,6 @@
 """The environments in the clients PettingZoo users already have: SuperSuit's vector envs and
 Stable-Baselines3's PPO (`examples/sb3_supersuit.py`; the ``clients`` extra, which `make venv` installs),
-and TorchRL's `PettingZooWrapper` (what BenchMARL builds on) with the README's recipe for the info."""
+and TorchRL's `PettingZooWrapper` (what BenchMARL builds on), which takes the front as it is."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 _spec = importlib.util.spec_from_file_location(
     "sb3_supersuit", Path(__file__).resolve().parent.parent / "examples" / "sb3_supersuit.py"
@@ -61,26 +60,9 @@ def test_the_kitchen_pads_its_robots_to_one_space_for_supersuit():
     venv.close()
 
 
-def _numeric(infos: dict) -> dict:
-    return {a: {k: v for k, v in i.items() if not isinstance(v, str)} for a, i in infos.items()}
-
-
-class NumericInfo(BaseParallelWrapper):
-    """The README's recipe for TorchRL's `PettingZooWrapper` today: drop the string info values
-    (``reward_explanation``), which it cannot put in a tensor."""
-
-    def reset(self, seed=None, options=None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        return obs, _numeric(infos)
-
-    def step(self, actions):
-        obs, rewards, terminated, truncated, infos = self.env.step(actions)
-        return obs, rewards, terminated, truncated, _numeric(infos)
-
-
 @pytest.mark.parametrize("env_id, options", [("nav2d-v0", {}), ("cook_serve-v0", {"backend": "path"})])
 @pytest.mark.parametrize("own_groups", [False, True])
-def test_torchrls_pettingzoo_wrapper_takes_the_front_with_numeric_infos(env_id, options, own_groups):
+def test_torchrls_pettingzoo_wrapper_takes_the_front_as_it_is(env_id, options, own_groups):
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.envs.utils import check_env_specs
 
@@ -88,6 +70,58 @@ def test_torchrls_pettingzoo_wrapper_takes_the_front_with_numeric_infos(env_id, 
 
     env = make(env_id, **options)
     group_map = {a: [a] for a in env.possible_agents} if own_groups else None
-    wrapped = PettingZooWrapper(NumericInfo(env), use_mask=True, group_map=group_map)
+    wrapped = PettingZooWrapper(env, use_mask=True, group_map=group_map)
     check_env_specs(wrapped)
     assert sorted(wrapped.group_map) == sorted(env.possible_agents)
+    rollout = wrapped.rollout(40)  # the info's shapes hold over many steps, states changing or not
+    assert rollout.batch_size[0] > 1
+
+
+@pytest.mark.parametrize("env_id, options", [("nav2d-v0", {}), ("cook_serve-v0", {"backend": "path"})])
+def test_every_info_value_is_a_number_or_an_array_and_the_reward_is_explained_on_demand(env_id, options):
+    from tltl_bench.envs import make
+
+    env = make(env_id, **options)
+    with pytest.raises(ValueError, match="before the first reset"):
+        env.explain(env.possible_agents[0])
+    _, infos = env.reset(seed=0)
+    for agent in env.possible_agents:
+        assert env.explain(agent).startswith(f"q{infos[agent]['fspa_state']} at reset")
+    width = {a: infos[a]["cbf_values"].shape for a in env.possible_agents}
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        actions = {a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32) for a in env.agents}
+        _, _, _, _, infos = env.step(actions)
+        for agent, info in infos.items():
+            assert all(isinstance(v, (bool, int, float, np.ndarray)) for v in info.values()), info
+            assert info["cbf_values"].dtype == np.float32 and info["cbf_values"].shape == width[agent]
+            text = env.explain(agent)
+            assert isinstance(text, str) and text.startswith("q")
+    with pytest.raises(ValueError, match="unknown agent"):
+        env.explain("chef")
+
+
+def test_no_run_steps_the_pettingzoo_front(tmp_path):
+    # What keeps tltl_bench/envs/pettingzoo.py out of a record's fingerprint (records.NOT_NUMBERS): a
+    # nav2d run of PPO and of the random floor, and the kitchen's batched TorchRL env at N = 1, with the front's
+    # reset and step made to fail.
+    import subprocess
+    import sys
+
+    code = (
+        "from tltl_bench.envs import pettingzoo\n"
+        "def refuse(*args, **kwargs):\n"
+        "    raise AssertionError('a run stepped the PettingZoo front')\n"
+        "pettingzoo.SpecParallelEnv.reset = pettingzoo.SpecParallelEnv.step = refuse\n"
+        "from tltl_bench.bench.runner import Suite, run_suite\n"
+        "from tltl_bench.envs.torchrl import make_torch_env\n"
+        f"run_suite(Suite('t', '', ('nav2d',), ('ppo-fspa-cbf-kb',), (0,)), {str(tmp_path)!r}, frames=256, "
+        "show_progress=False)\n"
+        f"run_suite(Suite('t', '', ('nav2d',), ('random',), (0,)), {str(tmp_path)!r}, show_progress=False)\n"
+        "env = make_torch_env('cook_serve-v0', num_envs=1, backend='path')\n"
+        "env.rollout(3)\n"
+        "print('NOT STEPPED')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "NOT STEPPED"

@@ -246,7 +246,7 @@ def test_observation_holds_world_features_and_the_fspa_state(env):
         q = info[agent]["fspa_state"]
         one_hot = obs[agent][w.obs_dim[agent] :]
         assert one_hot[q] == 1 and one_hot.sum() == 1
-        assert info[agent]["reward_explanation"].startswith(f"q{q} at reset")
+        assert env.explain(agent).startswith(f"q{q} at reset")
 
 
 def test_customer_arrives_and_render_works_headless(env):

@@ -11,7 +11,7 @@ from tltl_bench.envs import make, registered
 
 INFO_KEYS = {
     "fspa_state", "cbf_values", "cbf_min", "shield_correction", "shield_intervened", "shield_fallback",
-    "accepted", "violation", "reward_explanation",
+    "accepted", "violation",
 }  # fmt: skip
 
 
@@ -58,7 +58,7 @@ def test_info_from_reset_on_and_one_hot_fspa_state():
     assert one_hot[q] == 1 and one_hot.sum() == 1
     _obs, _r, _te, _tr, info = env.step({"robot": np.zeros(2, dtype=np.float32)})
     assert set(info["robot"]) >= INFO_KEYS
-    assert isinstance(info["robot"]["reward_explanation"], str)
+    assert isinstance(env.explain("robot"), str) and "reward_explanation" not in info["robot"]
 
 
 def test_reaching_a_then_c_is_accepted_with_the_shield_on():

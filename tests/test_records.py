@@ -94,13 +94,45 @@ def test_a_file_added_to_the_package_leaves_a_commits_records_current_and_a_chan
     assert records.changed_since(sha, root=root) == ["tltl_bench/logic/kb.py", "tltl_bench/rl/product.py"]
 
 
+def test_a_file_that_joins_not_numbers_leaves_the_records_of_a_commit_that_counted_it_current(
+    tmp_path, monkeypatch
+):
+    # A commit that still counted the PettingZoo front as numbers code made a record; the front then
+    # joined NOT_NUMBERS and changed. The record's fingerprint is its commit's as that commit computed it.
+    front = "tltl_bench/envs/pettingzoo.py"
+    assert front in records.NOT_NUMBERS
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    root = _copy_tree(tmp_path)
+    rec_py = root / "tltl_bench" / "bench" / "records.py"
+    rec_py.write_text(rec_py.read_text().replace(f'    "{front}",\n', ""))
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
+    for args in (["init", "-q"], ["add", "."], ["commit", "-q", "-m", "then"]):
+        subprocess.run([*git, *args], cwd=root, check=True, capture_output=True)
+    sha = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout.strip()  # fmt: skip
+    then = fingerprint_at(sha, "ppo-fspa", root=root, as_then=True)
+    assert then is not None and then != fingerprint_at(sha, "ppo-fspa", root=root)  # it counted the front
+    rec_py.write_text((ROOT / "tltl_bench" / "bench" / "records.py").read_text())  # the front joins the list
+    _touch(root / front)
+    monkeypatch.setattr(records, "_ROOT", root)
+    rec = {"method": "ppo-fspa", "commit": sha, "code": then}
+    assert stale_parts(rec, fingerprint("ppo-fspa", root=root)) == []
+    _touch(root / "tltl_bench" / "rl" / "shield.py")
+    assert stale_parts(rec, fingerprint("ppo-fspa", root=root)) == [
+        (None, f"training made at {sha}; tltl_bench/rl/shield.py changed since")
+    ]
+
+
 def test_a_part_made_by_a_commit_whose_files_are_all_unchanged_is_current(monkeypatch):
     # the checkout's package has gained a file since the record's commit: still current
     now = fingerprint("ppo-fspa")
     then = {**now, "package": "1" * 16}
     rec = {"method": "ppo-fspa", "commit": "abc", "code": then}
     monkeypatch.setattr(
-        records, "fingerprint_at", lambda sha, method, root=None: then if sha == "abc" else None
+        records,
+        "fingerprint_at",
+        lambda sha, method, root=None, as_then=False: then if sha == "abc" else None,
     )
     monkeypatch.setattr(records, "changed_since", lambda sha, root=None, blobs=None: [])
     assert stale_parts(rec) == []

@@ -51,6 +51,10 @@ class SingleAgentEnv(gymnasium.Env):
         a = self.agent
         return obs[a], float(rewards[a]), bool(terminated[a]), bool(truncated[a]), infos[a]
 
+    def explain(self) -> str:
+        """The last step's reward in words (`SpecParallelEnv.explain`)."""
+        return self.parallel.explain(self.agent)
+
     def render(self):
         return self.parallel.render()
 

@@ -9,6 +9,7 @@ figures are computed from records only.
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import json
@@ -109,15 +110,17 @@ NOT_NUMBERS = (
     "tltl_bench/bench/aggregate.py",
     "tltl_bench/bench/figures.py",
     "tltl_bench/gym.py",
+    "tltl_bench/envs/pettingzoo.py",
 )
 """The package's files that make no number of a record: the command line, the runner and its Ray
 executor (they choose what runs, and where; the seeds and options they pass are in each record), the records, the leaderboard, its
-aggregate statistics and the figures; and the Gymnasium registrations, which no run imports
-(`tests/test_gym.py`). A change to them leaves every record current."""
+aggregate statistics and the figures; the Gymnasium registrations, which no run imports
+(`tests/test_gym.py`); and the PettingZoo front, through which no run steps (`tests/test_clients.py`).
+A change to them leaves every record current."""
 
 
-def _is_numbers_code(path: str) -> bool:
-    return path.startswith("tltl_bench/") and path not in NOT_NUMBERS and "__pycache__" not in path
+def _is_numbers_code(path: str, not_numbers: tuple[str, ...] = NOT_NUMBERS) -> bool:
+    return path.startswith("tltl_bench/") and path not in not_numbers and "__pycache__" not in path
 
 
 def _blob(data: bytes) -> str:
@@ -134,9 +137,11 @@ def _digest(blobs: dict[str, str]) -> str | None:
     return h.hexdigest()[:16]
 
 
-def _fingerprint(blobs: dict[str, str], method: str) -> dict[str, str | None]:
+def _fingerprint(
+    blobs: dict[str, str], method: str, not_numbers: tuple[str, ...] = NOT_NUMBERS
+) -> dict[str, str | None]:
     return {
-        "package": _digest({p: b for p, b in blobs.items() if _is_numbers_code(p)}),
+        "package": _digest({p: b for p, b in blobs.items() if _is_numbers_code(p, not_numbers)}),
         "tasks": _digest({p: b for p, b in blobs.items() if p.startswith("tasks/")}),
         "method": blobs.get(f"baselines/{method}.toml"),
     }
@@ -178,15 +183,38 @@ def _commit_blobs(sha: str, root: Path) -> tuple[tuple[str, str], ...] | None:
     return tuple(pairs)
 
 
+@functools.lru_cache(maxsize=64)
+def _not_numbers_at(sha: str, root: Path) -> tuple[str, ...] | None:
+    """`NOT_NUMBERS` as commit `sha` listed it (None where it had none, or git cannot say)."""
+    try:
+        text = subprocess.run(["git", "show", f"{sha}:tltl_bench/bench/records.py"], cwd=root,
+                              capture_output=True, text=True, check=True, timeout=10).stdout  # fmt: skip
+        for node in ast.parse(text).body:
+            if isinstance(node, ast.Assign) and any(
+                getattr(t, "id", None) == "NOT_NUMBERS" for t in node.targets
+            ):
+                return tuple(ast.literal_eval(node.value))
+    except (OSError, subprocess.SubprocessError, SyntaxError, ValueError):
+        return None
+    return None
+
+
 def fingerprint_at(
-    commit_id: str | None, method: str, root: Path | None = None
+    commit_id: str | None, method: str, root: Path | None = None, as_then: bool = False
 ) -> dict[str, str | None] | None:
     """`fingerprint` of a clean commit (as `commit` writes it), from git; None for a commit with
-    uncommitted changes (``+dirty``), None, or one this clone does not have."""
+    uncommitted changes (``+dirty``), None, or one this clone does not have. `as_then`: with the
+    `NOT_NUMBERS` of that commit, as its own code computed it (None where it had none)."""
     if not commit_id or commit_id.endswith("+dirty"):
         return None
-    blobs = _commit_blobs(commit_id, _ROOT if root is None else Path(root))
-    return None if blobs is None else _fingerprint(dict(blobs), method)
+    root = _ROOT if root is None else Path(root)
+    blobs = _commit_blobs(commit_id, root)
+    if blobs is None:
+        return None
+    if not as_then:
+        return _fingerprint(dict(blobs), method)
+    then = _not_numbers_at(commit_id, root)
+    return None if then is None else _fingerprint(dict(blobs), method, then)
 
 
 def made_by(record: dict) -> list[tuple[str | None, str, str | None, dict | None]]:
@@ -249,8 +277,9 @@ def stale_parts(
     `fingerprint`), as (evaluation label or None for the training, why).
 
     A part whose package fingerprint differs is still current when it was made by a clean commit (its
-    fingerprint is that commit's, `fingerprint_at`) none of whose numbers files has changed since
-    (`changed_since`): the package has only gained files, which its code does not import. `blobs`
+    fingerprint is that commit's, `fingerprint_at`, as this code or that commit's code computes it)
+    none of whose numbers files has changed since (`changed_since`): the package has only gained files,
+    which its code does not import, or changed files that `NOT_NUMBERS` has come to list. `blobs`
     (`tree_blobs`) spares reading the working tree again for each record."""
     current = fingerprint(record.get("method", "")) if current is None else current
     out = []
@@ -259,7 +288,11 @@ def stale_parts(
             out.append((label, f"{part} made at {sha}, with no fingerprint of its code"))
             continue
         differs = [k for k in _PARTS if fp.get(k) != current.get(k)]
-        if differs == ["package"] and fp == fingerprint_at(sha, record.get("method", "")):
+        method = record.get("method", "")
+        if differs == ["package"] and fp in (
+            fingerprint_at(sha, method),
+            fingerprint_at(sha, method, as_then=True),
+        ):
             if blobs is None:
                 blobs = tree_blobs()
             files = changed_since(sha, blobs=blobs)

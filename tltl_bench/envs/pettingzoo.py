@@ -1,4 +1,13 @@
-"""The PettingZoo `ParallelEnv` front of a `SpecCore` with one environment (N = 1)."""
+"""The PettingZoo `ParallelEnv` front of a `SpecCore` with one environment (N = 1).
+
+Every ``info`` value is a number or a NumPy array, so that clients which put infos in tensors (TorchRL's
+`PettingZooWrapper`, and BenchMARL on it) take the front as it is; the reward's explanation in words is
+given on demand by `SpecParallelEnv.explain`.
+
+Nothing the benchmark runs steps through this front: training, evaluation, the safety checks, the probes
+and the demonstrations run the batched core (`tests/test_clients.py` checks that a run never steps a
+front), so its code is not part of the fingerprint of a record's numbers (`tltl_bench.bench.records`).
+"""
 
 from __future__ import annotations
 
@@ -13,22 +22,23 @@ from pettingzoo import ParallelEnv
 from tltl_bench.envs.core import AgentStepInfo, SpecCore
 
 
-def info_dict(core: SpecCore, agent: str, info: AgentStepInfo, i: int = 0, explain: bool = True) -> dict:
-    """One environment's per-agent info as plain Python values."""
-    h = info.cbf_values[i]
-    values = [float(v) for v in h[~torch.isnan(h)]]
+def info_dict(info: AgentStepInfo, i: int = 0) -> dict:
+    """One environment's per-agent info as numbers and one float32 array, ``cbf_values``: the barrier
+    values the shield posed this step, in the order of its rows, then +inf (no barrier) up to one length
+    for every step, the most rows the shield can pose for the agent (``v[np.isfinite(v)]`` gives the
+    posed ones; ``min(v)`` is ``cbf_min``)."""
+    h = info.cbf_values[i].detach().numpy().astype(np.float32)
+    posed = ~np.isnan(h)
     out = {
         "fspa_state": int(info.fspa_state[i]),
-        "cbf_values": values,
-        "cbf_min": float(info.cbf_min[i]) if math.isfinite(float(info.cbf_min[i])) else math.inf,
+        "cbf_values": np.concatenate([h[posed], np.full(int((~posed).sum()), np.inf, np.float32)]),
+        "cbf_min": math.inf if math.isnan(cbf_min := float(info.cbf_min[i])) else cbf_min,
         "shield_correction": float(info.shield_correction[i]),
         "shield_intervened": bool(info.shield_intervened[i]),
         "shield_fallback": bool(info.shield_fallback[i]),
         "accepted": bool(info.accepted[i]),
         "violation": bool(info.violated[i]),
     }
-    if explain:
-        out["reward_explanation"] = core.explain(agent, info, i)
     return out
 
 
@@ -37,8 +47,8 @@ class SpecParallelEnv(ParallelEnv):
 
     Observations are float32 vectors: the agent's world features followed by its one-hot FSPA state.
     `info[agent]` holds, from `reset` on: ``fspa_state``, ``cbf_values``, ``cbf_min``,
-    ``shield_correction`` (‖ā‖), ``shield_intervened``, ``shield_fallback``, ``accepted``,
-    ``violation`` and ``reward_explanation``.
+    ``shield_correction`` (‖ā‖), ``shield_intervened``, ``shield_fallback``, ``accepted`` and
+    ``violation`` (`info_dict`). ``explain(agent)`` gives the last step's reward in words.
     """
 
     metadata: ClassVar[dict] = {"name": "spec_env", "render_modes": ["rgb_array"], "is_parallelizable": True}
@@ -54,6 +64,7 @@ class SpecParallelEnv(ParallelEnv):
             self.metadata = {**self.metadata, "name": name}
         self.possible_agents = list(core.agents)
         self.agents: list[str] = []
+        self._last: dict[str, AgentStepInfo] = {}
         w = core.world
         self._obs_spaces = {}
         self._act_spaces = {}
@@ -100,7 +111,8 @@ class SpecParallelEnv(ParallelEnv):
                 initial[a] = torch.as_tensor(int(q))
         obs, infos = self.core.reset(seed=seed, initial_states=initial, strict=True)
         self.agents = list(self.possible_agents)
-        return self._obs(obs), {a: info_dict(self.core, a, infos[a]) for a in self.agents}
+        self._last = dict(infos)
+        return self._obs(obs), {a: info_dict(infos[a]) for a in self.agents}
 
     def step(self, actions: dict):
         if not self.agents:
@@ -117,9 +129,25 @@ class SpecParallelEnv(ParallelEnv):
         r = {a: float(rew[a][0]) for a in live}
         te = {a: bool(term[a][0]) for a in live}
         tr = {a: bool(trunc[a][0]) for a in live}
-        inf = {a: info_dict(self.core, a, infos[a]) for a in live}
+        inf = {a: info_dict(infos[a]) for a in live}
+        self._last = dict(infos)
         self.agents = [a for a in live if not (te[a] or tr[a])]
         return o, r, te, tr, inf
+
+    def explain(self, agent: str) -> str:
+        """The agent's reward of the last `step` in words: the automaton's transition, the clause it
+        follows and the literal whose robustness is the reward (``"q0 → q1 via clause `In(B) & ...`:
+        reward -0.3572 is ρ(In(B)) = -0.3572, its least satisfied actionable literal"``); after `reset`,
+        the state and what it waits for.
+
+        Raises:
+            ValueError: for an unknown agent, or before the first `reset`.
+        """
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents: {self.possible_agents}")
+        if agent not in self._last:
+            raise ValueError("nothing to explain before the first reset()")
+        return self.core.explain(agent, self._last[agent])
 
     def render(self):
         if self.render_mode is None:
