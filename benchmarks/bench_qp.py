@@ -10,7 +10,7 @@ look like a shield's: project a nominal action u onto the safe set,
 PIQP is timed with its default settings, one ``qpsolvers.solve_qp`` call per problem, on at most
 256 problems per batch size and scaled up to the batch. Both timings are the best of several
 runs. The accuracy column compares the
-batched solution with :func:`tltl_bench.rl.qp.solve_piqp` (PIQP with tight tolerances) on those
+batched solution with :func:`tltl_bench.qp.solve_piqp` (PIQP with tight tolerances) on those
 problems. torch's thread count is left at its default.
 
 It also writes ``results/perf/bench_qp.json`` (`perf`): per N, the time per problem of each solver over
@@ -30,7 +30,7 @@ import qpsolvers
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's package
-from tltl_bench.rl.qp import QPResult, solve_batch, solve_piqp
+from tltl_bench.qp import QPResult, solve_batch, solve_piqp
 
 N_VARS = 4
 N_ROWS = 6

@@ -1,6 +1,6 @@
-"""The layers import one way only: logic → automata → rl → envs → algos → bench → cli.
+"""The layers import one way only: util → qp → logic → automata → rl → envs → algos → bench → cli.
 
-The logic, automata and rl (reward, shield) layers never import a simulator or PettingZoo.
+The util, qp, logic, automata and rl (reward, shield) layers never import a simulator or PettingZoo.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "tltl_bench"
-ORDER = ["logic", "automata", "rl", "envs", "algos", "bench", "cli"]
+ORDER = ["util", "qp", "logic", "automata", "rl", "envs", "algos", "bench", "cli"]
 SIMULATORS = ("mujoco", "robosuite", "pettingzoo", "gymnasium", "torchrl")
 
 
@@ -37,7 +37,8 @@ def layer_of(path: Path) -> str:
 def test_no_layer_imports_a_later_one(layer):
     later = ORDER[ORDER.index(layer) + 1 :]
     root = PACKAGE / layer
-    files = sorted(root.rglob("*.py")) if root.is_dir() else []
+    files = sorted(root.rglob("*.py")) if root.is_dir() else [root.with_suffix(".py")]
+    assert all(p.is_file() for p in files) and files, f"no layer {layer} in the package"
     for path in files:
         for name in imports_of(path):
             parts = name.split(".")
@@ -47,7 +48,7 @@ def test_no_layer_imports_a_later_one(layer):
                 )
 
 
-@pytest.mark.parametrize("layer", ["logic", "automata", "rl"])
+@pytest.mark.parametrize("layer", ["util", "qp", "logic", "automata", "rl"])
 def test_core_layers_never_import_a_simulator(layer):
     for path in sorted((PACKAGE / layer).rglob("*.py")):
         for name in imports_of(path):

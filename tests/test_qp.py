@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-import tltl_bench.rl.qp as qp_module
-from tltl_bench.rl import qp_kernels
-from tltl_bench.rl.qp import QPResult, max_violation, solve_batch, solve_piqp
+import tltl_bench.qp as qp_package
+from tltl_bench.qp import QPResult, max_violation, solve_batch, solve_piqp
+from tltl_bench.qp import kernels as qp_kernels
 
 XTOL = 1e-5  # agreement with PIQP required by the shield
 
@@ -422,20 +422,17 @@ def test_invalid_arguments_raise() -> None:
         solve_batch(G, None, lb, ub)
 
 
-def test_module_does_not_import_simulators() -> None:
-    # Load qp.py on its own (not through the package __init__, which others may extend) in a fresh
-    # interpreter, and check that no simulator came with it.
-    path = Path(qp_module.__file__).resolve()
+def test_the_package_stands_alone() -> None:
+    # In a fresh interpreter, the QP package loads no simulator and no other part of tltl_bench than the
+    # shared helpers (`tltl_bench.util`).
     code = (
-        "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('qp_alone', {str(path)!r})\n"
-        "mod = importlib.util.module_from_spec(spec)\n"
-        "sys.modules['qp_alone'] = mod\n"
-        "spec.loader.exec_module(mod)\n"
-        "bad = [m for m in ('mujoco', 'robosuite', 'pettingzoo') if m in sys.modules]\n"
+        "import sys, tltl_bench.qp\n"
+        "bad = [m for m in ('mujoco', 'robosuite', 'pettingzoo', 'torchrl', 'qpsolvers') if m in sys.modules]\n"
+        "bad += [m for m in sys.modules if m.startswith('tltl_bench.')\n"
+        "        and not m.startswith(('tltl_bench.qp', 'tltl_bench.util'))]\n"
         "assert not bad, bad\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(qp_package.__file__).parents[2])
 
 
 def test_threads_split_the_batch_without_changing_it() -> None:

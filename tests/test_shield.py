@@ -11,8 +11,8 @@ import torch
 from tltl_bench.automata import build_fspa
 from tltl_bench.envs import make
 from tltl_bench.logic import parse
+from tltl_bench.qp import solve_piqp
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.qp import solve_piqp
 from tltl_bench.rl.shield import CBFShield, ShieldConfig, linearize
 
 KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")
@@ -221,7 +221,7 @@ def test_per_state_barrier_tables_match_the_per_step_selection(agent):
 def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
     # The shield solves only the rows whose RL action breaks a linearised condition or the box; solving
     # every row's QP must leave the others unchanged (ā = 0) and give the same corrections.
-    from tltl_bench.rl.qp import solve_batch
+    from tltl_bench.qp import solve_batch
 
     shield = _kitchen_shields()[0]
     g = torch.Generator().manual_seed(1)

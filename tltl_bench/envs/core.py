@@ -26,9 +26,9 @@ import torch
 
 from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
-from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
+from tltl_bench.util.lazy import DeferredFields
 
 GOAL_LITERALS = 2
 """The literals of the reward's clause described by `SpecCore.goal`."""

@@ -39,9 +39,9 @@ import numpy as np
 import torch
 
 from tltl_bench.logic.robustness import RHO_MAX
-from tltl_bench.rl import compiled
+from tltl_bench.util import compiled
 
-# Batches of at least this many environments are split across threads (`tltl_bench.rl.compiled`).
+# Batches of at least this many environments are split across threads (`tltl_bench.util.compiled`).
 _PARALLEL_MIN = 1024
 
 Actionable = Mapping[str, bool] | Iterable[str] | Callable[[str], bool]

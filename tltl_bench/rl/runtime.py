@@ -15,8 +15,8 @@ from tltl_bench.automata import build_fspa
 from tltl_bench.logic.kb import KnowledgeBase
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.product import Actionable, CompiledFSPA, RewardInfo
-from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
+from tltl_bench.util.lazy import DeferredFields
 
 
 @dataclass

@@ -21,7 +21,7 @@ under the RL action, ŝ = W1 s_t + W2 a_rl (exact for affine h):
 (applied to h − δ for a small margin δ, `ShieldConfig.margin`, so that barriers stay at least δ > 0; δ
 may differ by predicate, e.g. by how far the model is off on it)
 
-solved for the whole batch by `tltl_bench.rl.qp.solve_batch` (checked against piqp). Environments whose
+solved for the whole batch by `tltl_bench.qp.solve_batch` (checked against piqp). Environments whose
 RL action already satisfies every condition are not sent to the solver (ā = 0), and only the rows sent
 read the Jacobian; an environment may supply it (and the predicted values) lazily, as the kitchen does
 (`predicates.LazyJacobian`, `LazyValues`: any object with ``rows(ix)`` / ``columns(cols)``), so that it
@@ -55,9 +55,10 @@ import numba
 import numpy as np
 import torch
 
-from tltl_bench.rl import compiled
+from tltl_bench.qp import solve_batch, solve_piqp
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.qp import DeferredFields, solve_batch, solve_piqp
+from tltl_bench.util import compiled
+from tltl_bench.util.lazy import DeferredFields
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The compiled loops of `tltl_bench.rl.qp.solve_batch`: the classification of the problems' data, the
+"""The compiled loops of `tltl_bench.qp.solve_batch`: the classification of the problems' data, the
 dual active-set method of Goldfarb and Idnani (1983), and the acceptance test of a solution.
 
 Each problem is::
@@ -17,7 +17,7 @@ the point is optimal. A shield's QP has a handful of variables and few active ro
 problems end after 1-3 exact steps.
 
 A problem is a few hundred floating-point operations, so the batch is a loop over problems compiled
-with numba (split across as many threads as torch uses for large batches, `tltl_bench.rl.compiled`),
+with numba (split across as many threads as torch uses for large batches, `tltl_bench.util.compiled`),
 not a sequence of batched tensor passes: on CPU those are bound by the number of passes over memory,
 not by arithmetic. The compiled code is cached beside this file after the first call. Divisions follow
 IEEE (``error_model="numpy"``: x/0 is ±inf or NaN, never an exception); every one is guarded.
@@ -29,7 +29,7 @@ import numba
 import numpy as np
 import torch
 
-from tltl_bench.rl import compiled
+from tltl_bench.util import compiled
 
 # Outcomes, per problem.
 _RUNNING, OPTIMAL, INFEASIBLE, UNSETTLED = 0, 1, 2, 3
@@ -44,7 +44,7 @@ _RATE_MIN = 1e-12
 # Relative rounding margin of the infeasibility certificate.
 _CERT_MARGIN = 1e-9
 
-# Batches at least this large are split across threads (`tltl_bench.rl.compiled`).
+# Batches at least this large are split across threads (`tltl_bench.util.compiled`).
 _PARALLEL_MIN = 256
 
 
