@@ -57,7 +57,7 @@ def main() -> None:
             )
 
         def reward(rt=rt, q=q, values=values, action=action):
-            return rt.compiled.reward(q, values, action), rt.compiled.step(q, values)
+            return rt.compiled.advance(q, values, action)
 
         vp, jac = lin()
 

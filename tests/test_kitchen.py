@@ -24,7 +24,7 @@ from tltl_bench.envs.kitchen.predicates import (
     PredicateLibrary,
     all_keys,
     is_actionable,
-    linearised,
+    jacobian,
 )
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.envs.torchrl import SpecTorchEnv
@@ -131,7 +131,7 @@ def test_fast_linearisation_matches_autograd_through_the_plain_graph(library):
         plan = library.plan(keys)
         action = torch.rand(3, 7, generator=torch.Generator().manual_seed(1)) * 2 - 1
         predict = lambda s, a: s.predict("jaco", a, gain=0.004, damping=0.7, dt=0.05, gripper_rate=0.25)  # noqa: E731
-        fast = linearize(lambda s, plan=plan: linearised(plan, s, "jaco"), predict, state, action)
+        fast = jacobian(plan, predict(state, action), "jaco")
         plain = linearize(lambda s, plan=plan: plan(s, "jaco"), predict, state, action)
         assert torch.allclose(fast[0], plain[0]) and torch.allclose(fast[1], plain[1], atol=1e-4)
         assert fast[1][..., 3:6].abs().max() == 0  # the angular velocity moves no predicate of the model
@@ -183,7 +183,7 @@ def test_world_linearize_matches_the_shields(env):
         ref = linearize(
             lambda s, a=agent: w.predicates(a, s), lambda s, u, a=agent: w.predict(a, s, u), state, action
         )
-        assert torch.equal(values, ref[0]) and torch.allclose(jac, ref[1])
+        assert torch.equal(values, ref[0]) and torch.allclose(jac, ref[1], atol=1e-4)
 
 
 def test_joint_linearization_has_the_other_robots_jacobian_in_the_coupled_columns(env):

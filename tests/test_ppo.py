@@ -140,7 +140,7 @@ def test_the_four_ablations_load_and_differ_only_in_their_toggles():
     methods = {name: load_method(name) for name in ABLATIONS}
     for name, (shield, knowledge) in ABLATIONS.items():
         m = methods[name]
-        assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo" and m.on_policy
+        assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo"
         assert m.env_options() == {"shield": shield, "knowledge": knowledge}
         assert m.supports("nav2d-v0") and m.supports("nav2d") and not m.supports("nav2d-v9")
     for task in (None, "nav2d", "cook_serve"):

@@ -58,7 +58,7 @@ def test_reward_is_the_best_clause_of_the_progress_guard():
     q = c.initial(2)
     # At q0 the progress clauses include `In(A) & !In(C) & !In(D)`: its min at these values is In(A).
     v = values([-0.4, -0.9, -0.8, -0.7], [-0.9, -0.2, -0.5, -0.6])
-    info = c.reward(q, v, torch.zeros(2, 2))
+    info = c.advance(q, v, torch.zeros(2, 2))[0]
     assert not info.waiting.any()
     # The best clause's least satisfied literal: env 0 → In(A) = −0.4, env 1 → In(B) = −0.2 (a clause to
     # the accepting state through In(C) would score min(In(A), In(C)) or similar, never higher).
@@ -73,12 +73,12 @@ def test_waiting_state_reward_is_minus_the_effort():
     c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Go", "Ready"))
     assert c.waits[fspa.initial]
     action = torch.tensor([[3.0, 4.0]])
-    info = c.reward(c.initial(1), values([0.5, -1.0]), action)
+    info = c.advance(c.initial(1), values([0.5, -1.0]), action)[0]
     assert bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-5.0)
     assert "waits on the environment" in c.explain(fspa.initial, info, 0)
     # Once Ready has been seen, the agent acts: reward = ρ(Go).
     q, _ = c.step(c.initial(1), values([-1.0, 0.5]))
-    info = c.reward(q, values([-0.25, -1.0]), action)
+    info = c.advance(q, values([-0.25, -1.0]), action)[0]
     assert not bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-0.25)
 
 
@@ -89,7 +89,7 @@ def test_non_actionable_literals_gate_their_clause_and_are_filtered_out_of_its_m
     action = torch.tensor([[0.3], [0.3]])
     # env 0: the customer is here, so the clause is open and its reward is ρ(!Go), not min(ρ(!Go), 2.0);
     # env 1: no customer, the clause is closed, and with !Go already true the agent waits: −‖a‖.
-    info = c.reward(q, values([2.0, -0.7], [-3.0, -0.7]), action)
+    info = c.advance(q, values([2.0, -0.7], [-3.0, -0.7]), action)[0]
     assert info.reward.tolist() == pytest.approx([0.7, -0.3])
     assert info.waiting.tolist() == [False, True]
 
@@ -99,7 +99,7 @@ def test_a_closed_clause_rewards_its_actionable_literal_not_the_environments():
     # reward is ρ(Go), however far the timer is, below 0 and above it alike (keep Go true).
     fspa = build_fspa(parse("F (Go & Timer)"))
     c = CompiledFSPA(fspa, actionable={"Go"}, predicates=("Go", "Timer"))
-    info = c.reward(c.initial(2), values([-0.2, -0.9], [0.3, -0.9]), torch.tensor([[0.4], [0.4]]))
+    info = c.advance(c.initial(2), values([-0.2, -0.9], [0.3, -0.9]), torch.tensor([[0.4], [0.4]]))[0]
     assert info.reward.tolist() == pytest.approx([-0.2, 0.3])
     assert not info.waiting.any()
     assert "Go" in c.explain(fspa.initial, info, 0)
@@ -109,7 +109,7 @@ def test_a_clause_that_only_asks_to_stay_away_waits_with_minus_the_effort():
     # Not `Near` until `Ready` (Baxter keeps off the plate until the hot dog is ready): away, it waits.
     fspa = build_fspa(parse("(!Near U Ready) & F Near"))
     c = CompiledFSPA(fspa, actionable={"Near"}, predicates=("Near", "Ready"))
-    info = c.reward(c.initial(1), values([-0.5, -1.0]), torch.tensor([[0.3, 0.4]]))
+    info = c.advance(c.initial(1), values([-0.5, -1.0]), torch.tensor([[0.3, 0.4]]))[0]
     assert bool(info.waiting[0]) and float(info.reward[0]) == pytest.approx(-0.5)
 
 
@@ -162,7 +162,7 @@ def _kitchen_automata():
 
 @pytest.mark.parametrize("which", ["nav", "jaco", "baxter"])
 def test_per_state_tables_give_the_masked_clause_computation(which):
-    # `step`, `reward` and `advance` read per-state tables of the real literals only; they must agree
+    # `step` and `advance` read per-state tables of the real literals only; they must agree
     # exactly with the (N, K, L) masks over every padded literal, ties included (values drawn from a
     # few levels, so that clauses and literals tie often), in every state.
     c = (
@@ -182,9 +182,8 @@ def test_per_state_tables_give_the_masked_clause_computation(which):
         c, q, vals, action
     )
     q_next, edge = c.step(q, vals)
-    info = c.reward(q, vals, action)
-    info2, q_next2, edge2 = c.advance(q, vals, action)
-    for got_q, got_edge, got in ((q_next, edge, info), (q_next2, edge2, info2)):
+    info, q_next2, edge2 = c.advance(q, vals, action)
+    for got_q, got_edge, got in ((q_next, edge, info), (q_next2, edge2, info)):
         assert torch.equal(got_q, q_ref) and torch.equal(got_edge, edge_ref)
         assert torch.equal(got.reward, reward_ref) and torch.equal(got.waiting, waiting_ref)
         assert torch.equal(got.clause, clause_ref) and torch.equal(got.literal, literal_ref)

@@ -53,7 +53,6 @@ TRAINERS = {"ppo": train_ppo, "bc": train_bc, "gail": train_gail, "random": trai
 on_iteration)`` returning a result with ``act(agent, obs)``."""
 
 # GAIL's policy learner (PPO) is on-policy, but it also learns from the expert's data; BC is offline.
-ON_POLICY = frozenset({"ppo"})
 _ENV_ID = re.compile(r".+-v\d+")
 ENV_TOGGLES = {"shield": bool, "knowledge": bool}
 SHIELD_KEYS = frozenset({"margin", "coupling", "lookahead", "fallback", "clauses", "literals"})
@@ -195,11 +194,6 @@ class MethodConfig:
             probe={**cls.PROBE_KEYS, **dict(data["probe"])} if "probe" in data else {},
             shield_options=dict(shield_options),
         )
-
-    @property
-    def on_policy(self) -> bool:
-        """Whether the algorithm learns only from data of its current policy."""
-        return self.algorithm in ON_POLICY
 
     def env_options(self) -> dict[str, object]:
         """The environment options of the ablation (``shield``, ``knowledge``, and ``shield_options``

@@ -16,7 +16,7 @@ initialised in this process, that instance is used and left running.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 MAX_RETRIES = 3
@@ -43,15 +43,15 @@ def _ray():
     return ray
 
 
-def _run_task(job: tuple[str, str, int], runs: str, options: dict, threads: int) -> dict:
-    """One run on a Ray worker (`run_one`), with `threads` torch threads (its CPUs)."""
+def _run_task(
+    run: Callable[..., dict], job: tuple[str, str, int], runs: str, options: dict, threads: int
+) -> dict:
+    """One run on a Ray worker (`run`: the runner's `run_one`), with `threads` torch threads (its CPUs)."""
     import torch
-
-    from tltl_bench.bench.runner import run_one
 
     torch.set_num_threads(threads)
     task, method, seed = job
-    return run_one(task, method, seed, runs, **options)
+    return run(task, method, seed, runs, **options)
 
 
 def _why(err: BaseException) -> str:
@@ -61,9 +61,11 @@ def _why(err: BaseException) -> str:
 
 
 def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os.PathLike, *,
-               address: str | None = None, max_parallel: int | None = None, cpus_per_run: int = 1,
+               run: Callable[..., dict], address: str | None = None, max_parallel: int | None = None, cpus_per_run: int = 1,
                show_progress: bool = True, max_retries: int = MAX_RETRIES) -> list[dict]:  # fmt: skip
-    """Run `jobs` ((task, method, seed) and `run_one`'s keyword arguments for it) as Ray tasks of
+    """Run `jobs` ((task, method, seed) and `run`'s keyword arguments for it: `run` is the runner's
+    `tltl_bench.bench.runner.run_one`, given rather than imported so that the runner and this module
+    import one way) as Ray tasks of
     `cpus_per_run` CPUs each, at most `max_parallel` at once. Returns the records in the order of
     `jobs`, or raises `SuiteFailed` (with the records that finished) once every run has ended."""
     from tqdm import tqdm
@@ -84,7 +86,7 @@ def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os
         while pending or running:
             while pending and len(running) < limit:
                 job, options = pending.pop(0)
-                running[remote.remote(job, runs, options, cpus_per_run)] = job
+                running[remote.remote(run, job, runs, options, cpus_per_run)] = job
             bar.set_postfix_str(f"{len(running)} running, {len(pending)} queued, {len(failures)} failed")
             done, _ = ray.wait(list(running), num_returns=1)
             for ref in done:

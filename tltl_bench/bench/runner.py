@@ -362,7 +362,7 @@ def run_suite(
         work = [((t, m, s), {"frames": frames if frames is not None else suite.frames.get(t), "command": command,
                              "evals": labels_of(), "eval_workers": min(eval_workers, cpus_per_run), "again": again,
                              "keep_stale": keep_stale}) for t, m, s in jobs]  # fmt: skip
-        return run_on_ray(work, runs, address=address, max_parallel=max_parallel, cpus_per_run=cpus_per_run,
+        return run_on_ray(work, runs, run=run_one, address=address, max_parallel=max_parallel, cpus_per_run=cpus_per_run,
                           show_progress=show_progress)  # fmt: skip
     records = []
     bar = tqdm(jobs, desc=f"suite {suite.name}", unit="run", disable=not show_progress, dynamic_ncols=True)

@@ -43,21 +43,9 @@ import torch
 
 from tltl_bench.envs.core import BatchedWorld, SpecCore
 from tltl_bench.envs.pettingzoo import SpecParallelEnv
-from tltl_bench.envs.registry import register
-from tltl_bench.logic.spec import load_spec
+from tltl_bench.logic.spec import load_spec, task_path
 
 WALLS = ("west", "east", "south", "north")
-TASKS = Path(__file__).resolve().parent.parent.parent / "tasks"
-
-
-def task_path(name: str) -> Path:
-    """Path of a spec shipped with the project (`tasks/NAME`)."""
-    from importlib import resources
-
-    packaged = resources.files("tltl_bench").joinpath("tasks", name)
-    if packaged.is_file():
-        return Path(str(packaged))
-    return TASKS / name
 
 
 @dataclass(frozen=True)
@@ -161,7 +149,6 @@ class Nav2dWorld(BatchedWorld):
         return img
 
 
-@register("nav2d-v0")
 def make_nav2d(
     shield: bool = True,
     knowledge: bool = True,

@@ -1,10 +1,22 @@
-"""The environment registry: ids carry versions (`nav2d-v0`), registered explicitly by decorator."""
+"""The environment registry: ids carry versions (`nav2d-v0`).
+
+The built-in environments are named here with their factories (`BUILTIN`, imported on first use); an
+environment of another package registers its factory with the `register` decorator. Neither imports
+this module's users, so the registry and the environments import one way only.
+"""
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 
 from tltl_bench.logic.errors import closest
+
+BUILTIN = {
+    "nav2d-v0": "tltl_bench.envs.nav2d:make_nav2d",
+    "cook_serve-v0": "tltl_bench.envs.kitchen.cook_serve:make_cook_serve",
+}
+"""The environments that ship with the package: id → ``module:factory``."""
 
 _REGISTRY: dict[str, Callable[..., object]] = {}
 
@@ -47,6 +59,7 @@ def make(env_id: str, **options) -> object:
 
 
 def _load_builtin() -> None:
-    # Importing the modules runs their @register decorators.
-    from tltl_bench.envs import nav2d  # noqa: F401
-    from tltl_bench.envs.kitchen import cook_serve  # noqa: F401
+    for env_id, target in BUILTIN.items():
+        if env_id not in _REGISTRY:
+            module, name = target.split(":")
+            _REGISTRY[env_id] = getattr(importlib.import_module(module), name)

@@ -23,10 +23,10 @@ from tltl_bench.logic.ast import (
     conjunction,
     disjunction,
     predicate_keys,
+    to_string,
 )
 from tltl_bench.logic.errors import SpecError
 from tltl_bench.logic.parser import parse
-from tltl_bench.logic.printer import to_string
 from tltl_bench.logic.robustness import RHO_MAX, batch_robustness, robustness, robustness_signal, satisfies
 from tltl_bench.logic.spec import Spec, load_spec, loads_spec
 

@@ -5,13 +5,15 @@ same tree. Source positions are kept on every node for error messages but take n
 Binary nodes stay binary: `a & b & c` is `And(And(a, b), c)` (``&`` and ``|`` associate to the left;
 ``->``, ``U`` and ``T`` to the right), so printing and parsing back gives the same tree.
 
-Operations over formulas (printing, robustness, automaton construction) live in their own modules.
+`to_string` (at the end) prints a formula as text that parses back to the same tree; the other
+operations over formulas (robustness, automaton construction) live in their own modules.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from functools import singledispatch
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,6 @@ class Formula:
         return Not(self)
 
     def __str__(self) -> str:
-        from tltl_bench.logic.printer import to_string
-
         return to_string(self)
 
 
@@ -231,3 +231,91 @@ def strip_spans(formula: Formula) -> Formula:
         return Atom(formula.name, formula.args)
     kids = tuple(strip_spans(c) for c in formula.children)
     return type(formula)(*kids)
+
+
+# --- Printing: text that parses back to the same tree, with as few parentheses as that needs -------------
+
+# Binding strength, loosest first; U and T share a level.
+_PREC = {Implies: 1, Or: 2, And: 3, Until: 4, Then: 4}
+_RIGHT_ASSOC = (Implies, Until, Then)
+_UNARY_PREC = 5
+_ATOM_PREC = 6
+
+_SYMBOLS = {
+    "ascii": {
+        Not: "!", Next: "X ", Eventually: "F ", Always: "G ",
+        And: " & ", Or: " | ", Implies: " -> ", Until: " U ", Then: " T ",
+    },
+    "english": {
+        Not: "not ", Next: "next ", Eventually: "eventually ", Always: "always ",
+        And: " and ", Or: " or ", Implies: " implies ", Until: " until ", Then: " then ",
+    },
+    "unicode": {
+        Not: "¬", Next: "X ", Eventually: "F ", Always: "G ",
+        And: " ∧ ", Or: " ∨ ", Implies: " → ", Until: " U ", Then: " T ",
+    },
+}  # fmt: skip
+
+
+def _prec(node: Formula) -> int:
+    if isinstance(node, (Atom, Constant)):
+        return _ATOM_PREC
+    if isinstance(node, (Not, Next, Eventually, Always)):
+        return _UNARY_PREC
+    return _PREC[type(node)]
+
+
+def to_string(formula: Formula, style: str = "ascii") -> str:
+    """The formula as text; ``parse(to_string(f)) == f`` for every formula.
+
+    Args:
+        formula: the formula to print.
+        style: ``"ascii"`` (`! X F G & | -> U T`), ``"english"`` (`not next eventually ...`) or
+            ``"unicode"`` (`¬ ∧ ∨ →`).
+    """
+    if style not in _SYMBOLS:
+        raise ValueError(f"unknown style {style!r}; choose one of {sorted(_SYMBOLS)}")
+    return _print(formula, _SYMBOLS[style])
+
+
+def _wrap(text: str, yes: bool) -> str:
+    return f"({text})" if yes else text
+
+
+@singledispatch
+def _print(node: Formula, sym: dict) -> str:
+    raise TypeError(f"not a formula node: {node!r}")
+
+
+@_print.register
+def _(node: Constant, sym: dict) -> str:
+    return "true" if node.value else "false"
+
+
+@_print.register
+def _(node: Atom, sym: dict) -> str:
+    return node.key
+
+
+def _unary(node, sym: dict) -> str:
+    op = sym[type(node)]
+    inner = _print(node.arg, sym)
+    inner = _wrap(inner, _prec(node.arg) < _UNARY_PREC)
+    if op.endswith(" ") or not op.strip().isalpha():
+        return op + inner
+    return op + " " + inner
+
+
+def _binary(node, sym: dict) -> str:
+    p = _prec(node)
+    right_assoc = isinstance(node, _RIGHT_ASSOC)
+    lp, rp = _prec(node.left), _prec(node.right)
+    left = _wrap(_print(node.left, sym), lp < p or (lp == p and right_assoc))
+    right = _wrap(_print(node.right, sym), rp < p or (rp == p and not right_assoc))
+    return left + sym[type(node)] + right
+
+
+for _cls in (Not, Next, Eventually, Always):
+    _print.register(_cls, _unary)
+for _cls in (And, Or, Implies, Until, Then):
+    _print.register(_cls, _binary)

@@ -29,13 +29,11 @@ class KBItem:
 
     def describe(self) -> str:
         """`file:line: <the statement as written>` (or the printed formula when there is no source)."""
-        from tltl_bench.logic.printer import to_string
-
         where = f"{self.span.file or '<spec>'}:{self.span.line}: " if self.span else ""
         if self.text:
             return f"{where}{self.text}"
         label = f"{self.kind} {self.name}" if self.name else self.kind
-        return f"{where}{label}: {to_string(self.formula)}"
+        return f"{where}{label}: {ast.to_string(self.formula)}"
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,21 @@ class Spec:
         return tuple(sorted(keys))
 
 
+TASK_DIR = Path(__file__).resolve().parent.parent.parent / "tasks"
+"""The specs that ship with the project, in a checkout (an installed package holds them under
+``tltl_bench/tasks``)."""
+
+
+def task_path(name: str) -> Path:
+    """Path of a spec shipped with the project (`tasks/NAME`)."""
+    from importlib import resources
+
+    packaged = resources.files("tltl_bench").joinpath("tasks", name)
+    if packaged.is_file():
+        return Path(str(packaged))
+    return TASK_DIR / name
+
+
 def load_spec(path: str | Path, *, require_task: bool = False) -> Spec:
     """Load a spec file (and its includes), expanding templates.
 

@@ -287,21 +287,12 @@ class CompiledFSPA:
         q_next, edge, *_ = self._advance(q, values)
         return q_next, edge
 
-    def reward(self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor) -> RewardInfo:
-        """The Eq. 11 reward for (s_t, q_t) → s_{t+1}.
-
-        Args:
-            q: (N,) the FSPA state q_t before the transition.
-            values_next: (N, P) predicate values at s_{t+1}.
-            action: (N, A) the action a_t (for −‖a‖ while waiting).
-        """
-        _, _, *rest = self._advance(q, values_next)
-        return self._reward(*rest, action)
-
     def advance(
         self, q: torch.Tensor, values_next: torch.Tensor, action: torch.Tensor
     ) -> tuple[RewardInfo, torch.Tensor, torch.Tensor]:
-        """`reward` and `step` together, reading the literals once: (info, next states, edges)."""
+        """The Eq. 11 reward for (s_t, q_t) → s_{t+1} (`RewardInfo`) and `step` together, reading the
+        literals once: (info, next states, edges). `q` is q_t, `values_next` the (N, P) predicate values
+        at s_{t+1}, `action` the (N, A) action a_t (for −‖a‖ while waiting)."""
         q_next, edge, *rest = self._advance(q, values_next)
         return self._reward(*rest, action), q_next, edge
 

@@ -103,7 +103,6 @@ class AgentRuntime:
         self.fspa = build_fspa(spec.task, spec.knowledge if knowledge else None)
         task = spec.predicate_keys(with_knowledge=False)
         self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device, task=task)
-        self.shielded = shield is not None
         self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
         self._task_compiled: CompiledFSPA | None = None  # task ∧ facts (`task_progress`)
 

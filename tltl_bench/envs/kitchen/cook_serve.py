@@ -203,7 +203,7 @@ shield the reward of that step is its most negative barrier value); both truncat
 Speed: robosuite's physics and controllers take most of a step. `KitchenParallelEnv` runs torch on one
 intra-op thread inside ``reset`` and ``step`` (one-row tensors gain nothing from threads, and on a busy
 machine an OpenMP region can stall for milliseconds), and the world answers the shield's linearisation
-with one batched evaluation (`predicates.linearised`). ``benchmarks/bench_kitchen.py`` measures the
+with one batched evaluation (`predicates.jacobian`). ``benchmarks/bench_kitchen.py`` measures the
 ratio to bare robosuite and the cost of each part.
 
 Version history
@@ -223,7 +223,6 @@ from typing import ClassVar
 import torch
 
 from tltl_bench.envs.pettingzoo import SpecParallelEnv
-from tltl_bench.envs.registry import register
 
 ENV_ID = "cook_serve-v0"
 MODEL_ERROR = Path(__file__).resolve().parent / "config" / "model_error.json"
@@ -279,7 +278,6 @@ def shield_margins(
     return out
 
 
-@register(ENV_ID)
 def make_cook_serve(
     shield: bool = True,
     knowledge: bool = True,
@@ -327,8 +325,7 @@ def make_cook_serve(
         )
     from tltl_bench.envs.core import SpecCore
     from tltl_bench.envs.kitchen.layout import Layout
-    from tltl_bench.envs.nav2d import task_path
-    from tltl_bench.logic.spec import load_spec
+    from tltl_bench.logic.spec import load_spec, task_path
 
     specs = {
         "jaco": load_spec(cook_spec or task_path("cook.tltl"), require_task=True),

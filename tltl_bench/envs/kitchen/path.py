@@ -105,7 +105,6 @@ from tltl_bench.envs.kitchen.predicates import (
     is_actionable,
     jacobian,
     joint_linearization,
-    linearised,
     observation,
 )
 from tltl_bench.envs.kitchen.state import KitchenState
@@ -890,9 +889,6 @@ class PathKitchenWorld(BatchedWorld):
         return state.rows(index)
 
     def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
-        pred = state.origin
-        if pred is not None and pred.agent == agent and pred.action.requires_grad and torch.is_grad_enabled():
-            return linearised(self.plans[agent], state, agent)
         return self.plans[agent](state, agent)
 
     def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:

@@ -259,22 +259,8 @@ class PredicatePlan:
         return grads * (values.abs() < BOUND).unsqueeze(-1)
 
 
-class _WithJacobian(torch.autograd.Function):
-    """Values (N, P) whose gradient with respect to the action (N, A) is a given Jacobian (N, P, A)."""
-
-    @staticmethod
-    def forward(ctx, action, values, jacobian):
-        ctx.save_for_backward(jacobian)
-        return values.clone()
-
-    @staticmethod
-    def backward(ctx, grad):
-        (jacobian,) = ctx.saved_tensors
-        return torch.bmm(grad[:, None, :], jacobian)[:, 0], None, None
-
-
 FD_STEP = 1e-3
-"""The central-difference step of `linearised`: 1 mm of end-effector displacement, 0.001 of gripper."""
+"""The central-difference step of `jacobian`: 1 mm of end-effector displacement, 0.001 of gripper."""
 
 
 class _Deferred(torch.Tensor):
@@ -537,17 +523,6 @@ def joint_linearization(
 
         cross[b] = LazyJacobian((n, p, a_dim), plan.library.dtype, compute_rows)
     return values, jac, cross
-
-
-def linearised(plan: PredicatePlan, state: KitchenState, agent: str) -> torch.Tensor:
-    """The predicates at a predicted state, as one autograd node over the action (see `jacobian`).
-
-    `tltl_bench.rl.shield.linearize` takes one backward pass per predicate; through the ordinary graph
-    each pass walks every family's operations (≈ 1 ms each here). This node's backward is a (P × A)
-    product with the Jacobian found in one batched evaluation.
-    """
-    values, jac = jacobian(plan, state, agent)
-    return _WithJacobian.apply(state.origin.action, values.materialize(), jac.materialize())
 
 
 # -- geometry helpers -----------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """The kitchen's world state: named torch tensors with a leading batch dimension N.
 
-The same structure serves every backend of this world (the robosuite simulation of `cook_serve-v0`, and
-later a fast batched "path" backend): the predicates (`predicates.py`) and the shield's linear model
+The same structure serves both backends of this world (the robosuite simulation of `cook_serve-v0`, and
+the batched path level, `path.py`): the predicates (`predicates.py`) and the shield's linear model
 (`KitchenState.predict`) read only this.
 """
 
@@ -181,7 +181,7 @@ class Prediction:
     The predicted state depends on the action only through z = (Δp, g'), the agent's end-effector
     displacement (which attached objects share) and its new gripper state, with ∂Δp/∂a_v = diag(gain) and
     ∂g'/∂a_g = `grip_slope` (zero where the gripper is clamped at 0 or 1). See
-    `predicates.linearised`.
+    `predicates.jacobian`.
     """
 
     agent: str

@@ -6,10 +6,8 @@ held over the bun, the customer arrives at a random step), and exposes the resul
 for the predicates, the shield's linear model and the observations. Every rule is documented in the
 environment's page, `tltl_bench.envs.kitchen.cook_serve`.
 
-For the shield, `predicates` recognises a state made by `predict` under an action that requires grad and
-answers with one autograd node whose Jacobian comes from a single batched evaluation
-(`predicates.linearised`); `linearize` returns the same values and Jacobian directly, for a core that
-asks the world instead of looping over predicates.
+For the shield, `linearize` returns the predicate values at the predicted state and their action
+Jacobian from one batched evaluation (`predicates.jacobian`), instead of a backward pass per predicate.
 """
 
 from __future__ import annotations
@@ -38,7 +36,6 @@ from tltl_bench.envs.kitchen.predicates import (
     is_actionable,
     jacobian,
     joint_linearization,
-    linearised,
     observation,
 )
 from tltl_bench.envs.kitchen.scene import CARRIED_BY, GRASPABLE, KitchenScene
@@ -347,9 +344,6 @@ class KitchenWorld(BatchedWorld):
         return state.rows(index)
 
     def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
-        pred = state.origin
-        if pred is not None and pred.agent == agent and pred.action.requires_grad and torch.is_grad_enabled():
-            return linearised(self.plans[agent], state, agent)  # the shield's linearisation, fast
         return self.plans[agent](state, agent)
 
     def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:
