@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from tltl_bench.bench.demos import DEMO_FORMAT, data_sha256, load_demos, record_demos
+from tltl_bench.algos.demos import DEMO_FORMAT, data_sha256, load_demos, record_demos
 from tltl_bench.cli import main
 
 KEYS = {

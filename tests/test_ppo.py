@@ -214,7 +214,8 @@ def test_a_malformed_method_file_is_refused_with_the_reason(tmp_path, text, mess
 
 
 def test_a_checkpoint_of_another_run_is_refused_with_what_differs(tmp_path):
-    from tltl_bench.algos.ppo import CHECKPOINT_VERSION, open_checkpoint
+    from tltl_bench.algos.checkpoint import open_checkpoint
+    from tltl_bench.algos.ppo import CHECKPOINT_VERSION
 
     path = tmp_path / "checkpoint.pt"
     key = {"env_id": "nav2d-v0", "config": {"lr": 1e-3, "epochs": 2}, "seed": 0}

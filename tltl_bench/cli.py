@@ -289,7 +289,7 @@ def cmd_demos(args) -> int:
 
     import torch
 
-    from tltl_bench.bench.demos import EXPERTS, record_demos
+    from tltl_bench.algos.demos import EXPERTS, record_demos
 
     torch.set_num_threads(1)
     if args.env not in EXPERTS:

@@ -1,6 +1,6 @@
 """Behaviour cloning from scripted-expert demonstrations (paper: the BC baseline).
 
-The demonstrations come from `tltl_bench.algos.demos` (the format: `tltl_bench.bench.demos`).
+The demonstrations come from `tltl_bench.algos.demos` (the format is documented there).
 
 **BC.** Per agent, the policy of PPO (`tltl_bench.algos.ppo.make_actor`: an MLP for the location, a
 learned state-independent scale, a `TanhNormal` in the action bounds) is fitted by maximum likelihood
@@ -29,8 +29,9 @@ from tensordict.nn import TensorDictModule
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import BCLoss
 
+from tltl_bench.algos.checkpoint import open_checkpoint, run_key, save_atomic
 from tltl_bench.algos.demos import DemoSet, demos_for_run
-from tltl_bench.algos.ppo import TrainResult, _run_key, _save_atomic, make_actor, open_checkpoint
+from tltl_bench.algos.ppo import TrainResult, make_actor
 from tltl_bench.envs.torchrl import make_torch_env
 
 CHECKPOINT_VERSION = 1
@@ -177,7 +178,7 @@ def train_bc(
     """
     torch.manual_seed(seed)
     options = dict(env_options)
-    key = _run_key(env_id, options, config, seed)
+    key = run_key(env_id, options, config, seed)
     path, saved = open_checkpoint(checkpoint_path, key, CHECKPOINT_VERSION)
     if demos is None:
         demos = demos_for_run(env_id, options, config.demos, config.demo_noise, config.demo_backend, seed,
@@ -260,7 +261,7 @@ def train_bc(
         history.append(record)
         finished = frames >= total
         if path is not None and (finished or iteration % config.checkpoint_every == 0):
-            _save_atomic(path, {
+            save_atomic(path, {
                 "version": CHECKPOINT_VERSION, "key": key, "frames": frames, "iteration": iteration,
                 "wall_time": wall, "history": history,
                 "actors": {a: actors[a].state_dict() for a in agents},

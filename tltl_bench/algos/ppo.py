@@ -27,8 +27,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -40,7 +39,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from tltl_bench.algos.errors import CheckpointMismatch
+from tltl_bench.algos.checkpoint import open_checkpoint, run_key, save_atomic
 from tltl_bench.envs.torchrl import CURRICULUM_MIXES, SpecTorchEnv, make_torch_env
 
 CHECKPOINT_VERSION = 1
@@ -326,41 +325,7 @@ def _finite_or_none(x: torch.Tensor) -> float | None:
     return v if torch.isfinite(x) else None
 
 
-# -- checkpoints -----------------------------------------------------------------------------------------
-def _save_atomic(path: Path, state: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _run_key(env_id: str, env_options: Mapping, config: PPOConfig, seed: int) -> dict:
-    """What a checkpoint must match to be resumed: everything but the budget, which may be extended."""
-    hyper = {k: v for k, v in asdict(config).items() if k != "frames"}
-    if (
-        hyper.get("curriculum_mix") == "uniform"
-    ):  # the default before the option existed: old checkpoints resume
-        del hyper["curriculum_mix"]
-    return {"env_id": env_id, "env_options": dict(env_options), "config": hyper, "seed": int(seed)}
-
-
 # -- training --------------------------------------------------------------------------------------------
-def open_checkpoint(checkpoint_path, key: str, version: int) -> tuple[Path | None, dict | None]:
-    """The checkpoint's path and, if the file exists, its content; a checkpoint of another run (another
-    key or format version) is refused, so a resumed run never mixes two configurations."""
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
-    if path is None or not path.exists():
-        return path, None
-    saved = torch.load(path, weights_only=False)
-    if saved.get("version") != version or saved["key"] != key:
-        raise CheckpointMismatch(path, saved.get("key") or {}, key, saved.get("version"), version)
-    return path, saved
-
-
 class RewardModel:
     """A learned reward that replaces the environment's in PPO's batches (GAIL's discriminator).
 
@@ -430,7 +395,7 @@ def train_ppo(
     """
     torch.manual_seed(seed)
     options = dict(env_options)
-    key = _run_key(env_id, options, config, seed)
+    key = run_key(env_id, options, config, seed)
     path, saved = open_checkpoint(checkpoint_path, key, CHECKPOINT_VERSION)
 
     base = make_torch_env(
@@ -508,7 +473,7 @@ def train_ppo(
     def checkpoint() -> None:
         if path is None:
             return
-        _save_atomic(path, {
+        save_atomic(path, {
             "version": CHECKPOINT_VERSION,
             "key": key,
             "frames": frames,

@@ -66,9 +66,9 @@ def nav2d_shield_figure(out: str | Path, episodes: int = 30, steps: int = 200, s
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from tltl_bench.envs.nav2d import Layout
+    from tltl_bench.envs.nav2d import Arena
 
-    layout = Layout()
+    layout = Arena()
     runs = {s: random_rollouts(s, episodes, steps, seed) for s in (False, True)}
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
     colours = {"A": "#78aaff", "B": "#78dc96", "C": "#ffc85a", "D": "#5a5a5a"}

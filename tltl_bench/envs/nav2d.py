@@ -49,7 +49,7 @@ WALLS = ("west", "east", "south", "north")
 
 
 @dataclass(frozen=True)
-class Layout:
+class Arena:
     """Region centres and radii of the arena [-1, 1]²."""
 
     centres: tuple[tuple[float, float], ...] = ((-0.6, 0.55), (0.6, 0.55), (0.0, -0.65), (0.0, 0.05))
@@ -61,8 +61,8 @@ class Layout:
 class Nav2dWorld(BatchedWorld):
     """N point robots (one per environment) in the nav2d arena; torch state."""
 
-    def __init__(self, num_envs: int = 1, step_size: float = 0.05, layout: Layout | None = None) -> None:
-        self.layout = layout or Layout()
+    def __init__(self, num_envs: int = 1, step_size: float = 0.05, layout: Arena | None = None) -> None:
+        self.layout = layout or Arena()
         self.agents = ("robot",)
         self.num_envs = int(num_envs)
         self.step_size = float(step_size)
