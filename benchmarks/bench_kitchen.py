@@ -25,10 +25,8 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tltl_bench.envs import make  # noqa: E402
-from tltl_bench.envs.kitchen.cook_serve import single_threaded  # noqa: E402
-from tltl_bench.envs.kitchen.predicates import linearised  # noqa: E402
-from tltl_bench.rl.shield import linearize  # noqa: E402
+from tltl_bench.envs import make_parallel_env  # noqa: E402
+from tltl_bench.envs.pettingzoo import single_threaded  # noqa: E402
 
 
 def _actions(rng: np.random.Generator, agents) -> dict[str, np.ndarray]:
@@ -90,13 +88,7 @@ def part_costs(env, reps: int = 200) -> dict[str, float]:
 
     def linearise():
         for a in core.agents:
-            lin[a] = linearize(
-                lambda s, a=a: world.predicates(a, s), lambda s, u, a=a: world.predict(a, s, u), state, act[a]
-            )
-
-    def batched_jacobian():
-        for a in core.agents:
-            linearised(world.plans[a], world.predict(a, state, act[a].clone().requires_grad_(True)), a)
+            lin[a] = world.linearize(a, state, act[a])
 
     def qp():
         for a in core.agents:
@@ -109,8 +101,7 @@ def part_costs(env, reps: int = 200) -> dict[str, float]:
         return {
             "predicates (s_{t+1}, both agents)": _per_call(predicates, reps),
             "FSPA reward + transition": _per_call(reward, reps),
-            "CBF shield: linearise (Jacobian of every predicate)": _per_call(linearise, reps),
-            "  of which the world's batched Jacobian": _per_call(batched_jacobian, reps),
+            "CBF shield: linearise (the world's batched Jacobian)": _per_call(linearise, reps),
             "CBF shield: QP (correct the action)": _per_call(qp, reps),
             "state read-out": _per_call(rules_and_state, reps),
         }
@@ -122,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args(argv if argv is not None else [])
     build = time.perf_counter()
-    env = make("cook_serve-v0")
+    env = make_parallel_env("cook_serve-v0")
     build = time.perf_counter() - build
     bare, shielded, plain = [], [], []
     for r in range(args.rounds):

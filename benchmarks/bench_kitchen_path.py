@@ -196,10 +196,10 @@ def record(warm: int, threads: int, repeats: int = 5) -> None:
 
     figures = {}
     for n in SIZES:
-        core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
+        core = make("cook_serve-v0", backend="path", num_envs=n, shield=True)
         figures[f"path, N = {n}"] = perf.figure(stepping(core), "env steps/s", quoted=True)
         del core
-    core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
+    core = make("cook_serve-v0", shield=True)  # the robosuite backend
     try:
         figures["robosuite, N = 1"] = perf.figure(stepping(core), "env steps/s")
     finally:
@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     _load(args.root)
     if args.worker:  # one timing in this process, for a --baseline run: print it as JSON
         n, steps, warm = args.worker
-        core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
+        core = make("cook_serve-v0", backend="path", num_envs=n, shield=True)
         print(json.dumps(time_core(core, steps, warm)))
         return 0
     if args.record:
@@ -262,18 +262,18 @@ def main(argv: list[str] | None = None) -> int:
         print_pairs(args.pairs_size, args.baseline, args.pairs, steps, args.warmup, args.threads)
         return 0
     if args.breakdown_only:
-        core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
+        core = make("cook_serve-v0", backend="path", num_envs=big, shield=True)
         print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
         return 0
     rows, baseline = [], {}
     for n in SIZES:
         steps = args.steps or {1: 100, 256: 20, 4096: 10}[n]
-        core = make("cook_serve-v0", backend="path", num_envs=n, batched=True, shield=True)
+        core = make("cook_serve-v0", backend="path", num_envs=n, shield=True)
         rows.append((f"path, N = {n}", steps, *time_core(core, steps, args.warmup)))
         del core
         if args.baseline is not None:
             baseline[n] = _in_process(args.baseline, n, steps, args.warmup, args.threads)
-    core = make("cook_serve-v0", batched=True, shield=True)  # the robosuite backend
+    core = make("cook_serve-v0", shield=True)  # the robosuite backend
     try:
         rows.append(("robosuite, N = 1", args.robosuite_steps, *time_core(core, args.robosuite_steps, 1)))
     finally:
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         print("| --- | ---: | ---: | ---: |")
         for (name, _, full, _, _), n in zip(rows, SIZES):
             print(f"| {name} | {full:,.0f} | {baseline[n]:,.0f} | {full / baseline[n]:.1f} |")
-    core = make("cook_serve-v0", backend="path", num_envs=big, batched=True, shield=True)
+    core = make("cook_serve-v0", backend="path", num_envs=big, shield=True)
     print_breakdown(big, breakdown(core, args.breakdown_steps, args.warmup))
     return 0
 

@@ -38,7 +38,7 @@ def main() -> None:
     print("| N | reward + transition | linearise | shield QP | whole env step | share corrected |")
     print("|---:|---:|---:|---:|---:|---:|")
     for n in (1, 64, 4096):
-        core = make("nav2d-v0", num_envs=n, batched=True)
+        core = make("nav2d-v0", num_envs=n)
         core.reset(seed=0)
         world = core.world
         rt = core.runtimes["robot"]

@@ -63,8 +63,8 @@ def digest(*values) -> str:
 def _make(env_id: str, **options):
     """The batched core (`SpecCore`) of `env_id`, by whichever entry point the tree has."""
     envs = importlib.import_module("tltl_bench.envs")
-    if hasattr(envs, "make_core"):  # after the restructuring, if it names the core's maker
-        return envs.make_core(env_id, **options)
+    if hasattr(envs, "make_parallel_env"):  # make() returns the core
+        return envs.make(env_id, **options)
     return envs.make(env_id, batched=True, **options)
 
 

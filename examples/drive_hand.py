@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    core = make("cook_serve-v0", backend=args.backend, batched=True, stages=None, hold_orientation=True)
+    core = make("cook_serve-v0", backend=args.backend, stages=None, hold_orientation=True)
     compiled = core.runtimes[args.agent].compiled
     cols, names, signs = barrier_table(compiled)
     target = np.asarray(args.to)

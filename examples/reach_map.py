@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--near", type=float, default=0.25, help="rad: report joints this near a limit")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True, shield=False)
+    core = make("cook_serve-v0", stages=None, hold_orientation=True, shield=False)
     w = core.world
     m, d = w.scene.sim.model._model, w.scene.sim.data._data
     robot = w.scene.robots[AGENTS.index(args.agent)]

@@ -18,7 +18,7 @@ from tltl_bench.envs import make
 
 
 def errors(rotation: bool, steps: int, seed: int) -> dict[str, torch.Tensor]:
-    core = make("cook_serve-v0", backend="robosuite", batched=True, num_envs=1, horizon=400, shield=False)
+    core = make("cook_serve-v0", backend="robosuite", num_envs=1, horizon=400, shield=False)
     core.reset(seed=seed)
     generator = torch.Generator().manual_seed(seed)
     out: dict[str, list[float]] = {a: [] for a in core.agents}

@@ -26,9 +26,9 @@ def make_vec_env(env_id: str, copies: int, **options):
     """The SB3 vector env of `env_id`'s PettingZoo front: each agent one sub-environment, `copies` worlds."""
     import supersuit as ss
 
-    from tltl_bench.envs import make
+    from tltl_bench.envs import make_parallel_env
 
-    env = make(env_id, **options)
+    env = make_parallel_env(env_id, **options)
     if len({env.observation_space(a).shape for a in env.possible_agents}) > 1:
         env = ss.pad_observations_v0(env)
     if len({env.action_space(a).shape for a in env.possible_agents}) > 1:

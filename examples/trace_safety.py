@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         shield_options["margin"] = args.margin / 1000
     if args.alpha is not None:
         options["alpha"] = args.alpha
-    core = make("cook_serve-v0", backend=args.backend, batched=True, num_envs=1, horizon=steps,
+    core = make("cook_serve-v0", backend=args.backend, num_envs=1, horizon=steps,
                 **{**options, "shield": True, "shield_options": shield_options})  # fmt: skip
     generator = torch.Generator().manual_seed(args.seed)
     for _ in range(args.episode + 1):  # the scenario draws one set of offsets per episode, in order

@@ -43,9 +43,9 @@ def test_sb3_ppo_trains_nav2d_through_supersuit():
 
 def test_the_kitchen_pads_its_robots_to_one_space_for_supersuit():
     _clients()
-    from tltl_bench.envs import make
+    from tltl_bench.envs import make_parallel_env
 
-    plain = make("cook_serve-v0", backend="path")
+    plain = make_parallel_env("cook_serve-v0", backend="path")
     assert {a: plain.observation_space(a).shape for a in plain.possible_agents} == {
         "jaco": (78,),
         "baxter": (62,),
@@ -66,9 +66,9 @@ def test_torchrls_pettingzoo_wrapper_takes_the_front_as_it_is(env_id, options, o
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.envs.utils import check_env_specs
 
-    from tltl_bench.envs import make
+    from tltl_bench.envs import make_parallel_env
 
-    env = make(env_id, **options)
+    env = make_parallel_env(env_id, **options)
     group_map = {a: [a] for a in env.possible_agents} if own_groups else None
     wrapped = PettingZooWrapper(env, use_mask=True, group_map=group_map)
     check_env_specs(wrapped)
@@ -79,9 +79,9 @@ def test_torchrls_pettingzoo_wrapper_takes_the_front_as_it_is(env_id, options, o
 
 @pytest.mark.parametrize("env_id, options", [("nav2d-v0", {}), ("cook_serve-v0", {"backend": "path"})])
 def test_every_info_value_is_a_number_or_an_array_and_the_reward_is_explained_on_demand(env_id, options):
-    from tltl_bench.envs import make
+    from tltl_bench.envs import make_parallel_env
 
-    env = make(env_id, **options)
+    env = make_parallel_env(env_id, **options)
     with pytest.raises(ValueError, match="before the first reset"):
         env.explain(env.possible_agents[0])
     _, infos = env.reset(seed=0)

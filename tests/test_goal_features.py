@@ -7,13 +7,13 @@ import torch
 from pettingzoo.test import parallel_api_test
 from torchrl.envs import check_env_specs
 
-from tltl_bench.envs import make
+from tltl_bench.envs import make, make_parallel_env
 from tltl_bench.envs.core import GOAL_LITERALS
 from tltl_bench.envs.torchrl import make_torch_env
 
 
 def test_nav2d_goal_points_at_the_region_the_reward_reads():
-    core = make("nav2d-v0", num_envs=64, batched=True, goal_features=True)
+    core = make("nav2d-v0", num_envs=64, goal_features=True)
     core.reset(seed=3)
     world = core.world
     g = core.goal("robot").reshape(64, GOAL_LITERALS, 1 + 2)
@@ -35,7 +35,7 @@ def test_nav2d_goal_points_at_the_region_the_reward_reads():
 
 
 def test_kitchen_goal_at_the_start_is_the_switch_and_zero_while_cooking():
-    core = make("cook_serve-v0", backend="path", num_envs=8, batched=True, goal_features=True)
+    core = make("cook_serve-v0", backend="path", num_envs=8, goal_features=True)
     core.reset(seed=0)
     g = core.goal("jaco").reshape(8, GOAL_LITERALS, -1)
     keys = core.world.predicate_keys["jaco"]
@@ -57,8 +57,8 @@ def test_kitchen_goal_at_the_start_is_the_switch_and_zero_while_cooking():
 
 
 def test_goal_features_extend_the_observation_and_its_spaces():
-    core = make("cook_serve-v0", backend="path", num_envs=4, batched=True, goal_features=True)
-    plain = make("cook_serve-v0", backend="path", num_envs=4, batched=True)
+    core = make("cook_serve-v0", backend="path", num_envs=4, goal_features=True)
+    plain = make("cook_serve-v0", backend="path", num_envs=4)
     for a in core.agents:
         extra = GOAL_LITERALS * (1 + core.world.action_dim[a])
         assert core.obs_dim(a) == plain.obs_dim(a) + extra
@@ -75,13 +75,13 @@ def test_goal_features_extend_the_observation_and_its_spaces():
 
 @pytest.mark.parametrize("env_id", ["nav2d-v0"])
 def test_the_pettingzoo_front_with_goal_features_passes_the_api_test(env_id):
-    parallel_api_test(make(env_id, goal_features=True), num_cycles=30)
+    parallel_api_test(make_parallel_env(env_id, goal_features=True), num_cycles=30)
 
 
 def test_nav2d_closed_form_jacobian_is_autograds():
     from tltl_bench.rl.shield import linearize
 
-    world = make("nav2d-v0", num_envs=32, batched=True).world
+    world = make("nav2d-v0", num_envs=32).world
     world.reset(torch.ones(32, dtype=torch.bool), torch.Generator().manual_seed(0))
     action = torch.rand(32, 2) * 2 - 1
     values, jac = world.linearize("robot", world.pos, action)
@@ -96,7 +96,7 @@ def test_while_the_ketchup_time_runs_the_goal_is_the_bun():
     # In q15 (the bottle gripped) the only way on is Over(ketchup, bun) ∧ KetchupApplied: no clause is
     # open until the ketchup time has passed, and that time runs only while the bottle is over the bun, so
     # the goal describes Over(ketchup, bun) rather than nothing.
-    core = make("cook_serve-v0", backend="path", num_envs=4, batched=True, goal_features=True)
+    core = make("cook_serve-v0", backend="path", num_envs=4, goal_features=True)
     core.reset(seed=0, initial_states={"jaco": 15}, strict=True)
     keys = core.world.predicate_keys["jaco"]
     g = core.goal("jaco").reshape(4, GOAL_LITERALS, -1)
@@ -106,7 +106,7 @@ def test_while_the_ketchup_time_runs_the_goal_is_the_bun():
 
 def test_a_partial_reset_gives_the_goal_features_of_a_whole_one():
     # The core computes a partial reset's goal features for the reset rows alone and keeps the others.
-    core = make("cook_serve-v0", backend="path", num_envs=16, batched=True, goal_features=True)
+    core = make("cook_serve-v0", backend="path", num_envs=16, goal_features=True)
     core.reset(seed=2)
     gen = torch.Generator().manual_seed(0)
     for _ in range(5):

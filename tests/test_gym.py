@@ -11,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import tltl_bench.gym  # registers tltl_bench/nav2d-v0
-from tltl_bench.envs import make
+from tltl_bench.envs import make_parallel_env
 
 
 @pytest.mark.parametrize("options", [{}, {"shield": False, "knowledge": False}])
@@ -25,7 +25,7 @@ def test_gymnasium_make_gives_nav2d_and_it_passes_gymnasiums_checker(options):
 
 def test_the_gymnasium_env_steps_as_the_pettingzoo_front_does():
     gym_env = gymnasium.make("tltl_bench/nav2d-v0").unwrapped
-    front = make("nav2d-v0")
+    front = make_parallel_env("nav2d-v0")
     obs, _ = gym_env.reset(seed=3)
     ref, _ = front.reset(seed=3)
     np.testing.assert_array_equal(obs, ref["robot"])
@@ -44,7 +44,7 @@ def test_the_gymnasium_env_steps_as_the_pettingzoo_front_does():
 def test_a_start_state_is_given_as_for_the_front_without_the_agents_name():
     env = gymnasium.make("tltl_bench/nav2d-v0").unwrapped
     _, info = env.reset(seed=0, options={"fspa_state": 1})
-    _, ref = make("nav2d-v0").reset(seed=0, options={"fspa_state": {"robot": 1}})
+    _, ref = make_parallel_env("nav2d-v0").reset(seed=0, options={"fspa_state": {"robot": 1}})
     assert info["fspa_state"] == ref["robot"]["fspa_state"] == 1
 
 

@@ -16,7 +16,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from torchrl.envs import check_env_specs
 
 from tltl_bench.automata import build_fspa, check_feasibility
-from tltl_bench.envs import make, registered
+from tltl_bench.envs import make, make_parallel_env, registered
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
 from tltl_bench.envs.kitchen.predicates import (
     BOUND,
@@ -157,7 +157,9 @@ def test_specs_are_feasible_and_use_only_kitchen_predicates(name, library):
 # -- the environment ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def env():
-    e = make("cook_serve-v0", render_mode="rgb_array", render_size=(48, 64), customer_steps=(5, 5))
+    e = make_parallel_env(
+        "cook_serve-v0", render_mode="rgb_array", render_size=(48, 64), customer_steps=(5, 5)
+    )
     yield e
     e.close()
 
@@ -224,11 +226,11 @@ def test_torchrl_specs(env):
 
 
 def test_parallel_seed():
-    parallel_seed_test(lambda: make("cook_serve-v0", render_size=(48, 64)), num_cycles=4)
+    parallel_seed_test(lambda: make_parallel_env("cook_serve-v0", render_size=(48, 64)), num_cycles=4)
 
 
 def test_two_runs_with_one_seed_are_identical(env):
-    other = make("cook_serve-v0", render_size=(48, 64), customer_steps=(5, 5))
+    other = make_parallel_env("cook_serve-v0", render_size=(48, 64), customer_steps=(5, 5))
     try:
         a, b = rollout(env, 11, 15), rollout(other, 11, 15)
     finally:
@@ -329,7 +331,7 @@ def test_the_shield_stops_jacos_hand_before_its_fingers_meet_the_counter():
     floor, with no finger touching the counter."""
     import mujoco
 
-    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True)
+    core = make("cook_serve-v0", stages=None, hold_orientation=True)
     w = core.world
     m, d = w.scene.sim.model._model, w.scene.sim.data._data
     table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_collision")
@@ -360,7 +362,7 @@ def test_a_full_speed_drive_into_jacos_back_corner_stays_inside_its_box():
     hand is stopped inside (the promise: every barrier ≥ 0 at every step). With the orientation held
     at the position's stiffness the wrist's torque saturated low at that face and the hand kept moving
     back under the shield's forward correction, crossing `SafeBox(xmin)` at step 17."""
-    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True)
+    core = make("cook_serve-v0", stages=None, hold_orientation=True)
     w = core.world
     compiled = core.runtimes["jaco"].compiled
     target = np.array([-0.33, -0.20, 0.60])  # behind the back face, under the counter
@@ -377,7 +379,7 @@ def test_a_full_speed_drive_into_jacos_back_corner_stays_inside_its_box():
 
 
 def test_held_orientation_turns_the_grippers_back_to_their_reset_orientation():
-    core = make("cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True)
+    core = make("cook_serve-v0", shield=False, stages=None, hold_orientation=True)
     w = core.world
 
     def error(a: str) -> float:  # degrees from the orientation at reset
@@ -488,7 +490,7 @@ def test_robots_driven_head_on_close_their_gap_no_faster_than_the_shield_allows(
     """The coupled barrier ``Apart``, in robosuite: with the joint shield (the default) the gap closes
     no faster than the CBF condition allows, within the model's one-step error; each robot's own shield,
     holding the other still, lets each close the gap at the full rate, so together they close it faster."""
-    env = make("cook_serve-v0", render_size=(48, 64), shield_options={"coupling": coupling})
+    env = make_parallel_env("cook_serve-v0", render_size=(48, 64), shield_options={"coupling": coupling})
     try:
         worst = head_on(env)
     finally:
@@ -502,9 +504,7 @@ def test_robots_driven_head_on_close_their_gap_no_faster_than_the_shield_allows(
 def test_the_robosuite_shield_predicts_where_a_released_plate_comes_to_rest():
     """robosuite's shield sees a release with the path level's rule (`KitchenWorld.release_guard`): the
     plate let go falls straight down, and its physics puts it within a centimetre of that."""
-    core = make(
-        "cook_serve-v0", batched=True, shield=False, stages=None, hold_orientation=True, randomize=False
-    )
+    core = make("cook_serve-v0", shield=False, stages=None, hold_orientation=True, randomize=False)
     w = core.world
     zero = torch.tensor([[0.0] * 6 + [-1.0]])
 

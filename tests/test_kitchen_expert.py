@@ -278,7 +278,7 @@ def test_the_unshielded_expert_keeps_inside_its_safe_box():
     from tltl_bench.envs import make
     from tltl_bench.logic.ast import parse_key
 
-    core = make("cook_serve-v0", backend="path", batched=True, num_envs=16, shield=False)
+    core = make("cook_serve-v0", backend="path", num_envs=16, shield=False)
     core.reset(seed=1)
     expert = KitchenExpert(core, seed=1)
     seen = {a: torch.zeros(16, dtype=torch.bool) for a in AGENTS}

@@ -14,7 +14,7 @@ import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 from torchrl.envs import check_env_specs
 
-from tltl_bench.envs import make
+from tltl_bench.envs import make, make_parallel_env
 from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS
 from tltl_bench.envs.kitchen.path import PathKitchenWorld
 from tltl_bench.envs.torchrl import make_torch_env
@@ -23,7 +23,7 @@ SAFE_BOX = [f"SafeBox({f})" for f in FACES]
 
 
 def path_core(num_envs: int = 1, **options):
-    return make("cook_serve-v0", backend="path", num_envs=num_envs, batched=True, **options)
+    return make("cook_serve-v0", backend="path", num_envs=num_envs, **options)
 
 
 def up(z: float) -> torch.Tensor:
@@ -154,7 +154,7 @@ def cook_and_serve(core) -> Driver:
 
 # -- API ---------------------------------------------------------------------------------------------------
 def test_one_seed_gives_the_robosuite_kitchens_reset():
-    robosuite = make("cook_serve-v0", batched=True)  # builds the MuJoCo scene: about 3 s
+    robosuite = make("cook_serve-v0")  # builds the MuJoCo scene: about 3 s
     path = path_core(1)
     try:
         for seed in (0, 7):
@@ -178,9 +178,9 @@ def test_make_returns_the_batched_core_and_the_parallel_env():
     assert core.world.obs_dim == {"jaco": 54, "baxter": 54}  # the robosuite kitchen's layout
     obs, _ = core.reset(seed=0)
     assert obs["jaco"].shape == (5, core.obs_dim("jaco"))
-    env = make("cook_serve-v0", backend="path")
+    env = make_parallel_env("cook_serve-v0", backend="path")
     assert env.possible_agents == ["jaco", "baxter"] and env.action_space("jaco").shape == (7,)
-    env = make("cook_serve-v0", backend="path", render_mode="rgb_array")
+    env = make_parallel_env("cook_serve-v0", backend="path", render_mode="rgb_array")
     env.reset(seed=0)
     img = env.render()
     assert img.ndim == 3 and img.dtype == np.uint8 and img.std() > 5  # a top-down sketch
@@ -189,9 +189,9 @@ def test_make_returns_the_batched_core_and_the_parallel_env():
 
 
 def test_parallel_api():
-    env = make("cook_serve-v0", backend="path")
+    env = make_parallel_env("cook_serve-v0", backend="path")
     parallel_api_test(env, num_cycles=12)
-    parallel_seed_test(lambda: make("cook_serve-v0", backend="path"), num_cycles=4)
+    parallel_seed_test(lambda: make_parallel_env("cook_serve-v0", backend="path"), num_cycles=4)
 
 
 def test_torchrl_specs():

@@ -7,7 +7,7 @@ import pytest
 import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from tltl_bench.envs import make, registered
+from tltl_bench.envs import make, make_parallel_env, registered
 
 INFO_KEYS = {
     "fspa_state", "cbf_values", "cbf_min", "shield_correction", "shield_intervened", "shield_fallback",
@@ -23,15 +23,15 @@ def test_registry_lists_nav2d_and_rejects_unknown_ids():
 
 @pytest.mark.parametrize("shield", [True, False])
 def test_parallel_api(shield):
-    parallel_api_test(make("nav2d-v0", shield=shield), num_cycles=200)
+    parallel_api_test(make_parallel_env("nav2d-v0", shield=shield), num_cycles=200)
 
 
 def test_parallel_seed():
-    parallel_seed_test(lambda: make("nav2d-v0"), num_cycles=50)
+    parallel_seed_test(lambda: make_parallel_env("nav2d-v0"), num_cycles=50)
 
 
 def rollout(seed: int, steps: int = 60):
-    env = make("nav2d-v0")
+    env = make_parallel_env("nav2d-v0")
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     out = [obs["robot"]]
@@ -50,7 +50,7 @@ def test_two_runs_with_one_seed_are_identical():
 
 
 def test_info_from_reset_on_and_one_hot_fspa_state():
-    env = make("nav2d-v0")
+    env = make_parallel_env("nav2d-v0")
     obs, info = env.reset(seed=0)
     assert set(info["robot"]) >= INFO_KEYS
     q = info["robot"]["fspa_state"]
@@ -62,7 +62,7 @@ def test_info_from_reset_on_and_one_hot_fspa_state():
 
 
 def test_reaching_a_then_c_is_accepted_with_the_shield_on():
-    env = make("nav2d-v0")
+    env = make_parallel_env("nav2d-v0")
     env.reset(seed=0)
     world = env.core.world
     target_a, target_c = world.centres[0], world.centres[2]
@@ -83,13 +83,13 @@ def test_reaching_a_then_c_is_accepted_with_the_shield_on():
 
 
 def test_start_in_a_given_fspa_state():
-    env = make("nav2d-v0")
+    env = make_parallel_env("nav2d-v0")
     _obs, info = env.reset(seed=0, options={"fspa_state": {"robot": 1}})
     assert info["robot"]["fspa_state"] == 1
 
 
 def test_render_rgb_array():
-    env = make("nav2d-v0", render_mode="rgb_array")
+    env = make_parallel_env("nav2d-v0", render_mode="rgb_array")
     env.reset(seed=0)
     img = env.render()
     assert img.shape == (256, 256, 3) and img.dtype == np.uint8
@@ -98,8 +98,8 @@ def test_render_rgb_array():
 def test_batched_core_matches_the_pettingzoo_front():
     """The PettingZoo front is the batched core with one environment: the same seed gives the same
     observations, rewards, terminations and FSPA states, step by step."""
-    front = make("nav2d-v0")
-    core = make("nav2d-v0").core  # another front's batched core, stepped directly
+    front = make_parallel_env("nav2d-v0")
+    core = make("nav2d-v0")  # another batched core, stepped directly
     obs_front, _ = front.reset(seed=5)
     obs_core, _ = core.reset(seed=5)
     assert obs_core["robot"].shape == (1, core.obs_dim("robot"))

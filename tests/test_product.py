@@ -156,7 +156,7 @@ def _reference_step_and_reward(c: CompiledFSPA, q, values_next, action):
 def _kitchen_automata():
     from tltl_bench.envs import make
 
-    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True)
+    core = make("cook_serve-v0", backend="path", num_envs=1)
     return [rt.compiled for rt in core.runtimes.values()]
 
 

@@ -64,7 +64,7 @@ def test_a_policy_that_stands_still_passes_only_the_stages_the_world_passes_alon
     assert res["jaco"].stage == [0, 0] and res["jaco"].stages == 22
     # Baxter still beside the scripted Jaco: the world alone ends Baxter's wait for the hot dog and the
     # customer (its automaton leaves the initial state), which brings it no nearer to acceptance.
-    core = make("cook_serve-v0", num_envs=1, batched=True, horizon=700, **options)
+    core = make("cook_serve-v0", num_envs=1, horizon=700, **options)
     expert = EXPERTS["cook_serve-v0"]()[0](core)
     play = lambda agent, obs: still(agent, obs) if agent == "baxter" else expert.act(agent)  # noqa: E731
     got = _episodes(core, play, 700, seed=4)["baxter"]["progress"]

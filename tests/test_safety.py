@@ -61,7 +61,7 @@ def test_the_model_error_is_measured_on_the_barriers_of_the_trap_guard():
     from tltl_bench.bench import model_error
     from tltl_bench.envs import make
 
-    core = make("cook_serve-v0", backend="path", batched=True, num_envs=1)
+    core = make("cook_serve-v0", backend="path", num_envs=1)
     for agent in core.agents:
         compiled = core.runtimes[agent].compiled
         names = {compiled.predicates[int(c)].split("(")[0] for c in model_error.barrier_columns(compiled)}
@@ -247,7 +247,7 @@ def test_a_saved_policy_is_checked_with_the_observation_it_was_evaluated_with(tm
         "robosuite": {"goal_features": True},
         "path": {"goal_features": True, "gain_noise": 0.25},
     }
-    core = make("cook_serve-v0", backend="path", batched=True, goal_features=True)
+    core = make("cook_serve-v0", backend="path", goal_features=True)
     want = {a: core.obs_dim(a) for a in core.agents}
     seen = {}
 

@@ -78,7 +78,7 @@ def test_the_kitchens_per_state_barrier_tables_keep_a_margin_by_predicate():
     from tltl_bench.bench import safety
 
     margin = {"Apart": 0.02, "*": 0.005}
-    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield_options={"margin": margin})
+    core = make("cook_serve-v0", backend="path", num_envs=1, shield_options={"margin": margin})
     assert all(rt.shield._static for rt in core.runtimes.values())  # the compiled tables
     out = safety.measure("stress", backend="path", episodes=1, steps=120, shield_options={"margin": margin})
     for agent, s in out["agents"].items():  # pressed together: Apart, at its own margin
@@ -185,7 +185,7 @@ def test_without_the_shield_a_random_policy_violates():
 
 
 def _kitchen_shields():
-    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield=True)
+    core = make("cook_serve-v0", backend="path", num_envs=1, shield=True)
     return [rt.shield for rt in core.runtimes.values()]
 
 

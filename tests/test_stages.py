@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tltl_bench.envs import make
+from tltl_bench.envs import make, make_parallel_env
 from tltl_bench.envs.kitchen.expert import KitchenExpert
 from tltl_bench.envs.stages import StageBank
 
@@ -135,7 +135,7 @@ def test_the_bank_is_cached_and_loads(path_core, tmp_path):
 
 
 def test_random_start_state_through_pettingzoo(path_core):
-    env = make("cook_serve-v0", backend="path")
+    env = make_parallel_env("cook_serve-v0", backend="path")
     seen = set()
     for seed in range(6):
         _obs, info = env.reset(seed=seed, options={"fspa_state": {"jaco": "random"}})
@@ -156,7 +156,7 @@ def test_the_curriculum_starts_from_the_bank(path_core):
 
 
 def test_robosuite_restore_is_exact_after_a_reset():
-    core = make("cook_serve-v0", batched=True, stages=None)
+    core = make("cook_serve-v0", stages=None)
     try:
         core.reset(seed=1)
         expert = KitchenExpert(core)
@@ -179,7 +179,7 @@ def test_robosuite_restore_is_exact_after_a_reset():
 
 
 def test_robosuite_mid_task_start_is_consistent():
-    env = make("cook_serve-v0")
+    env = make_parallel_env("cook_serve-v0")
     try:
         _obs, info = env.reset(seed=3, options={"fspa_state": {"jaco": 12}})
         assert info["jaco"]["fspa_state"] == 12

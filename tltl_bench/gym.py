@@ -17,7 +17,7 @@ from typing import Any
 
 import gymnasium
 
-from tltl_bench.envs import make
+from tltl_bench.envs import make_parallel_env
 
 SINGLE_AGENT = ("nav2d-v0",)
 """The registered ids with one agent, each registered as ``tltl_bench/<id>``."""
@@ -27,7 +27,7 @@ class SingleAgentEnv(gymnasium.Env):
     """One agent's view of a PettingZoo front with one agent, as a Gymnasium environment."""
 
     def __init__(self, env_id: str, render_mode: str | None = None, **options: Any) -> None:
-        self.parallel = make(env_id, render_mode=render_mode, **options)
+        self.parallel = make_parallel_env(env_id, render_mode=render_mode, **options)
         if len(self.parallel.possible_agents) != 1:
             raise ValueError(
                 f"{env_id} has agents {self.parallel.possible_agents}; a Gymnasium environment has one "

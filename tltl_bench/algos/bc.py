@@ -124,7 +124,7 @@ def rollout_metrics(act: Callable, env_id: str, env_options: Mapping, episodes: 
     """Per agent, the mean return and the acceptance rate of `act` over `episodes` episodes."""
     from tltl_bench.envs import make
 
-    core = make(env_id, batched=True, num_envs=episodes, **dict(env_options))
+    core = make(env_id, num_envs=episodes, **dict(env_options))
     obs, _ = core.reset(seed=seed)
     agents = core.agents
     ret = {a: torch.zeros(episodes) for a in agents}

@@ -151,7 +151,7 @@ def record_demos(
     one_at_a_time = "backend" in defaults and options.get("backend") in (None, "robosuite")
     batch = 1 if one_at_a_time else int(num_envs or min(episodes, 128))
     max_tries = int(max_tries or 10 * episodes)
-    core = make(env_id, batched=True, num_envs=batch, **options)
+    core = make(env_id, num_envs=batch, **options)
     agents = core.agents
     kept: dict[str, list[TensorDict]] = {a: [] for a in agents}
     rhos: dict[str, list[float]] = {a: [] for a in agents}

@@ -69,7 +69,7 @@ def train_random(
     made later are made from it, as for the trained methods)."""
     from tltl_bench.envs import make
 
-    core = make(env_id, **{**dict(env_options), "num_envs": 1, "batched": True})
+    core = make(env_id, **{**dict(env_options), "num_envs": 1})
     try:
         world = core.world
         bounds = {a: (np.broadcast_to(np.asarray(world.action_low[a], dtype=np.float32), (world.action_dim[a],)),

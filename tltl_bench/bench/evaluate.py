@@ -110,7 +110,7 @@ def evaluate(
             raise ValueError(f"{env_id} has no scripted expert to play the partners")
         from tltl_bench.envs import make as _make
 
-        probe_core = _make(env_id, **{**dict(env_options or {}), "num_envs": 1, "batched": True})
+        probe_core = _make(env_id, **{**dict(env_options or {}), "num_envs": 1})
         agents = probe_core.agents
         close = getattr(probe_core.world, "close", None)
         if close is not None:
@@ -154,7 +154,7 @@ def evaluate(
 
 
 def _options(env_options: Mapping[str, object] | None, batch: int, steps: int) -> dict:
-    return {**dict(env_options or {}), "num_envs": batch, "batched": True, "horizon": steps}
+    return {**dict(env_options or {}), "num_envs": batch, "horizon": steps}
 
 
 def _batches(trials: int, batch: int, seed: int) -> list[tuple[int, int]]:

@@ -31,7 +31,7 @@ def random_rollouts(shield: bool, episodes: int = 30, steps: int = 200, seed: in
     """
     from tltl_bench.envs import make
 
-    core = make("nav2d-v0", num_envs=episodes, shield=shield, batched=True, horizon=steps)
+    core = make("nav2d-v0", num_envs=episodes, shield=shield, horizon=steps)
     core.reset(seed=seed)
     gen = torch.Generator().manual_seed(seed + 1)
     a = torch.zeros(episodes, 2)

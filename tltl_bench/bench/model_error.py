@@ -64,7 +64,7 @@ def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed
     from tltl_bench.envs import make
     from tltl_bench.envs.kitchen.expert import KitchenExpert
 
-    core = make("cook_serve-v0", backend=backend, batched=True, num_envs=1, horizon=horizon, shield=False,
+    core = make("cook_serve-v0", backend=backend, num_envs=1, horizon=horizon, shield=False,
                 **(options or {}))  # fmt: skip
     agents = core.agents
     cols = {a: barrier_columns(core.runtimes[a].compiled) for a in agents}

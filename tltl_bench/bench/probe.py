@@ -53,7 +53,7 @@ def probe(
 
     steps = {**STEPS, **dict(steps or {})}
     options = {k: v for k, v in dict(env_options or {}).items() if k not in ("num_envs", "batched")}
-    probe_core = make(env_id, **options, num_envs=1, batched=True)
+    probe_core = make(env_id, **options, num_envs=1)
     out: dict[str, list[dict]] = {}
     try:
         for agent in agents or probe_core.agents:
@@ -63,7 +63,7 @@ def probe(
                 continue
             n = len(states) * trials
             horizon = steps.get(agent, DEFAULT_STEPS)
-            core = make(env_id, **{**options, "horizon": horizon}, num_envs=n, batched=True)
+            core = make(env_id, **{**options, "horizon": horizon}, num_envs=n)
             try:
                 out[agent] = _probe_agent(
                     core, policy, agent, states, trials, horizon, seed, effort_threshold

@@ -140,7 +140,7 @@ def measure(
         raise ValueError("the policy scenario needs a policy (a saved run)")
     if scenario != "policy":
         options = {**SCENARIO_OPTIONS, **options}
-    core = make("cook_serve-v0", backend=backend, batched=True, num_envs=num_envs, horizon=steps,
+    core = make("cook_serve-v0", backend=backend, num_envs=num_envs, horizon=steps,
                 **{**options, "shield": True})  # fmt: skip
     agents = core.agents
     tallies = {a: Tally() for a in agents}

@@ -76,7 +76,7 @@ def transfer_check(
     from tltl_bench.envs import make
 
     backends = tuple(backends)
-    cores = {b: make("cook_serve-v0", backend=b, batched=True, horizon=steps, **options) for b in backends}
+    cores = {b: make("cook_serve-v0", backend=b, horizon=steps, **options) for b in backends}
     agents = cores[backends[0]].agents
     rows = []
     try:

@@ -17,15 +17,15 @@ Agents: ``robot`` (one agent; the multi-agent machinery is shared with the kitch
 Observation (float32): the robot's position and its offset to each region centre (10 numbers in
 [-2, 2]), followed by the one-hot FSPA state. Action: (vx, vy) ∈ [-1, 1]².
 
-Arguments (`tltl_bench.envs.make("nav2d-v0", ...)`):
+Arguments (`tltl_bench.envs.make("nav2d-v0", ...)`, the batched core):
     shield (bool, True): the CBF shield corrects every action so that no trap edge fires.
     knowledge (bool, True): use the knowledge base.
     horizon (int, 200): steps before truncation.
     alpha (float, 0.5): the CBF rate.
     step_size (float, 0.05): distance per step at full speed.
-    num_envs (int, 1): N > 1 (or ``batched=True``) returns the batched core (`SpecCore`, torch tensors
-        with a leading N dimension) instead of the PettingZoo env.
-    render_mode (None | "rgb_array").
+    num_envs (int, 1): N, environments in the batched core (`SpecCore`, torch tensors with a leading N
+        dimension). ``make_parallel_env("nav2d-v0")`` is the PettingZoo env (N = 1, ``render_mode``
+        None or ``"rgb_array"``).
 
 Reset: the start position is uniform over the arena outside every region (margin 0.05).
 Termination at acceptance and at the trap; truncation at the horizon.
@@ -42,7 +42,6 @@ import numpy as np
 import torch
 
 from tltl_bench.envs.core import BatchedWorld, SpecCore
-from tltl_bench.envs.pettingzoo import SpecParallelEnv
 from tltl_bench.logic.spec import load_spec, task_path
 
 WALLS = ("west", "east", "south", "north")
@@ -156,16 +155,14 @@ def make_nav2d(
     alpha: float = 0.5,
     step_size: float = 0.05,
     num_envs: int = 1,
-    render_mode: str | None = None,
     spec: str | Path | None = None,
     shield_options: dict | None = None,
-    batched: bool = False,
     goal_features: bool = False,
-):
-    """Make nav2d-v0 (see the module docstring for every option)."""
+) -> SpecCore:
+    """Make nav2d-v0's core (see the module docstring for every option)."""
     loaded = load_spec(spec or task_path("nav2d.tltl"), require_task=True)
     world = Nav2dWorld(num_envs=num_envs, step_size=step_size)
-    core = SpecCore(
+    return SpecCore(
         world,
         {"robot": loaded},
         shield=shield,
@@ -175,6 +172,3 @@ def make_nav2d(
         shield_options=shield_options,
         goal_features=goal_features,
     )
-    if batched or num_envs != 1:
-        return core
-    return SpecParallelEnv(core, render_mode=render_mode, name="nav2d_v0")

@@ -33,7 +33,7 @@ class Nav2dExpert:
     """The FSPA-derived scripted expert of nav2d's robot (see the module docstring).
 
     Args:
-        core: a `SpecCore` over a `Nav2dWorld` (``make("nav2d-v0", num_envs=N)`` or ``batched=True``).
+        core: a `SpecCore` over a `Nav2dWorld` (``make("nav2d-v0", num_envs=N)``).
         noise: standard deviation of Gaussian noise added to the action (then clipped to [-1, 1]).
         seed: the noise generator's seed.
     """

@@ -11,6 +11,7 @@ front), so its code is not part of the fingerprint of a record's numbers (`tltl_
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import ClassVar
 
@@ -20,6 +21,25 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from tltl_bench.envs.core import AgentStepInfo, SpecCore
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run torch on one intra-op thread inside the block, then restore the caller's setting.
+
+    The front's tensors have one row: parallel kernels gain nothing, and on a busy machine an OpenMP
+    region can stall for a scheduler slice (a (1, 70, 12) ``min(dim=-1)`` took 12 ms on two threads and
+    11 µs on one). Switching costs about 30 µs a step.
+    """
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def info_dict(info: AgentStepInfo, i: int = 0) -> dict:
@@ -62,6 +82,8 @@ class SpecParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         if name:
             self.metadata = {**self.metadata, "name": name}
+        if getattr(core.world, "render_fps", None):
+            self.metadata = {**self.metadata, "render_fps": core.world.render_fps}
         self.possible_agents = list(core.agents)
         self.agents: list[str] = []
         self._last: dict[str, AgentStepInfo] = {}
@@ -94,6 +116,10 @@ class SpecParallelEnv(ParallelEnv):
         return out
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        with single_threaded():
+            return self._reset(seed, options)
+
+    def _reset(self, seed: int | None, options: dict | None):
         if seed is not None:
             for i, a in enumerate(self.possible_agents):
                 self._act_spaces[a].seed(seed + i)
@@ -115,6 +141,10 @@ class SpecParallelEnv(ParallelEnv):
         return self._obs(obs), {a: info_dict(infos[a]) for a in self.agents}
 
     def step(self, actions: dict):
+        with single_threaded():
+            return self._step(actions)
+
+    def _step(self, actions: dict):
         if not self.agents:
             raise RuntimeError("step() after the episode ended: call reset()")
         full = {}
@@ -155,4 +185,6 @@ class SpecParallelEnv(ParallelEnv):
         return self.core.world.render(0)
 
     def close(self) -> None:
-        pass
+        close = getattr(self.core.world, "close", None)
+        if close is not None:
+            close()

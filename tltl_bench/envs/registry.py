@@ -39,8 +39,17 @@ def registered() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make(env_id: str, **options) -> object:
-    """Make a registered environment.
+_FRONT_OPTIONS = {
+    "batched": "make() always returns the batched core (`SpecCore`); drop `batched`",
+    "render_mode": "render_mode belongs to the PettingZoo front: make_parallel_env(env_id, render_mode=...)",
+}
+
+
+def make(env_id: str, **options):
+    """Make a registered environment's batched core, a `tltl_bench.envs.core.SpecCore` of ``num_envs``
+    environments (default 1). The fronts over it: `make_parallel_env` (PettingZoo, N = 1),
+    `tltl_bench.envs.torchrl.make_torch_env` (TorchRL, batched) and ``gymnasium.make("tltl_bench/...")``
+    (one agent, `tltl_bench.gym`).
 
     Args:
         env_id: for example ``"nav2d-v0"``.
@@ -48,14 +57,44 @@ def make(env_id: str, **options) -> object:
 
     Raises:
         KeyError: for an unknown id; the message lists the known ones.
+        TypeError: for an option of a front (``render_mode``), or a factory that made no `SpecCore`.
     """
+    from tltl_bench.envs.core import SpecCore
+
+    for key, why in _FRONT_OPTIONS.items():
+        if key in options:
+            raise TypeError(f"{env_id}: {why}")
+    factory = _factory(env_id)
+    core = factory(**options)
+    if not isinstance(core, SpecCore):
+        raise TypeError(f"the factory of {env_id} made a {type(core).__name__}, not a SpecCore")
+    return core
+
+
+def make_parallel_env(env_id: str, render_mode: str | None = None, **options):
+    """A registered environment as a PettingZoo `ParallelEnv` (`tltl_bench.envs.pettingzoo`) over its core
+    at N = 1: ``make_parallel_env("cook_serve-v0", backend="path")``.
+
+    Args:
+        env_id: for example ``"nav2d-v0"``.
+        render_mode: None or ``"rgb_array"``.
+        **options: the environment's own options, as for `make` (``num_envs`` must be 1).
+    """
+    from tltl_bench.envs.pettingzoo import SpecParallelEnv
+
+    if options.get("num_envs", 1) != 1:
+        raise ValueError("the PettingZoo front runs one environment; make() gives the batched core")
+    return SpecParallelEnv(make(env_id, **options), render_mode=render_mode, name=env_id.replace("-", "_"))
+
+
+def _factory(env_id: str):
     _load_builtin()
     factory = _REGISTRY.get(env_id)
     if factory is None:
         guess = closest(env_id, _REGISTRY)
         hint = f" Did you mean {guess!r}?" if guess else ""
         raise KeyError(f"unknown environment {env_id!r}; known: {', '.join(sorted(_REGISTRY))}.{hint}")
-    return factory(**options)
+    return factory
 
 
 def _load_builtin() -> None:

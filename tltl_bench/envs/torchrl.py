@@ -160,7 +160,7 @@ class SpecTorchEnv(EnvBase):
     """A `SpecCore` (N environments, every agent with its spec, reward and shield) as a TorchRL env.
 
     Args:
-        core: the batched core (for instance ``make("nav2d-v0", num_envs=N, batched=True)``).
+        core: the batched core (for instance ``make("nav2d-v0", num_envs=N)``).
         curriculum: probability, per agent and reset environment, of starting in a drawn non-trap,
             non-accepting FSPA state.
         curriculum_mix: how that state is drawn: ``"uniform"`` or ``"adaptive"`` (`AdaptiveStarts`).
@@ -430,21 +430,11 @@ def make_torch_env(
         **options: the environment's own options (``shield``, ``knowledge``, ``horizon``, ...).
 
     Returns:
-        a `SpecTorchEnv` over the environment's batched core; an environment whose factory already
-        returns a TorchRL env (a native backend) is returned as it is.
+        a `SpecTorchEnv` over the environment's batched core.
     """
     from tltl_bench.envs.registry import make
 
-    made = make(env_id, num_envs=num_envs, **options)
-    if isinstance(made, EnvBase):
-        if curriculum:
-            raise ValueError(f"{env_id} is a TorchRL env of its own; set its curriculum in its options")
-        if seed is not None:
-            made.set_seed(seed)
-        return made
-    core = getattr(made, "core", made)  # the PettingZoo front (N = 1) holds a core too
-    if not isinstance(core, SpecCore):
-        raise TypeError(f"{env_id} made a {type(made).__name__}, which holds no SpecCore")
+    core = make(env_id, num_envs=num_envs, **options)
     return SpecTorchEnv(
         core, curriculum=curriculum, curriculum_mix=curriculum_mix, done_mode=done_mode, seed=seed
     )

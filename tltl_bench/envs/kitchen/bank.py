@@ -114,7 +114,7 @@ def expert_bank(backend: str, options: dict):
             flush=True,
         )
         extra = {"backend": backend, "num_envs": rec["num_envs"]} if backend == "path" else {}
-        twin = make("cook_serve-v0", **options, **extra, horizon=STEPS, batched=True, stages=None)
+        twin = make("cook_serve-v0", **options, **extra, horizon=STEPS, stages=None)
         try:
             expert = KitchenExpert(twin)
             bank = StageBank.record(

@@ -165,7 +165,7 @@ def reach(
     layout = Layout()
     shoulder, _ = layout.reach[agent]
     height = layout.safe_box[agent].lo[2] + 0.015
-    core = make("cook_serve-v0", batched=True, stages=None, hold_orientation=True, shield=False)
+    core = make("cook_serve-v0", stages=None, hold_orientation=True, shield=False)
     w = core.world
     idle = torch.tensor([[0, 0, 0, 0, 0, 0, -1.0]])
     rows = []

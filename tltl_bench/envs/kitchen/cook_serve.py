@@ -1,8 +1,9 @@
 """cook_serve-v0: a Jaco cooks a hot dog and a Baxter serves it, in one robosuite/MuJoCo simulation.
 
-The benchmark's main world (Li, Serlin, Yang and Belta 2019, Fig. 1–3), as a PettingZoo
-``ParallelEnv``: ``tltl_bench.envs.make("cook_serve-v0", **options)``. Each agent has its own
-specification, FSPA reward and CBF shield (`tltl_bench.envs.core.SpecCore`).
+The benchmark's main world (Li, Serlin, Yang and Belta 2019, Fig. 1–3): its batched core is
+``tltl_bench.envs.make("cook_serve-v0", **options)`` (`tltl_bench.envs.core.SpecCore`), its PettingZoo
+``ParallelEnv`` ``tltl_bench.envs.make_parallel_env("cook_serve-v0", **options)``. Each agent has its own
+specification, FSPA reward and CBF shield.
 
 .. image:: ../../../results/cook_serve_expert.gif
 
@@ -141,20 +142,16 @@ Arguments (``tltl_bench.envs.make("cook_serve-v0", ...)``)
         in their ranges (without overlaps), the customer's arrival step and spot; else nominal values.
     cook_steps (int, 40), ketchup_steps (int, 10), customer_steps ((int, int), (50, 400)): timing.
     ketchup_tilt (float, 0.0): the tilt the bottle needs for ketchup to flow (radians).
-    render_mode (None | "rgb_array"): ``render()`` returns an (H, W, 3) uint8 image, rendered offscreen
-        (headless: MuJoCo's EGL by default, or OSMesa with ``MUJOCO_GL=osmesa``).
     render_size ((int, int), (240, 320)): (height, width) of rendered images.
     cook_spec, serve_spec (path, None): other spec files for the agents.
     shield_options (dict, None): extra `ShieldConfig` fields (default: the margins of `shield_margins`,
         see above); a value given as a dict by robot is that robot's.
     goal_features (bool, False): append the FSPA's goal features to each observation (see "Spaces").
-    batched (bool, False): return the `SpecCore` (N = 1) instead of the PettingZoo env (for
-        ``tltl_bench.envs.torchrl.make_torch_env("cook_serve-v0")``). With the robosuite backend
-        ``num_envs`` must be 1: one robosuite simulation per environment.
     backend ("robosuite" | "path", "robosuite"): ``"path"`` is the same world at the path level, N
         kitchens in pure torch (`tltl_bench.envs.kitchen.path.PathKitchenWorld`: end effectors follow
         the shield's linear model exactly, the rules above apply batched; no physics, no rendering but a
-        top-down sketch). ``num_envs`` (int, 1): N for the path backend; N > 1 returns the `SpecCore`.
+        top-down sketch). ``num_envs`` (int, 1): N for the path backend (the robosuite backend runs one
+        simulation: N = 1).
 
     tighten (float, 0.0): tighten ``Reached``, ``On`` and ``Over`` by this many metres for the
         automaton, the reward, the shield and the goal features (`SpecCore` ``tighten``: only where that
@@ -200,7 +197,10 @@ lists the ones it can start in. The PPO curriculum and the probing of policies u
 Termination: an agent terminates when its FSPA accepts, or at its trap (a safety violation: without the
 shield the reward of that step is its most negative barrier value); both truncate at the horizon.
 
-Speed: robosuite's physics and controllers take most of a step. `KitchenParallelEnv` runs torch on one
+Rendering: the PettingZoo front's ``render_mode="rgb_array"`` gives an (H, W, 3) uint8 image, rendered
+offscreen (headless: MuJoCo's EGL by default, or OSMesa with ``MUJOCO_GL=osmesa``).
+
+Speed: robosuite's physics and controllers take most of a step. The PettingZoo front runs torch on one
 intra-op thread inside ``reset`` and ``step`` (one-row tensors gain nothing from threads, and on a busy
 machine an OpenMP region can stall for milliseconds), and the world answers the shield's linearisation
 with one batched evaluation (`predicates.jacobian`). ``benchmarks/bench_kitchen.py`` measures the
@@ -213,16 +213,10 @@ v0: first release (scene, predicates, specs, shield model, a robosuite and a pat
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import ClassVar
-
-import torch
-
-from tltl_bench.envs.pettingzoo import SpecParallelEnv
 
 ENV_ID = "cook_serve-v0"
 MODEL_ERROR = Path(__file__).resolve().parent / "config" / "model_error.json"
@@ -288,13 +282,11 @@ def make_cook_serve(
     ketchup_steps: int | None = None,
     customer_steps: tuple[int, int] | None = None,
     ketchup_tilt: float = 0.0,
-    render_mode: str | None = None,
     render_size: tuple[int, int] = (240, 320),
     cook_spec: str | Path | None = None,
     serve_spec: str | Path | None = None,
     shield_options: dict | None = None,
     num_envs: int = 1,
-    batched: bool = False,
     backend: str = "robosuite",
     goal_features: bool = False,
     stages: str | None = "expert",
@@ -381,43 +373,4 @@ def make_cook_serve(
         tighten=dict.fromkeys(("Reached", "On", "Over"), tighten) if tighten else None,
         catch_up=catch_up,
     )
-    if batched or num_envs != 1:
-        return core
-    return KitchenParallelEnv(core, render_mode=render_mode, name="cook_serve_v0")
-
-
-@contextlib.contextmanager
-def single_threaded():
-    """Run torch on one intra-op thread inside the block, then restore the caller's setting.
-
-    The world's tensors have one row: parallel kernels gain nothing, and on a busy machine an OpenMP
-    region can stall for a scheduler slice (a (1, 70, 12) ``min(dim=-1)`` took 12 ms on two threads and
-    11 µs on one). Switching costs about 30 µs a step.
-    """
-    n = torch.get_num_threads()
-    if n == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
-class KitchenParallelEnv(SpecParallelEnv):
-    """`SpecParallelEnv` over the kitchen: single-threaded torch inside `reset` and `step`, and `close()`
-    closes the robosuite simulation."""
-
-    metadata: ClassVar[dict] = {**SpecParallelEnv.metadata, "name": "cook_serve_v0", "render_fps": 20}
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        with single_threaded():
-            return super().reset(seed=seed, options=options)
-
-    def step(self, actions: dict):
-        with single_threaded():
-            return super().step(actions)
-
-    def close(self) -> None:
-        self.core.world.close()
+    return core

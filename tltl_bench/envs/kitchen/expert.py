@@ -115,7 +115,7 @@ class KitchenExpert:
     """The FSPA-derived scripted expert of both robots (see the module docstring).
 
     Args:
-        core: a `SpecCore` over a kitchen world (``make("cook_serve-v0", batched=True)`` or any backend
+        core: a `SpecCore` over a kitchen world (``make("cook_serve-v0")`` or any backend
             whose world has the kitchen's `KitchenState`, `predicates` and a `library`).
         noise: standard deviation of Gaussian noise added to the linear velocity action.
         seed: the noise generator's seed.
@@ -342,7 +342,7 @@ def run_expert(
     """
     from tltl_bench.envs import make
 
-    opts = {"batched": True, "horizon": horizon, "shield": shield, **options}
+    opts = {"horizon": horizon, "shield": shield, **options}
     if backend not in (None, "robosuite"):
         opts["backend"] = backend
         batch = int(num_envs or episodes)

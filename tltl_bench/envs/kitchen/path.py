@@ -229,6 +229,8 @@ class PathKitchenWorld(BatchedWorld):
             an action varies with the arm's configuration by more than a fitted model can follow.
     """
 
+    render_fps = 20  # the control rate: one env step is 0.05 s
+
     def __init__(
         self,
         predicate_keys: Mapping[str, Sequence[str]],

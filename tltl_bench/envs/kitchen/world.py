@@ -70,6 +70,8 @@ class KitchenWorld(BatchedWorld):
             steps) and small orientation errors are never undone.
     """
 
+    render_fps = 20  # the control rate: one env step is 0.05 s
+
     def __init__(
         self,
         predicate_keys: Mapping[str, Sequence[str]],
