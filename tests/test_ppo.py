@@ -224,3 +224,22 @@ def test_a_checkpoint_of_another_run_is_refused_with_what_differs(tmp_path):
         open_checkpoint(path, key, CHECKPOINT_VERSION)
     assert getattr(err.value, "user_error", False) and "epochs" not in str(err.value)
     assert open_checkpoint(tmp_path / "none.pt", key, CHECKPOINT_VERSION)[1] is None
+
+
+def test_a_method_file_sets_the_shields_rate_and_margins(tmp_path):
+    path = tmp_path / "slow-shield.toml"
+    path.write_text(
+        'name = "slow-shield"\nalgorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n'
+        "[env.shield_options]\nalpha = 0.25\nmargin = 0.02\n[ppo]\nframes = 1024\n"
+    )
+    method = load_method("slow-shield", tmp_path)
+    options = method.env_options({"horizon": 10, "shield": False})
+    assert options == {"horizon": 10, "shield": True, "knowledge": True, "alpha": 0.25,
+                       "shield_options": {"margin": 0.02}}  # fmt: skip
+    from tltl_bench.envs import make
+
+    core = make("nav2d-v0", **options)
+    assert core.runtimes["robot"].shield.config.alpha == 0.25
+    path.write_text(path.read_text().replace("alpha = 0.25", "alpha = 1.5"))
+    with pytest.raises(ValueError, match="alpha"):
+        load_method("slow-shield", tmp_path)

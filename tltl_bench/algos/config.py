@@ -55,7 +55,9 @@ on_iteration)`` returning a result with ``act(agent, obs)``."""
 # GAIL's policy learner (PPO) is on-policy, but it also learns from the expert's data; BC is offline.
 _ENV_ID = re.compile(r".+-v\d+")
 ENV_TOGGLES = {"shield": bool, "knowledge": bool}
-SHIELD_KEYS = frozenset({"margin", "coupling", "lookahead", "fallback", "clauses", "literals"})
+SHIELD_KEYS = frozenset({"alpha", "margin", "coupling", "lookahead", "fallback", "clauses", "literals"})
+"""What ``[env.shield_options]`` may set: `tltl_bench.rl.shield.ShieldConfig`'s fields (``alpha``, the CBF rate,
+goes to the environment's own ``alpha`` option, which also sizes the kitchen's margins)."""
 """The `ShieldConfig` fields a method file may set in ``[env.shield_options]`` (over the environment's
 defaults, e.g. the kitchen's margins from its model's error); ``margin`` may be one number or a table by
 agent."""
@@ -195,12 +197,15 @@ class MethodConfig:
             shield_options=dict(shield_options),
         )
 
-    def env_options(self) -> dict[str, object]:
-        """The environment options of the ablation (``shield``, ``knowledge``, and ``shield_options``
-        where the file sets any)."""
-        out: dict[str, object] = {"shield": self.shield, "knowledge": self.knowledge}
-        if self.shield_options:
-            out["shield_options"] = dict(self.shield_options)
+    def env_options(self, base: Mapping[str, object] | None = None) -> dict[str, object]:
+        """The environment options of the ablation over `base` (a task's or an evaluation's options):
+        ``shield``, ``knowledge``, ``alpha`` and ``shield_options`` where the file sets them."""
+        out: dict[str, object] = {**(base or {}), "shield": self.shield, "knowledge": self.knowledge}
+        shield = dict(self.shield_options)
+        if "alpha" in shield:
+            out["alpha"] = shield.pop("alpha")
+        if shield:
+            out["shield_options"] = shield
         return out
 
     def config(self, task: str | None = None, **overrides) -> PPOConfig | BCConfig | GAILConfig:

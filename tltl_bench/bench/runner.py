@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tltl_bench.algos.config import BASELINES
 from tltl_bench.bench.evaluate import evaluate
 from tltl_bench.bench.records import (
     _jsonable,
@@ -38,7 +39,6 @@ from tltl_bench.bench.records import (
 from tltl_bench.bench.tasks import get_task
 from tltl_bench.logic.errors import closest
 
-BASELINES = Path(__file__).resolve().parent.parent.parent / "baselines"
 UNTRAINED_PROBE_TRIALS = 30
 EXECUTORS = ("local", "ray")
 
@@ -132,7 +132,7 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     run_dir = Path(runs) / task_name / method_name / f"seed{seed}"
     rec_path = run_dir / "record.json"
     trainer = method.trainer(task_name, frames=frames)
-    train_options = {**task.options, **method.env_options()}
+    train_options = method.env_options(task.options)
     config = {"task": task_name, "method": method.to_dict(), **trainer.describe(),
               "env_options": json.loads(json.dumps(train_options, default=_jsonable))}  # fmt: skip
     specs = task.evals
@@ -271,7 +271,7 @@ def _but_budget(config: dict | None) -> dict | None:
 def _current(entry: dict, ev, method) -> bool:
     """Whether evaluation `entry` of a record is the one `ev` of the task makes now for `method`: the same
     label and options, with each trial's progress recorded."""
-    options = json.loads(json.dumps({**ev.options, **method.env_options()}, default=_jsonable))
+    options = json.loads(json.dumps(method.env_options(ev.options), default=_jsonable))
     return entry.get("label") == ev.label and entry.get("options") == options and _has_progress(entry)
 
 
@@ -290,7 +290,7 @@ def _evaluations(act, specs, task, method, seed: int, record: dict, rec_path: Pa
     for ev in specs:
         if not again and any(_current(e, ev, method) for e in out):
             continue
-        options = {**ev.options, **method.env_options()}
+        options = method.env_options(ev.options)
         made_at, code = commit(), fingerprint(method.name)  # the code as the evaluation starts
         results = evaluate(
             act,
