@@ -28,6 +28,7 @@ from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
+from tltl_bench.util import lazy
 from tltl_bench.util.lazy import DeferredFields
 
 GOAL_LITERALS = 2
@@ -305,7 +306,7 @@ class SpecCore:
         if m is None:
             return values
         # values a world computes by column when read (the shield reads its barriers' columns) stay so
-        return values.less_margin(m) if hasattr(values, "less_margin") else values - m
+        return lazy.less_margin(values, m)
 
     def world_values(self, agent: str) -> torch.Tensor:
         """(N, P) the world's own predicate values at the current state (`values` without the
@@ -444,7 +445,7 @@ class SpecCore:
         picked, picked_sign = cols.gather(1, pos), sign.gather(1, pos)
         task, lookup = self._goal_columns[agent], self._goal_lookup[agent]
         _, jac = self._linearize(agent, state, torch.zeros(n, k_dim), values=False)
-        jac_task = jac.rows(torch.arange(n), task) if hasattr(jac, "rows") else jac.index_select(1, task)
+        jac_task = lazy.rows(jac, torch.arange(n), task)
         grad = jac_task.gather(1, lookup[picked][:, :, None].expand(n, k, k_dim)) * picked_sign[:, :, None]
         feats = torch.cat([least.clamp(-GOAL_BOUND, GOAL_BOUND)[:, :, None], grad], dim=2)
         feats = torch.where(valid[:, :, None], feats, torch.zeros_like(feats)).clamp(-GOAL_BOUND, GOAL_BOUND)

@@ -57,7 +57,7 @@ import torch
 
 from tltl_bench.qp import solve_batch, solve_piqp
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.util import compiled
+from tltl_bench.util import compiled, lazy
 from tltl_bench.util.lazy import DeferredFields
 
 
@@ -453,12 +453,11 @@ class CBFShield:
         # h(ŝ₂) − δ ≥ (1 − α)(h(ŝ₁) − δ): the one-step prediction takes the place of s_t, and the rows'
         # gradient is ∇h(ŝ₂) − (1 − α)∇h(ŝ₁).
         if self._static:
-            sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
-            sub = values_pred.index_select(1, self._used) if sub is None else sub
+            sub = lazy.columns(values_pred, self._used)
             first = torch.zeros(sub.shape[0], len(self.fspa.predicates), dtype=sub.dtype)
             first[:, self._used] = sub
         else:
-            first = values_pred.materialize() if hasattr(values_pred, "materialize") else values_pred
+            first = lazy.whole(values_pred)
         posed.ahead = self._pose_rows(
             q, action, first, values_ahead, _Ahead(jac_ahead, jac_pred, keep), slots=posed.slots
         )
@@ -485,8 +484,7 @@ class CBFShield:
         if self._static:
             # Only the barriers' columns of the predicted values are read; lazy values (an
             # environment's, e.g. the kitchen's) compute just those.
-            sub = values_pred.columns(self._used) if hasattr(values_pred, "columns") else None
-            sub = values_pred.index_select(1, self._used) if sub is None else sub
+            sub = lazy.columns(values_pred, self._used)
             h_t, rhs, need, cbf_min = self._test(q, values_t, sub, lb, ub, scale)  # need: jac·ā ≥ −rhs
             h_show = lambda: self._scatter_at(h_t, q)  # noqa: E731
             slots = None
@@ -531,13 +529,11 @@ class CBFShield:
         if self._static:
             # Only the rows posed read the Jacobian: (B, U, A) of the barrier columns. A lazy Jacobian
             # (an environment's, e.g. the kitchen's) computes just these rows and columns.
-            jac = p.jac
-            rows = jac.rows(ix, self._used) if hasattr(jac, "rows") else None
-            rows = jac.index_select(0, ix).index_select(1, self._used) if rows is None else rows
+            rows = lazy.rows(p.jac, ix, self._used)
             G, h, sel, lb, ub, hold = self._assemble(ix, p.q, rows, p.dims, p.rhs, p.lb, p.ub, p.a_sub)
             return G, h, lb, ub, sel, hold
         cols, sign, sel = p.slots
-        rows = p.jac.rows(ix) if hasattr(p.jac, "rows") else p.jac.index_select(0, ix)
+        rows = lazy.rows(p.jac, ix)
         sub, sign_ix, sel_ix = (t.index_select(0, ix) for t in (cols, sign, sel))
         # The barriers' rows of the Jacobian with their signs, in one gather from [J, −J] (a
         # product broadcast over the short last axis is very slow on CPU).
@@ -631,19 +627,11 @@ class _Ahead:
         self.second, self.first, self.keep = second, first, keep
 
     def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
-        return _jac_rows(self.second, ix, cols) - self.keep * _jac_rows(self.first, ix, cols)
+        return lazy.rows(self.second, ix, cols) - self.keep * lazy.rows(self.first, ix, cols)
 
     def index_select(self, dim: int, ix: torch.Tensor):  # the general layout reads rows whole
         assert dim == 0
         return self.rows(ix)
-
-
-def _jac_rows(jac, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
-    """(B, P or len(cols), A) rows `ix` of a Jacobian, lazy (``rows``) or a tensor."""
-    if hasattr(jac, "rows"):
-        return jac.rows(ix) if cols is None else jac.rows(ix, cols)
-    out = jac.index_select(0, ix)
-    return out if cols is None else out.index_select(1, cols)
 
 
 def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -795,7 +783,7 @@ def _cross_block(p: _Posed, rows: torch.Tensor, entry, dims: torch.Tensor) -> to
         place = torch.full((int(max(slot_col.max(), cols.max())) + 1,), -1, dtype=torch.long)
         place[cols] = torch.arange(len(cols))
         where = place[slot_col]  # (B, K): the barrier's place among `cols`, −1 if not coupled
-        got = _jac_rows(j, rows, cols).index_select(2, dims).to(sign.dtype)  # (B, C, D_j)
+        got = lazy.rows(j, rows, cols).index_select(2, dims).to(sign.dtype)  # (B, C, D_j)
         g = got.gather(1, where.clamp(min=0)[..., None].expand(-1, -1, d))
         blocks.append(
             torch.where(((where >= 0) & real)[..., None], -sign[..., None] * g, torch.zeros_like(g))
