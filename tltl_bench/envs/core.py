@@ -24,6 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from tltl_bench.envs.stages import StageBank
 from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.runtime import AgentRuntime
@@ -527,8 +528,8 @@ class SpecCore:
     @property
     def stage_bank(self):
         """The `StageBank` of mid-task starts (built on first use), or None."""
-        if callable(self._stages) and not hasattr(self._stages, "draw"):
-            self._stages = self._stages(self)
+        if self._stages is not None and not isinstance(self._stages, StageBank):
+            self._stages = self._stages(self)  # a function of the core that makes the bank
         return self._stages
 
     def start_states(self, agent: str) -> list[int]:
