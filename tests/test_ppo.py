@@ -140,7 +140,7 @@ def test_the_four_ablations_load_and_differ_only_in_their_toggles():
     methods = {name: load_method(name) for name in ABLATIONS}
     for name, (shield, knowledge) in ABLATIONS.items():
         m = methods[name]
-        assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo" and m.on_policy
+        assert isinstance(m, MethodConfig) and m.name == name and m.algorithm == "ppo"
         assert m.env_options() == {"shield": shield, "knowledge": knowledge}
         assert m.supports("nav2d-v0") and m.supports("nav2d") and not m.supports("nav2d-v9")
     for task in (None, "nav2d", "cook_serve"):
@@ -214,7 +214,8 @@ def test_a_malformed_method_file_is_refused_with_the_reason(tmp_path, text, mess
 
 
 def test_a_checkpoint_of_another_run_is_refused_with_what_differs(tmp_path):
-    from tltl_bench.algos.ppo import CHECKPOINT_VERSION, open_checkpoint
+    from tltl_bench.algos.checkpoint import open_checkpoint
+    from tltl_bench.algos.ppo import CHECKPOINT_VERSION
 
     path = tmp_path / "checkpoint.pt"
     key = {"env_id": "nav2d-v0", "config": {"lr": 1e-3, "epochs": 2}, "seed": 0}
@@ -223,3 +224,22 @@ def test_a_checkpoint_of_another_run_is_refused_with_what_differs(tmp_path):
         open_checkpoint(path, key, CHECKPOINT_VERSION)
     assert getattr(err.value, "user_error", False) and "epochs" not in str(err.value)
     assert open_checkpoint(tmp_path / "none.pt", key, CHECKPOINT_VERSION)[1] is None
+
+
+def test_a_method_file_sets_the_shields_rate_and_margins(tmp_path):
+    path = tmp_path / "slow-shield.toml"
+    path.write_text(
+        'name = "slow-shield"\nalgorithm = "ppo"\n[env]\nshield = true\nknowledge = true\n'
+        "[env.shield_options]\nalpha = 0.25\nmargin = 0.02\n[ppo]\nframes = 1024\n"
+    )
+    method = load_method("slow-shield", tmp_path)
+    options = method.env_options({"horizon": 10, "shield": False})
+    assert options == {"horizon": 10, "shield": True, "knowledge": True, "alpha": 0.25,
+                       "shield_options": {"margin": 0.02}}  # fmt: skip
+    from tltl_bench.envs import make
+
+    core = make("nav2d-v0", **options)
+    assert core.runtimes["robot"].shield.config.alpha == 0.25
+    path.write_text(path.read_text().replace("alpha = 0.25", "alpha = 1.5"))
+    with pytest.raises(ValueError, match="alpha"):
+        load_method("slow-shield", tmp_path)

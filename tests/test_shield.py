@@ -11,8 +11,8 @@ import torch
 from tltl_bench.automata import build_fspa
 from tltl_bench.envs import make
 from tltl_bench.logic import parse
+from tltl_bench.qp import solve_piqp
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.qp import solve_piqp
 from tltl_bench.rl.shield import CBFShield, ShieldConfig, linearize
 
 KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")
@@ -78,7 +78,7 @@ def test_the_kitchens_per_state_barrier_tables_keep_a_margin_by_predicate():
     from tltl_bench.bench import safety
 
     margin = {"Apart": 0.02, "*": 0.005}
-    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield_options={"margin": margin})
+    core = make("cook_serve-v0", backend="path", num_envs=1, shield_options={"margin": margin})
     assert all(rt.shield._static for rt in core.runtimes.values())  # the compiled tables
     out = safety.measure("stress", backend="path", episodes=1, steps=120, shield_options={"margin": margin})
     for agent, s in out["agents"].items():  # pressed together: Apart, at its own margin
@@ -185,7 +185,7 @@ def test_without_the_shield_a_random_policy_violates():
 
 
 def _kitchen_shields():
-    core = make("cook_serve-v0", backend="path", num_envs=1, batched=True, shield=True)
+    core = make("cook_serve-v0", backend="path", num_envs=1, shield=True)
     return [rt.shield for rt in core.runtimes.values()]
 
 
@@ -221,7 +221,7 @@ def test_per_state_barrier_tables_match_the_per_step_selection(agent):
 def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
     # The shield solves only the rows whose RL action breaks a linearised condition or the box; solving
     # every row's QP must leave the others unchanged (ā = 0) and give the same corrections.
-    from tltl_bench.rl.qp import solve_batch
+    from tltl_bench.qp import solve_batch
 
     shield = _kitchen_shields()[0]
     g = torch.Generator().manual_seed(1)

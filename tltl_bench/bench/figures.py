@@ -31,7 +31,7 @@ def random_rollouts(shield: bool, episodes: int = 30, steps: int = 200, seed: in
     """
     from tltl_bench.envs import make
 
-    core = make("nav2d-v0", num_envs=episodes, shield=shield, batched=True, horizon=steps)
+    core = make("nav2d-v0", num_envs=episodes, shield=shield, horizon=steps)
     core.reset(seed=seed)
     gen = torch.Generator().manual_seed(seed + 1)
     a = torch.zeros(episodes, 2)
@@ -66,9 +66,9 @@ def nav2d_shield_figure(out: str | Path, episodes: int = 30, steps: int = 200, s
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from tltl_bench.envs.nav2d import Layout
+    from tltl_bench.envs.nav2d import Arena
 
-    layout = Layout()
+    layout = Arena()
     runs = {s: random_rollouts(s, episodes, steps, seed) for s in (False, True)}
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
     colours = {"A": "#78aaff", "B": "#78dc96", "C": "#ffc85a", "D": "#5a5a5a"}

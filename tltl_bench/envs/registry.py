@@ -1,10 +1,22 @@
-"""The environment registry: ids carry versions (`nav2d-v0`), registered explicitly by decorator."""
+"""The environment registry: ids carry versions (`nav2d-v0`).
+
+The built-in environments are named here with their factories (`BUILTIN`, imported on first use); an
+environment of another package registers its factory with the `register` decorator. Neither imports
+this module's users, so the registry and the environments import one way only.
+"""
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 
 from tltl_bench.logic.errors import closest
+
+BUILTIN = {
+    "nav2d-v0": "tltl_bench.envs.nav2d:make_nav2d",
+    "cook_serve-v0": "tltl_bench.envs.kitchen.cook_serve:make_cook_serve",
+}
+"""The environments that ship with the package: id → ``module:factory``."""
 
 _REGISTRY: dict[str, Callable[..., object]] = {}
 
@@ -27,8 +39,17 @@ def registered() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make(env_id: str, **options) -> object:
-    """Make a registered environment.
+_FRONT_OPTIONS = {
+    "batched": "make() always returns the batched core (`SpecCore`); drop `batched`",
+    "render_mode": "render_mode belongs to the PettingZoo front: make_parallel_env(env_id, render_mode=...)",
+}
+
+
+def make(env_id: str, **options):
+    """Make a registered environment's batched core, a `tltl_bench.envs.core.SpecCore` of ``num_envs``
+    environments (default 1). The fronts over it: `make_parallel_env` (PettingZoo, N = 1),
+    `tltl_bench.envs.torchrl.make_torch_env` (TorchRL, batched) and ``gymnasium.make("tltl_bench/...")``
+    (one agent, `tltl_bench.gym`).
 
     Args:
         env_id: for example ``"nav2d-v0"``.
@@ -36,17 +57,48 @@ def make(env_id: str, **options) -> object:
 
     Raises:
         KeyError: for an unknown id; the message lists the known ones.
+        TypeError: for an option of a front (``render_mode``), or a factory that made no `SpecCore`.
     """
+    from tltl_bench.envs.core import SpecCore
+
+    for key, why in _FRONT_OPTIONS.items():
+        if key in options:
+            raise TypeError(f"{env_id}: {why}")
+    factory = _factory(env_id)
+    core = factory(**options)
+    if not isinstance(core, SpecCore):
+        raise TypeError(f"the factory of {env_id} made a {type(core).__name__}, not a SpecCore")
+    return core
+
+
+def make_parallel_env(env_id: str, render_mode: str | None = None, **options):
+    """A registered environment as a PettingZoo `ParallelEnv` (`tltl_bench.envs.pettingzoo`) over its core
+    at N = 1: ``make_parallel_env("cook_serve-v0", backend="path")``.
+
+    Args:
+        env_id: for example ``"nav2d-v0"``.
+        render_mode: None or ``"rgb_array"``.
+        **options: the environment's own options, as for `make` (``num_envs`` must be 1).
+    """
+    from tltl_bench.envs.pettingzoo import SpecParallelEnv
+
+    if options.get("num_envs", 1) != 1:
+        raise ValueError("the PettingZoo front runs one environment; make() gives the batched core")
+    return SpecParallelEnv(make(env_id, **options), render_mode=render_mode, name=env_id.replace("-", "_"))
+
+
+def _factory(env_id: str):
     _load_builtin()
     factory = _REGISTRY.get(env_id)
     if factory is None:
         guess = closest(env_id, _REGISTRY)
         hint = f" Did you mean {guess!r}?" if guess else ""
         raise KeyError(f"unknown environment {env_id!r}; known: {', '.join(sorted(_REGISTRY))}.{hint}")
-    return factory(**options)
+    return factory
 
 
 def _load_builtin() -> None:
-    # Importing the modules runs their @register decorators.
-    from tltl_bench.envs import nav2d  # noqa: F401
-    from tltl_bench.envs.kitchen import cook_serve  # noqa: F401
+    for env_id, target in BUILTIN.items():
+        if env_id not in _REGISTRY:
+            module, name = target.split(":")
+            _REGISTRY[env_id] = getattr(importlib.import_module(module), name)

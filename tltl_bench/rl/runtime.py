@@ -15,8 +15,8 @@ from tltl_bench.automata import build_fspa
 from tltl_bench.logic.kb import KnowledgeBase
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.product import Actionable, CompiledFSPA, RewardInfo
-from tltl_bench.rl.qp import DeferredFields
 from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
+from tltl_bench.util.lazy import DeferredFields
 
 
 @dataclass
@@ -103,7 +103,6 @@ class AgentRuntime:
         self.fspa = build_fspa(spec.task, spec.knowledge if knowledge else None)
         task = spec.predicate_keys(with_knowledge=False)
         self.compiled = CompiledFSPA(self.fspa, actionable, predicates, device=device, task=task)
-        self.shielded = shield is not None
         self.shield = CBFShield(self.compiled, shield or shield_defaults or ShieldConfig())
         self._task_compiled: CompiledFSPA | None = None  # task ∧ facts (`task_progress`)
 
