@@ -168,7 +168,8 @@ def test_a_method_file_sets_the_shields_margin_and_rule():
         ({"margin": -1}, "margin"),
         ({"margin": {"jaco": {"Apart": 0.02}}}, "margin"),
         ({"coupling": "both"}, "coupling"),
-        ({"alpha": 0.2}, "unknown"),
+        ({"alpha": 1.5}, "alpha"),  # the rate may be set (`test_ppo`), within (0, 1]
+        ({"rate": 0.2}, "unknown"),
     ):
         with pytest.raises(ValueError, match=match):
             MethodConfig.from_dict({**base, "env": {**base["env"], "shield_options": bad}})

@@ -261,7 +261,7 @@ def cmd_demo(args) -> int:
     """Run the FSPA-derived scripted expert and print per-agent success counts."""
     import torch
 
-    from tltl_bench.envs.kitchen.expert import run_expert
+    from tltl_bench.bench.expert_episodes import run_expert
 
     torch.set_num_threads(1)
     if args.env != "cook_serve-v0":

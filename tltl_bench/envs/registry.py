@@ -7,16 +7,26 @@ this module's users, so the registry and the environments import one way only.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 
 from tltl_bench.logic.errors import closest
 
-BUILTIN = {
-    "nav2d-v0": "tltl_bench.envs.nav2d:make_nav2d",
-    "cook_serve-v0": "tltl_bench.envs.kitchen.cook_serve:make_cook_serve",
-}
-"""The environments that ship with the package: id → ``module:factory``."""
+
+def _nav2d(**options):
+    from tltl_bench.envs.nav2d import make_nav2d
+
+    return make_nav2d(**options)
+
+
+def _cook_serve(**options):
+    from tltl_bench.envs.kitchen.cook_serve import make_cook_serve
+
+    return make_cook_serve(**options)
+
+
+BUILTIN: dict[str, Callable[..., object]] = {"nav2d-v0": _nav2d, "cook_serve-v0": _cook_serve}
+"""The environments that ship with the package: id → factory (each imports its module on first use,
+in an import statement, so that the records' fingerprint sees every module that runs)."""
 
 _REGISTRY: dict[str, Callable[..., object]] = {}
 
@@ -25,7 +35,7 @@ def register(env_id: str) -> Callable[[Callable[..., object]], Callable[..., obj
     """Register an environment factory under `env_id` (`name-vN`)."""
 
     def wrap(factory: Callable[..., object]) -> Callable[..., object]:
-        if env_id in _REGISTRY:
+        if env_id in _REGISTRY or env_id in BUILTIN:
             raise ValueError(f"environment {env_id!r} is registered twice")
         _REGISTRY[env_id] = factory
         return factory
@@ -98,7 +108,5 @@ def _factory(env_id: str):
 
 
 def _load_builtin() -> None:
-    for env_id, target in BUILTIN.items():
-        if env_id not in _REGISTRY:
-            module, name = target.split(":")
-            _REGISTRY[env_id] = getattr(importlib.import_module(module), name)
+    for env_id, factory in BUILTIN.items():
+        _REGISTRY.setdefault(env_id, factory)

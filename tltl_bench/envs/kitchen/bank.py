@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import sys
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
@@ -81,11 +82,13 @@ def cache_key(core, backend: str, options: dict) -> str:
     return h.hexdigest()[:16]
 
 
-def expert_bank(backend: str, options: dict):
+def expert_bank(backend: str, options: dict, make_kitchen: Callable[..., object]):
     """A factory for `SpecCore(stages=...)`: loads or records the bank for the core it is given.
 
     Args:
         backend: the kitchen's backend.
+        make_kitchen: the kitchen's factory (`cook_serve.make_cook_serve`), for the twin core that
+            records the bank.
         options: the `make` options of the kitchen (shield, knowledge, layout timing, specs, ...),
             without ``num_envs``/``batched``/``stages``/``render_*`` (``horizon`` is ignored: the bank
             is recorded over `STEPS` steps and serves kitchens of any horizon).
@@ -103,7 +106,6 @@ def expert_bank(backend: str, options: dict):
                 bank = None
             if bank is not None and _fits(bank, key, core):
                 return bank
-        from tltl_bench.envs import make
         from tltl_bench.envs.kitchen.expert import KitchenExpert
 
         rec = RECORDING[backend]
@@ -114,7 +116,7 @@ def expert_bank(backend: str, options: dict):
             flush=True,
         )
         extra = {"backend": backend, "num_envs": rec["num_envs"]} if backend == "path" else {}
-        twin = make("cook_serve-v0", **options, **extra, horizon=STEPS, stages=None)
+        twin = make_kitchen(**options, **extra, horizon=STEPS, stages=None)
         try:
             expert = KitchenExpert(twin)
             bank = StageBank.record(

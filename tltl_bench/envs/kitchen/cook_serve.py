@@ -359,7 +359,7 @@ def make_cook_serve(
                 "serve_spec": serve_spec, "shield_options": shield_options,
                 "tighten": tighten or None, "hold_orientation": hold_orientation or None,
                 "catch_up": (catch_up if tighten else 0) or None}  # fmt: skip
-        bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None})
+        bank = expert_bank(backend, {k: v for k, v in same.items() if v is not None}, make_cook_serve)
     core = SpecCore(
         world,
         specs,
