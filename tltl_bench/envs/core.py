@@ -446,7 +446,10 @@ class SpecCore:
         picked, picked_sign = cols.gather(1, pos), sign.gather(1, pos)
         task, lookup = self._goal_columns[agent], self._goal_lookup[agent]
         _, jac = self._linearize(agent, state, torch.zeros(n, k_dim), values=False)
-        jac_task = lazy.rows(jac, torch.arange(n), task)
+        # every row, the task's columns: a lazy Jacobian computes just those, a tensor is indexed (no copy of its rows)
+        jac_task = (
+            jac.rows(torch.arange(n), task) if isinstance(jac, lazy.LazyRows) else jac.index_select(1, task)
+        )
         grad = jac_task.gather(1, lookup[picked][:, :, None].expand(n, k, k_dim)) * picked_sign[:, :, None]
         feats = torch.cat([least.clamp(-GOAL_BOUND, GOAL_BOUND)[:, :, None], grad], dim=2)
         feats = torch.where(valid[:, :, None], feats, torch.zeros_like(feats)).clamp(-GOAL_BOUND, GOAL_BOUND)
