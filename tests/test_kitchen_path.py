@@ -15,10 +15,11 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from torchrl.envs import check_env_specs
 
 from tltl_bench.envs import make, make_parallel_env
-from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS
+from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, load_grill
 from tltl_bench.envs.kitchen.path import PathKitchenWorld
 from tltl_bench.envs.torchrl import make_torch_env
 
+GRILL = load_grill()
 SAFE_BOX = [f"SafeBox({f})" for f in FACES]
 
 
@@ -367,7 +368,7 @@ def _holding_the_sausage(core):
 def test_a_sausage_dropped_from_high_rolls_across_its_axis():
     """Let go 3 cm above the hot plate, the sausage (lying along y) rolls ROLL in x, towards
     where the hand was moving; 1 cm above, it rests where it was let go (the test above)."""
-    from tltl_bench.envs.kitchen.path import ROLL
+    from tltl_bench.envs.kitchen.rules import ROLL
 
     core = path_core(1, randomize=False)
     dr = _holding_the_sausage(core)
@@ -391,19 +392,18 @@ def test_a_sausage_dropped_from_high_rolls_across_its_axis():
 def test_a_held_sausage_cannot_pass_into_the_grills_body():
     """Carried low towards the grill's side, the sausage stops at the side (the hand stops
     horizontally), and rises freely; over the top, it then passes."""
-    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF
 
     core = path_core(1, randomize=False)
     dr = _holding_the_sausage(core)
     lay = core.world.layout
     low = torch.tensor([lay.grill_pos[0], lay.grill_pos[1], lay.grill_top - 0.01])
     side = torch.tensor([lay.grill_pos[0], 0.0, lay.grill_top + 0.01])  # in front of the grill
-    side[1] = lay.grill_pos[1] + GRILL_BODY_HALF[1] + 0.08
+    side[1] = lay.grill_pos[1] + GRILL.body_half[1] + 0.08
     dr.go("jaco", side + up(0.1), 1)
     dr.go("jaco", side, 1)
     dr.go("jaco", low, 1, limit=60)  # straight at the side, below the top
     s = dr.state().obj("sausage")[0]
-    front = lay.grill_pos[1] + GRILL_BODY_HALF[1] + lay.sausage_half_length
+    front = lay.grill_pos[1] + GRILL.body_half[1] + lay.sausage_half_length
     assert float(s[1]) >= front - 1e-3  # stopped at the side
     dr.go("jaco", side + up(0.08), 1)
     dr.go("jaco", torch.tensor(lay.grill_centre) + up(0.03), 1)  # over the top, then down onto it
@@ -413,7 +413,7 @@ def test_a_held_sausage_cannot_pass_into_the_grills_body():
 
 
 def test_a_hand_stops_above_the_grills_hot_plate_where_the_fingertips_touch_it():
-    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF, HAND_CLEARANCE
+    from tltl_bench.envs.kitchen.path import HAND_CLEARANCE
 
     core = path_core(1, randomize=False)
     core.reset(seed=0)
@@ -424,7 +424,7 @@ def test_a_hand_stops_above_the_grills_hot_plate_where_the_fingertips_touch_it()
     z = float(dr.state().eef_pos["jaco"][0, 2])
     assert z == pytest.approx(lay.grill_top + HAND_CLEARANCE, abs=1e-4)
     beside = centre.clone()  # beside the grill the hand goes lower
-    beside[0] = lay.grill_pos[0] + GRILL_BODY_HALF[0] + 0.06  # past the grill ellipsoid too (the shield)
+    beside[0] = lay.grill_pos[0] + GRILL.body_half[0] + 0.06  # past the grill ellipsoid too (the shield)
     dr.go("jaco", beside, -1)
     dr.go("jaco", beside - up(0.1), -1, limit=60)
     assert float(dr.state().eef_pos["jaco"][0, 2]) < lay.grill_top
@@ -433,7 +433,7 @@ def test_a_hand_stops_above_the_grills_hot_plate_where_the_fingertips_touch_it()
 def test_a_hand_on_the_grills_plate_moves_only_up_or_down_until_it_is_lifted():
     """Within `SLIDE_LIFT` of its floor over the grill the hand does not slide (robosuite's fingertips
     catch on the plate), nor does a hand that low come in over the body from the side; lifted, it moves."""
-    from tltl_bench.envs.kitchen.path import GRILL_BODY_HALF, HAND_CLEARANCE, SLIDE_LIFT
+    from tltl_bench.envs.kitchen.path import HAND_CLEARANCE, SLIDE_LIFT
 
     core = path_core(1, randomize=False)
     core.reset(seed=0)
@@ -449,11 +449,11 @@ def test_a_hand_on_the_grills_plate_moves_only_up_or_down_until_it_is_lifted():
     dr.go("jaco", pressed + up(SLIDE_LIFT + 0.005), -1)  # lifted, it moves across
     dr.go("jaco", pressed + torch.tensor([0.05, 0.03, SLIDE_LIFT + 0.005]), -1)
     assert float((dr.state().eef_pos["jaco"][0, :2] - pressed[:2] - torch.tensor([0.05, 0.03])).norm()) < 0.01
-    beside = torch.tensor([lay.grill_pos[0] + GRILL_BODY_HALF[0] + 0.04, lay.grill_pos[1], floor])
+    beside = torch.tensor([lay.grill_pos[0] + GRILL.body_half[0] + 0.04, lay.grill_pos[1], floor])
     dr.go("jaco", beside + up(0.05), -1)
     dr.go("jaco", beside, -1)
     dr.go("jaco", beside - torch.tensor([0.08, 0.0, 0.0]), -1, limit=30)  # in from the side, low
-    assert float(dr.state().eef_pos["jaco"][0, 0]) >= lay.grill_pos[0] + GRILL_BODY_HALF[0] - 1e-4
+    assert float(dr.state().eef_pos["jaco"][0, 0]) >= lay.grill_pos[0] + GRILL.body_half[0] - 1e-4
 
 
 def test_a_held_sausage_cannot_pass_into_the_bun_but_comes_to_rest_on_it():

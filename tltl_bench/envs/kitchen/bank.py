@@ -34,10 +34,10 @@ HERE = Path(__file__).resolve().parent
 PACKAGE = HERE.parent.parent
 SOURCES = (
     *(f"envs/kitchen/{name}" for name in (
-        "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "scene.py", "state.py", "world.py",
-        "cook_serve.py",
+        "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "rules.py", "scene.py", "state.py",
+        "world.py", "cook_serve.py",
     )),
-    "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/core.py", "rl",
+    "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/core.py", "rl", "qp", "util",
 )  # fmt: skip
 """Files and folders (relative to the package) whose content enters the cache key: the world, its
 physics and controllers, the expert, the recording, and the FSPA stepping and shield it runs under."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,11 @@ OBJECTS: tuple[str, ...] = ("sausage", "bun", "ketchup", "red", "blue", "green")
 """The free objects, in the order of `KitchenState.obj_pos` (red, blue, green are the plates)."""
 
 AGENTS: tuple[str, ...] = ("jaco", "baxter")
+GRASP: dict[str, tuple[str, ...]] = {"jaco": ("sausage", "ketchup", "switch"), "baxter": ("red",)}
+"""What closing each gripper can act on (grasp an object, toggle the switch), in the order of its reach
+plan."""
+CARRIED_BY: dict[str, tuple[str, ...]] = {"red": ("bun", "sausage")}
+"""What a lifted plate takes with it when it lies on the plate (rule 3)."""
 FACES: tuple[str, ...] = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
 
 Vec3 = tuple[float, float, float]
@@ -152,6 +158,7 @@ class Layout:
 
 # -- what both backends of the world share (no simulator needed) ------------------------------------------
 CONFIG = Path(__file__).resolve().parent / "config"
+ASSETS = Path(__file__).resolve().parent / "assets"
 ACTION_DIM = 7
 SHIELD_DIMS = (0, 1, 2, 6)  # the end-effector linear velocity and the gripper; angular velocity is free
 OBS_BOUND = 3.0
@@ -200,6 +207,36 @@ class Dynamics:
     def rotation_gain(self) -> float:
         """The position gain the orientation model scales (`path.ROT_SCALE`): the mean over the axes."""
         return sum(self.gain) / 3.0
+
+
+@dataclass(frozen=True)
+class GrillGeometry:
+    """The grill's parts as the asset file (``assets/grill.xml``) builds them, relative to its base
+    (`Layout.grill_pos`): what the path level's contacts and rules need, read from the one file the
+    robosuite scene loads."""
+
+    body_half: tuple[float, float]
+    """Half extents (x, y) of the grill's body, which held objects cannot pass through."""
+    plate_half: tuple[float, float]
+    """Half extents (x, y) of the hot plate, on which a released object comes to rest."""
+    knob_offset: Vec3
+    """The switch knob's site (the dial's position plus the site's, on the hinge axis, so it stays put
+    as the dial turns)."""
+
+
+def load_grill(path: Path = ASSETS / "grill.xml") -> GrillGeometry:
+    """`GrillGeometry` from the grill's MuJoCo asset (parsed as XML: no simulator needed)."""
+    root = ET.parse(path).getroot()
+
+    def numbers(element: ET.Element, key: str) -> list[float]:
+        return [float(x) for x in element.get(key, "0 0 0").split()]
+
+    geoms = {g.get("name"): g for g in root.iter("geom")}
+    dial = next(b for b in root.iter("body") if b.get("name") == "dial")
+    site = next(s for s in dial.iter("site") if s.get("name") == "knob")
+    body, plate = numbers(geoms["body"], "size"), numbers(geoms["plate"], "size")
+    knob = [d + s for d, s in zip(numbers(dial, "pos"), numbers(site, "pos"))]
+    return GrillGeometry((body[0], body[1]), (plate[0], plate[1]), (knob[0], knob[1], knob[2]))
 
 
 def _per_axis(value: float | list[float]) -> tuple[float, float, float]:

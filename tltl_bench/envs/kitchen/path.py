@@ -89,24 +89,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from tltl_bench.envs.core import BatchedWorld
-from tltl_bench.envs.kitchen.layout import (
-    ACTION_DIM,
-    AGENTS,
-    OBJECTS,
-    OBS_BOUND,
-    SHIELD_DIMS,
-    Layout,
-    load_dynamics,
-)
-from tltl_bench.envs.kitchen.predicates import (
-    PredicateLibrary,
-    coupled_columns,
-    is_actionable,
-    jacobian,
-    joint_linearization,
-    observation,
-)
+from tltl_bench.envs.kitchen.layout import ACTION_DIM, AGENTS, OBJECTS, Layout, load_dynamics
+from tltl_bench.envs.kitchen.rules import KitchenBackend, draw, object_positions
 from tltl_bench.envs.kitchen.state import KitchenState
 
 ROT_SCALE = 10.0
@@ -124,19 +108,7 @@ HOME_QUATS = {
 }
 """The grip sites' orientations (w, x, y, z) at the initial pose, measured in the robosuite kitchen."""
 
-KNOB_OFFSET = (-0.17, 0.07, 0.03)
-"""The switch knob relative to the grill's base (``assets/grill.xml``: the dial at (−0.16, 0.07, 0.03),
-the knob site 1 cm along the hinge axis, so it stays put as the dial turns)."""
-
-GRASP = {"jaco": ("sausage", "ketchup", "switch"), "baxter": ("red",)}
-"""What closing each gripper can act on, in the order of its reach plan (`KitchenWorld._reach`)."""
-
 _SAUSAGE, _BUN, _KETCHUP, _RED, _BLUE, _GREEN = range(len(OBJECTS))
-
-DROP_LIMIT = 0.015
-"""A sausage let go with its bottom more than this (metres) above the surface below it rolls (`ROLL`)."""
-ROLL = 0.08
-"""How far a dropped sausage rolls across its axis before it comes to rest (metres)."""
 
 SLIDE_LIFT = 0.005
 """A held object whose bottom is less than this (metres) above the counter's top does not slide on it:
@@ -153,9 +125,6 @@ same hand height, it was 1.1–1.7 cm lower there and pushed the bun off its pla
 above this height the hand moves only up or down over the grill's body (and not into it from the side):
 in robosuite a hand pressed down on the plate while it moved across caught its fingertips on the plate
 and its edge, and the grip site was dragged 14 cm the other way and stayed at the edge (traced)."""
-GRILL_BODY_HALF = (0.10, 0.12)
-"""Half extents (x, y) of the grill's body (assets/grill.xml), which held objects cannot pass through."""
-_PLATES = (_RED, _BLUE, _GREEN)
 
 
 def _quat_mul(a: Sequence[torch.Tensor], b: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -211,7 +180,7 @@ def _rotation_quat(theta: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cos(half)[None], _components(theta) * scale])
 
 
-class PathKitchenWorld(BatchedWorld):
+class PathKitchenWorld(KitchenBackend):
     """N kitchens at the path level (see the module docstring); the same world as `KitchenWorld`.
 
     Args:
@@ -229,8 +198,6 @@ class PathKitchenWorld(BatchedWorld):
             an action varies with the arm's configuration by more than a fitted model can follow.
     """
 
-    render_fps = 20  # the control rate: one env step is 0.05 s
-
     def __init__(
         self,
         predicate_keys: Mapping[str, Sequence[str]],
@@ -245,69 +212,22 @@ class PathKitchenWorld(BatchedWorld):
         if not 0.0 <= gain_noise < 1.0:
             raise ValueError(f"gain_noise must be in [0, 1), got {gain_noise}")
         self.gain_noise = float(gain_noise)
-        self.layout = lay = layout or Layout()
         self.randomize = bool(randomize)
-        self.ketchup_tilt = float(ketchup_tilt)
         self.hold_orientation = bool(hold_orientation)
-        self.agents = AGENTS
         self.num_envs = n = int(num_envs)
         if n < 1:
             raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
-        self.homes = {a: np.array(HOMES[a]) for a in AGENTS}
-        self.library = PredicateLibrary(lay, self.homes)
+        lay = layout or Layout()
         # The path level's velocity is each step's mean (v' = Δp/dt): its look-ahead uses that rule,
         # not robosuite's fitted velocity model (`Dynamics.ahead`).
-        self.dynamics = {a: replace(d, vel_gain=None, vel_damping=None) for a, d in load_dynamics().items()}
+        dynamics = {a: replace(d, vel_gain=None, vel_damping=None) for a, d in load_dynamics().items()}
+        self._set_up(predicate_keys, lay, {a: np.array(HOMES[a]) for a in AGENTS}, dynamics, ketchup_tilt)
         self._constants_key = None  # see `_dynamics_constants`
-        self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
-        self.plans = {a: self.library.plan(self.predicate_keys[a]) for a in AGENTS}
-        self.actionable = {a: {k: is_actionable(k) for k in self.predicate_keys[a]} for a in AGENTS}
-        self._rules = self.library.plan(["On(sausage, grill)", "On(sausage, bun)", "Over(ketchup, bun)"])
-        self._reach = {a: self.library.plan([f"Reached({t})" for t in GRASP[a]]) for a in AGENTS}
-        self._reach_obj = {
-            a: torch.tensor([OBJECTS.index(t) if t != "switch" else -1 for t in GRASP[a]]) for a in AGENTS
-        }
-        self._reach_slot = {a: o.clamp(min=0) for a, o in self._reach_obj.items()}  # the switch: a dummy
-        self._reach_is_obj = {a: o >= 0 for a, o in self._reach_obj.items()}
-        self._object_ids = torch.arange(len(OBJECTS))
-        self._plate_load = torch.tensor([_BUN, _SAUSAGE])  # what a lifted red plate can carry
-        self._surfaces = torch.tensor([*_PLATES, _BUN])  # what a released object can come to rest on
-        self.action_dim = dict.fromkeys(AGENTS, ACTION_DIM)
-        self.action_low = dict.fromkeys(AGENTS, -1.0)
-        self.action_high = dict.fromkeys(AGENTS, 1.0)
-        self.shield_dims = dict.fromkeys(AGENTS, SHIELD_DIMS)
-        self.obs_low = dict.fromkeys(AGENTS, -OBS_BOUND)
-        self.obs_high = dict.fromkeys(AGENTS, OBS_BOUND)
         f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
         self._home = {a: f32(HOMES[a]) for a in AGENTS}
         self._home_quat = {a: f32(HOME_QUATS[a]) for a in AGENTS}
-        self._knob = f32([lay.grill_pos[i] + KNOB_OFFSET[i] for i in range(3)])
-        self._half_z = f32(
-            [
-                lay.sausage_radius,
-                lay.bun_half[2],
-                lay.ketchup_half_height,
-                lay.plate_half_height,
-                lay.plate_half_height,
-                lay.plate_half_height,
-            ]
-        )
-        r, p = lay.ketchup_radius, lay.plate_radius
-        self._body_half = f32(
-            [
-                (lay.sausage_radius, lay.sausage_half_length, lay.sausage_radius),  # lying along y
-                lay.bun_half,
-                (r, r, lay.ketchup_half_height),
-                (p, p, lay.plate_half_height),
-                (p, p, lay.plate_half_height),
-                (p, p, lay.plate_half_height),
-            ]
-        )
-        self._grill_body_half = f32(GRILL_BODY_HALF)
-        self._grill_xy = f32(lay.grill_pos[:2])
-        self._grill_half = f32([0.095, 0.115])  # the hot plate (assets/grill.xml)
-        self._grill_top = f32(lay.grill_top)
-        self._bun_half_xy = f32(lay.bun_half[:2])
+        knob = self.rules.grill.knob_offset
+        self._knob = f32([lay.grill_pos[i] + knob[i] for i in range(3)])
         self._stacks = {}  # see `_stacked`
         self._customer_spot = torch.zeros(n, 2, dtype=torch.float32)
         self._switch_target = torch.zeros(n)
@@ -342,73 +262,14 @@ class PathKitchenWorld(BatchedWorld):
             t=z(n),
         )
 
-    def _draw(
-        self, n: int, generator: torch.Generator | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(n, 4, 2) plate and bottle centres (red, blue, ketchup, green), (n,) arrival steps, (n, 2) spots.
-
-        The draws of `KitchenWorld._poses` and `reset`, batched: each attempt draws 8 uniforms per
-        environment still rejected (float64, in that order), so at N = 1 one seed gives the robosuite
-        kitchen's layout.
-        """
-        lay = self.layout
-        ranges = torch.tensor(
-            [lay.red_range, lay.blue_range, lay.ketchup_range, lay.green_park_range], dtype=torch.float64
-        )  # (4, 2 axes, 2 ends)
-        lo, span = ranges[..., 0], ranges[..., 1] - ranges[..., 0]
-        radius = torch.tensor(
-            [lay.plate_radius, lay.plate_radius, lay.ketchup_radius, lay.plate_radius], dtype=torch.float64
-        )
-        clear = radius[:, None] + radius[None, :] + 0.02
-        pairs = torch.triu(torch.ones(4, 4, dtype=torch.bool), diagonal=1)
-        lo_c, hi_c = lay.customer_steps
-        if generator is None:
-            xy = (lo + span / 2).expand(n, 4, 2).clone()
-            return (
-                xy,
-                torch.full((n,), float((lo_c + hi_c) // 2)),
-                torch.tensor([sum(r) / 2 for r in lay.customer_range], dtype=torch.float64).expand(n, 2),
-            )
-        xy = torch.empty(n, 4, 2, dtype=torch.float64)
-        todo = torch.arange(n)
-        for _ in range(100):  # rejection sampling: the discs keep 2 cm apart (as the robosuite world)
-            cand = lo + span * torch.rand(len(todo), 8, generator=generator, dtype=torch.float64).view(
-                -1, 4, 2
-            )
-            xy[todo] = cand
-            d = torch.linalg.vector_norm(cand[:, :, None] - cand[:, None, :], dim=-1)
-            bad = ((d <= clear) & pairs).flatten(1).any(dim=1)
-            todo = todo[bad]
-            if len(todo) == 0:
-                break
-        arrival = torch.randint(lo_c, hi_c + 1, (n,), generator=generator).to(torch.float32)
-        (x0, x1), (y0, y1) = lay.customer_range
-        u = torch.rand(n, 2, generator=generator, dtype=torch.float64)
-        spot = torch.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], dim=1)
-        return xy, arrival, spot
-
     def reset(self, mask: torch.Tensor, generator: torch.Generator | None) -> None:
         mask = torch.as_tensor(mask, dtype=torch.bool).reshape(-1)
         idx = torch.nonzero(mask).flatten()
         m = len(idx)
         if m == 0:
             return
-        lay = self.layout
-        xy, arrival, spot = self._draw(m, generator if self.randomize else None)
-        xy = xy.to(torch.float32)
-        col = lambda v: torch.full((m, 1), float(v))  # noqa: E731
-        top = lay.table_top + 2 * lay.plate_half_height
-        pos = torch.stack(
-            [
-                torch.cat([xy[:, 1], col(top + lay.sausage_radius)], dim=1),  # sausage on the blue plate
-                torch.cat([xy[:, 0], col(lay.bun_z)], dim=1),  # bun on the red plate
-                torch.cat([xy[:, 2], col(lay.ketchup_z)], dim=1),
-                torch.cat([xy[:, 0], col(lay.plate_z)], dim=1),
-                torch.cat([xy[:, 1], col(lay.plate_z)], dim=1),
-                torch.cat([xy[:, 3], col(lay.plate_z)], dim=1),
-            ],
-            dim=1,
-        )
+        xy, arrival, spot = draw(self.layout, m, generator if self.randomize else None)
+        pos = object_positions(self.layout, xy.to(torch.float32))
         fresh = self._initial(m)
         fresh = KitchenState(
             **{
@@ -481,7 +342,7 @@ class PathKitchenWorld(BatchedWorld):
         for i, a in enumerate(AGENTS):
             carry = attached[a].any(dim=1)
             if len(cand):
-                closed = self._close(
+                closed = self.rules.grasp(
                     a, before, cand, closing[i].index_select(0, cand), held, attached, target
                 )
                 if closed is not None:
@@ -490,7 +351,7 @@ class PathKitchenWorld(BatchedWorld):
             if any_opening[i]:  # the held object (and what its plate carries) comes to rest
                 rows = torch.nonzero(opening[i] & carry).flatten()
                 if len(rows):  # the other opening hands hold nothing: their attached rows are 0 already
-                    obj_pos = self._settle(obj_pos, attached, a, rows, s)
+                    obj_pos = self.rules.settle(obj_pos, attached, a, rows, s)
                     attached[a] = attached[a].index_fill(0, rows, 0.0)
                     carry = carry.index_fill(0, rows, False)
                 held[a] = held[a].masked_fill(opening[i], -1)
@@ -514,10 +375,8 @@ class PathKitchenWorld(BatchedWorld):
         # the switch: the dial turns towards its target, π/6 per step
         angle = s.switch_angle + (target - s.switch_angle).clamp(-SWITCH_RATE, SWITCH_RATE)
         t = s.t + 1
-        rows = torch.nonzero(t == s.customer_time).flatten()  # rule 8: the customer puts the green plate down
+        rows, green = self.rules.arrivals(t, s.customer_time, self._customer_spot)  # the green plate put down
         if len(rows):
-            spot = self._customer_spot.index_select(0, rows)
-            green = torch.cat([spot, torch.full((len(rows), 1), lay.plate_z)], dim=1)
             obj_pos = obj_pos.index_put((rows, torch.full_like(rows, _GREEN)), green)
         new = KitchenState(
             eef_pos=self._split("eef_pos", eef_pos),
@@ -537,15 +396,7 @@ class PathKitchenWorld(BatchedWorld):
             customer_time=s.customer_time,
             t=t,
         )
-        # rules 5-7 on the state after the move: the sausage cooks, the ketchup flows, the hot dog is done
-        free_sausage = (attached["jaco"][:, _SAUSAGE] == 0) & (attached["baxter"][:, _SAUSAGE] == 0)
-        heating = free_sausage & (angle > lay.switch_threshold)
-        ketchup_held = held["jaco"] == _KETCHUP
-        on_grill, on_bun, flowing = self._rule_predicates(new, heating, ketchup_held, held["jaco"])
-        cook = s.cook_time + (heating & on_grill).float()
-        ketchup = s.ketchup_time + (ketchup_held & flowing).float()
-        done = (cook >= lay.cook_steps) & (ketchup >= lay.ketchup_steps) & on_bun & (held["jaco"] != _SAUSAGE)
-        ready = torch.maximum(s.hotdog_ready, done.float())
+        cook, ketchup, ready = self.rules.timers(new)  # rules 5-7 on the state after the move
         self._switch_target = target
         self._state = replace(new, cook_time=cook, ketchup_time=ketchup, hotdog_ready=ready)
 
@@ -603,12 +454,12 @@ class PathKitchenWorld(BatchedWorld):
             here = obj_pos.index_select(0, rows)  # (M, K, 3)
             quats = obj_quat.index_select(0, rows)  # (M, K, 4)
             p = here[m, k]  # (M, 3)
-            ext = _box_extents(quats[m, k], self._body_half[k])
+            ext = _box_extents(quats[m, k], self.rules.body_half[k])
             d = delta[i].index_select(0, rows)
             free = attached[a].index_select(0, rows) == 0  # (M, K)
-            obstacles = [(self._grill_xy, self._grill_body_half, self._grill_top, None)]
+            obstacles = [(self.rules.grill_xy, self.rules.grill_body_half, self.rules.grill_top, None)]
             for j in (_BUN, _KETCHUP):
-                half = _box_extents(quats[:, j], self._body_half[j])
+                half = _box_extents(quats[:, j], self.rules.body_half[j])
                 obstacles.append((here[:, j, :2], half[:, :2], here[:, j, 2] + half[:, 2], free[:, j]))
             for centre, half, top, active in obstacles:
                 q = p + d
@@ -640,10 +491,10 @@ class PathKitchenWorld(BatchedWorld):
         body: a hand coming down there stops at that height (one already below, from a snapshot, is
         left alone), and a hand less than `SLIDE_LIFT` above that height (or below it) moves only up or
         down over the body or into it from the side: its fingertips catch on the plate."""
-        floor = self._grill_top + HAND_CLEARANCE
+        floor = self.rules.grill_top + HAND_CLEARANCE
 
         def over_body(p: torch.Tensor) -> torch.Tensor:
-            return ((p[..., :2] - self._grill_xy).abs() < self._grill_body_half).all(dim=-1)
+            return ((p[..., :2] - self.rules.grill_xy).abs() < self.rules.grill_body_half).all(dim=-1)
 
         q = eef_pos + delta
         low = eef_pos[..., 2] < floor + SLIDE_LIFT
@@ -684,156 +535,6 @@ class PathKitchenWorld(BatchedWorld):
             turned = _unit_quats(_quat_mul(r, _components(quat)))
             quat = torch.where((on[0] | on[1])[..., None], turned, quat)
         return obj_pos.index_copy(0, rows, pos), obj_quat.index_copy(0, rows, quat)
-
-    def _rule_predicates(self, new, heating, ketchup_held, held_jaco):
-        """(N,) booleans On(sausage, grill), On(sausage, bun) and "ketchup flows" (Over(ketchup, bun) with
-        the bottle tilted enough), each evaluated where it can matter and False elsewhere.
-
-        The cooking count needs the first where the grill heats a free sausage, the ketchup count the
-        third where Jaco holds the bottle, and the hot dog the second where both counts can reach their
-        totals this step (and it is not done yet, nor the sausage in hand). That is usually a small part
-        of the batch, and the predicate plan on a few rows costs a fraction of the plan on all N.
-        """
-        lay, n = self.layout, self.num_envs
-        finishing = (
-            (new.cook_time + 1 >= lay.cook_steps)
-            & (new.ketchup_time + 1 >= lay.ketchup_steps)
-            & (held_jaco != _SAUSAGE)
-            & (new.hotdog_ready < 1)
-        )
-        rows = torch.nonzero(heating | ketchup_held | finishing).flatten()
-        if len(rows) > n // 2:  # most of the batch: the plan on all rows is cheaper than indexing
-            rules = self._rules(new, "jaco")
-            tilted = self._tilt(new.obj_quat) >= self.ketchup_tilt
-            return rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted
-        none = torch.zeros(n, dtype=torch.bool)
-        if len(rows) == 0:
-            return none, none, none
-        sub = new.rows(rows)
-        rules = self._rules(sub, "jaco")
-        tilted = self._tilt(sub.obj_quat) >= self.ketchup_tilt
-        values = (rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted)
-        return tuple(none.index_copy(0, rows, v) for v in values)
-
-    @staticmethod
-    def _tilt(obj_quat: torch.Tensor) -> torch.Tensor:
-        q = obj_quat[:, _KETCHUP]
-        cos = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)
-        return torch.acos(cos.clamp(-1.0, 1.0))
-
-    def _close(self, agent, before, rows, closing, held, attached, target):
-        """Rule 1, 3 and 4 in the environments `rows` (`before`: the old state there); where `agent`'s
-        empty hand closes (`closing`, on those rows), grasp the nearest available object within reach or
-        toggle the switch. Returns the agent's new held index, attached mask and the switch target, all
-        (N, ...): only `rows` are computed, the others are copied. Returns None where no closing hand
-        is within reach of anything (most steps: then all three stay as they are), and skips the rules
-        the agent cannot trigger (only Jaco reaches the switch, only Baxter lifts the red plate)."""
-        lay = self.layout
-        other = AGENTS[1 - AGENTS.index(agent)]
-        att_other = attached[other].index_select(0, rows)
-        dist = lay.reach_radius - self._reach[agent](before, agent)  # (M, R) distances to the grasp points
-        objs, slots, is_obj = self._reach_obj[agent], self._reach_slot[agent], self._reach_is_obj[agent]
-        taken = (att_other.index_select(1, slots) > 0) & is_obj  # held by the other agent (or on its plate)
-        ok = (dist <= lay.grasp_radius) & ~taken
-        act = closing & ok.any(dim=1)  # the nearest available point is within reach
-        if not bool(act.any()):
-            return None
-        best = torch.where(ok, dist, math.inf).argmin(dim=1)
-        choice = objs[best]  # (M,)
-        if "switch" in GRASP[agent]:
-            toggle = act & (choice < 0)
-            on = lay.switch_on_angle
-            tgt = target.index_select(0, rows)
-            tgt = torch.where(toggle, torch.where(tgt > 0, 0.0, on), tgt)
-            target = target.index_copy(0, rows, tgt)
-        grasp = act & (choice >= 0)
-        k = choice.clamp(min=0)
-        new_held = torch.where(grasp, k, held[agent].index_select(0, rows))
-        att = attached[agent].index_select(0, rows)
-        take = grasp[:, None] & (self._object_ids == k[:, None])  # the grasped object
-        if "red" in GRASP[agent]:
-            # rule 3: what a grasped red plate carries, the bun (if on it) and the sausage (if on the bun
-            # or the plate), both tested at once
-            carried = self._plate_load
-            plate = before.obj_pos[:, _RED, None]  # (M, 1, 3)
-            q = before.obj_pos.index_select(1, carried)  # (M, 2, 3)
-            dz = q[..., 2] - plate[..., 2]
-            on_plate = (torch.linalg.vector_norm(q[..., :2] - plate[..., :2], dim=-1) < lay.plate_radius) & (
-                (dz > 0.0) & (dz < 0.08)
-            )
-            free = (att_other.index_select(1, carried) == 0) & (att.index_select(1, carried) == 0)
-            take[:, carried] |= (grasp & (k == _RED))[:, None] & on_plate & free
-        new_att = torch.where(take, 1.0, att)
-        return (
-            held[agent].index_copy(0, rows, new_held),
-            attached[agent].index_copy(0, rows, new_att),
-            target,
-        )
-
-    def _settle(self, obj_pos, attached, agent, rows, state: KitchenState):
-        """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
-        on the surface below it (computed on those rows only; returns `obj_pos` with those rows
-        changed, a new tensor), on the highest usable surface (`_support`); a sausage let go more than
-        `DROP_LIMIT` above it rolls first (`_roll`, in the direction of the hand's motion in `state`,
-        the state before the step)."""
-        other = AGENTS[1 - AGENTS.index(agent)]
-        pos = obj_pos.index_select(0, rows)
-        att = attached[agent].index_select(0, rows)
-        # the held object: the red plate if attached (it carries the others), else the one attached
-        held = att.argmax(dim=1)
-        held = torch.where(att[:, _RED] > 0, torch.full_like(held, _RED), held)
-        m = len(rows)
-        p = pos[torch.arange(m), held]  # (M, 3)
-        bottom = p[:, 2] - self._half_z[held]
-        busy = (att + attached[other].index_select(0, rows)) > 0  # moving objects support nothing
-        support = self._support(p, pos, held, bottom, busy)
-        drops = (held == _SAUSAGE) & (bottom - support > DROP_LIMIT)
-        if bool(drops.any()):  # it rolls, and comes to rest on what lies under it there
-            p, pos = self._roll(p, pos, att, drops, rows, agent, state)
-            support = self._support(p, pos, held, bottom, busy)
-        dz = support + self._half_z[held] - p[:, 2]
-        pos[..., 2] = pos[..., 2] + att * dz[:, None]
-        return obj_pos.index_copy(0, rows, pos)
-
-    def _support(self, p, pos, held, bottom, busy):
-        """(M,) the height of the highest usable surface under held objects at `p` (M, 3) with bottoms
-        `bottom`, in the rows' object positions `pos` (M, K, 3): the counter, the grill's hot plate,
-        the three plates, the bun (for the sausage only), tested at once as a sequence of maxima;
-        `busy` (M, K) objects (moving) support nothing."""
-        lay = self.layout
-        support = torch.full((len(p),), lay.table_top)
-        in_grill = ((p[:, :2] - self._grill_xy).abs() <= self._grill_half).all(dim=1)
-        support = torch.where(in_grill, torch.maximum(support, self._grill_top), support)
-        tol = 0.02
-        surfaces = self._surfaces
-        q = pos.index_select(1, surfaces)  # (M, 4, 3)
-        top = q[..., 2] + self._half_z[surfaces]
-        d = p[:, None, :2] - q[..., :2]
-        on_plate = torch.linalg.vector_norm(d[:, :3], dim=-1) <= lay.plate_radius
-        on_bun = (d[:, 3].abs() <= self._bun_half_xy).all(dim=1) & (held == _SAUSAGE)
-        inside = torch.cat([on_plate, on_bun[:, None]], dim=1)
-        usable = (
-            inside
-            & ~busy.index_select(1, surfaces)
-            & (held[:, None] != surfaces)
-            & (top <= (bottom + tol)[:, None])
-        )
-        return torch.maximum(support, torch.where(usable, top, -math.inf).amax(dim=1))
-
-    def _roll(self, p, pos, att, drops, rows, agent, state):
-        """The sausages let go too high (`drops`, (M,)) roll `ROLL` across their axis, towards where the
-        hand was moving; returns the held object's position (M, 3) and the rows' object positions,
-        moved."""
-        w, x, y, z = state.obj_quat.index_select(0, rows)[:, _SAUSAGE].unbind(-1)
-        axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z)], dim=1)  # R·(0, 1, 0), in xy
-        across = torch.stack([-axis[:, 1], axis[:, 0]], dim=1)
-        across = across / torch.linalg.vector_norm(across, dim=1, keepdim=True).clamp(min=1e-6)
-        vel = state.eef_vel[agent].index_select(0, rows)[:, :2]
-        sign = torch.where((across * vel).sum(dim=1) < 0, -1.0, 1.0)
-        shift = torch.where(drops[:, None], ROLL * sign[:, None] * across, torch.zeros_like(across))
-        pos = pos.clone()
-        pos[..., :2] = pos[..., :2] + att[..., None] * shift[:, None, :]
-        return p + torch.cat([shift, torch.zeros_like(shift[:, :1])], dim=1), pos
 
     # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------
     def snapshot(self) -> dict[str, torch.Tensor]:
@@ -882,73 +583,6 @@ class PathKitchenWorld(BatchedWorld):
         with a hand here)."""
         still = ("eef_vel/", "ang_vel/")
         return {k: torch.zeros_like(v) if k.startswith(still) else v for k, v in rows.items()}
-
-    # -- the world's interface -----------------------------------------------------------------------
-    def get_state(self) -> KitchenState:
-        return self._state
-
-    def state_rows(self, state: KitchenState, index: torch.Tensor) -> KitchenState:
-        return state.rows(index)
-
-    def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
-        return self.plans[agent](state, agent)
-
-    def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:
-        d = self.dynamics[agent]
-        return state.predict(agent, action, d.gain, d.damping, d.dt, self.layout.gripper_rate)
-
-    def linearize(
-        self, agent: str, state: KitchenState, action: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
-        return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
-
-    def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
-        """The predicate columns of `agent` that depend on another robot's action (``Apart``)."""
-        cols = coupled_columns(self.plans[agent])
-        return {b: cols for b in self.agents if b != agent}
-
-    def linearize_joint(
-        self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
-    ):
-        """`linearize` at the state predicted under every robot's action, with the Jacobians by the
-        other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
-        `ahead`, two steps on, for its look-ahead)."""
-        return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
-
-    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor, predict=None):
-        """What letting go would do, for the shield (`BatchedWorld.release_guard`).
-
-        The shield's linear model carries a held object with the hand and cannot see it let go: where
-        `action` opens `agent`'s gripper through ½ with something in hand, this returns ``(rows,
-        released, kept, keep)``: those environments, the state `predict` gives there once the object
-        (and what its plate carries) has come to rest as `step` puts it, the state it gives with the
-        gripper held instead, and that action (the gripper command 0, the rest unchanged). None where
-        nothing is let go. `predict` (default: this world's) is the shield's model of the world whose
-        `state` it is (the robosuite world uses this rule for where a released object comes to rest,
-        `KitchenWorld.release_guard`)."""
-        predict = predict or self.predict
-        lay = self.layout
-        act = torch.as_tensor(action, dtype=torch.float32).clamp(-1.0, 1.0)
-        g0 = state.gripper[agent]
-        g1 = (g0 + lay.gripper_rate * act[:, 6]).clamp(0.0, 1.0)
-        rows = torch.nonzero((g0 >= 0.5) & (g1 < 0.5) & state.attached[agent].any(dim=1)).flatten()
-        if not len(rows):
-            return None
-        attached = dict(state.attached)
-        obj_pos = self._settle(state.obj_pos, attached, agent, rows, state)
-        attached[agent] = attached[agent].index_fill(0, rows, 0.0)
-        held = {**state.held, agent: state.held[agent].index_fill(0, rows, -1)}
-        let_go = replace(state, obj_pos=obj_pos, attached=attached, held=held).rows(rows)
-        act = act.index_select(0, rows)
-        keep = act.clone()
-        keep[:, 6] = 0.0
-        released = predict(agent, let_go, act)
-        return rows, released, predict(agent, state.rows(rows), keep), keep
-
-    def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
-        return observation(self.library, self._state, agent)
 
     def render(self, i: int = 0, size: int = 256) -> np.ndarray:
         """A top-down RGB image of environment i (counter, grill, serve region, objects, end effectors)."""

@@ -22,7 +22,6 @@ import logging
 import os
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 
@@ -53,14 +52,11 @@ from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject 
 from robosuite.models.tasks import ManipulationTask  # noqa: E402
 from robosuite.utils.mjcf_utils import array_to_string, new_element  # noqa: E402
 
-from tltl_bench.envs.kitchen.layout import AGENTS, CONFIG, OBJECTS, Layout  # noqa: E402
+from tltl_bench.envs.kitchen.layout import AGENTS, ASSETS, CARRIED_BY, CONFIG, GRASP, OBJECTS, Layout  # noqa: E402
 
-HERE = Path(__file__).resolve().parent
-ASSETS = HERE / "assets"
-
-# Which gripper may hold which object (a weld each), and which objects a held plate carries.
-GRASPABLE = {"jaco": ("sausage", "ketchup"), "baxter": ("red",)}
-CARRIED_BY = {"red": ("bun", "sausage")}
+GRASPABLE = {a: tuple(t for t in targets if t in OBJECTS) for a, targets in GRASP.items()}
+"""Which gripper may hold which object (a weld each; `CARRIED_BY`: what a held plate carries, a weld
+each too)."""
 FOREARM_BODIES = {"jaco": "j2s7s300_link_6", "baxter": "right_lower_forearm"}
 """The body at the far end of each robot's forearm as ``Apart`` reads it (`Layout.forearm`), less the
 robot's naming prefix."""

@@ -1,18 +1,15 @@
-"""The kitchen as a `BatchedWorld` (N = 1) over the robosuite scene, with the modelling rules of the task.
+"""The kitchen as a batched world (N = 1) over the robosuite scene.
 
-`KitchenWorld` turns agent actions into robosuite commands, applies the rules that make the hot-dog recipe
-a reasonable benchmark (grasps weld, the switch toggles, a timer cooks, ketchup flows while the bottle is
-held over the bun, the customer arrives at a random step), and exposes the result as a `KitchenState`
-for the predicates, the shield's linear model and the observations. Every rule is documented in the
-environment's page, `tltl_bench.envs.kitchen.cook_serve`.
-
-For the shield, `linearize` returns the predicate values at the predicted state and their action
-Jacobian from one batched evaluation (`predicates.jacobian`), instead of a backward pass per predicate.
+`KitchenWorld` turns agent actions into robosuite commands and carries out the task's modelling rules
+(`rules.KitchenRules`, written once for both backends: grasps weld, the switch toggles, a timer cooks,
+ketchup flows while the bottle is held over the bun, the customer arrives at a random step) in MuJoCo,
+and exposes the result as a `KitchenState` for the predicates, the shield's linear model and the
+observations (`rules.KitchenBackend`). Every rule is documented in the environment's page,
+`tltl_bench.envs.kitchen.cook_serve`.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
@@ -20,40 +17,19 @@ import mujoco
 import numpy as np
 import torch
 
-from tltl_bench.envs.core import BatchedWorld
-from tltl_bench.envs.kitchen.layout import (
-    ACTION_DIM,
-    AGENTS,
-    OBJECTS,
-    OBS_BOUND,
-    SHIELD_DIMS,
-    Layout,
-    load_dynamics,
-)
-from tltl_bench.envs.kitchen.predicates import (
-    PredicateLibrary,
-    coupled_columns,
-    is_actionable,
-    jacobian,
-    joint_linearization,
-    observation,
-)
-from tltl_bench.envs.kitchen.scene import CARRIED_BY, GRASPABLE, KitchenScene
+from tltl_bench.envs.kitchen.layout import ACTION_DIM, AGENTS, CARRIED_BY, OBJECTS, Layout, load_dynamics
+from tltl_bench.envs.kitchen.rules import KitchenBackend, draw, object_positions
+from tltl_bench.envs.kitchen.scene import GRASPABLE, KitchenScene
 from tltl_bench.envs.kitchen.state import KitchenState
 
 _SAUSAGE_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # lying along y
+_UP = np.array([1.0, 0.0, 0.0, 0.0])
 HOLD_GAIN = 4.0
 """With ``hold_orientation``, the angular-velocity command per radian of orientation error (a critically
 stable feedback for the OSC's response, about 0.03 rad per step per unit command with 0.67 carried over)."""
 
 
-def _uniform(generator: torch.Generator, rng: tuple[tuple[float, float], tuple[float, float]]) -> np.ndarray:
-    u = torch.rand(2, generator=generator, dtype=torch.float64).numpy()
-    (x0, x1), (y0, y1) = rng
-    return np.array([x0 + (x1 - x0) * u[0], y0 + (y1 - y0) * u[1]])
-
-
-class KitchenWorld(BatchedWorld):
+class KitchenWorld(KitchenBackend):
     """Jaco and Baxter in the robosuite kitchen; one environment (N = 1).
 
     Args:
@@ -70,8 +46,6 @@ class KitchenWorld(BatchedWorld):
             steps) and small orientation errors are never undone.
     """
 
-    render_fps = 20  # the control rate: one env step is 0.05 s
-
     def __init__(
         self,
         predicate_keys: Mapping[str, Sequence[str]],
@@ -82,73 +56,29 @@ class KitchenWorld(BatchedWorld):
         render_size: tuple[int, int] = (240, 320),
         hold_orientation: bool = False,
     ) -> None:
-        self.layout = layout or Layout()
+        self.layout = layout = layout or Layout()
         self.randomize = bool(randomize)
-        self.ketchup_tilt = float(ketchup_tilt)
         self.hold_orientation = bool(hold_orientation)
-        self.agents = AGENTS
         self.num_envs = 1
-        self.scene = KitchenScene(self.layout, render_size=render_size)
+        self.scene = KitchenScene(layout, render_size=render_size)
         self.scene.set_object_poses(self._poses(None))
         self.scene.reset()
-        self.homes = self.scene.home
+        self._set_up(predicate_keys, layout, self.scene.home, load_dynamics(), ketchup_tilt)
         reading = self.scene.read()
         self._hold_quat = {a: reading[f"{a}_quat"].copy() for a in AGENTS}
-        self.library = PredicateLibrary(self.layout, self.homes)
-        self.dynamics = load_dynamics()
-        self.predicate_keys = {a: tuple(predicate_keys[a]) for a in AGENTS}
-        self.plans = {a: self.library.plan(self.predicate_keys[a]) for a in AGENTS}
-        self.actionable = {a: {k: is_actionable(k) for k in self.predicate_keys[a]} for a in AGENTS}
-        self._rules = self.library.plan(["On(sausage, grill)", "On(sausage, bun)", "Over(ketchup, bun)"])
-        self._reach = {
-            "jaco": self.library.plan(["Reached(sausage)", "Reached(ketchup)", "Reached(switch)"]),
-            "baxter": self.library.plan(["Reached(red)"]),
-        }
-        self._reach_targets = {"jaco": ("sausage", "ketchup", "switch"), "baxter": ("red",)}
-        self.action_dim = dict.fromkeys(AGENTS, ACTION_DIM)
-        self.action_low = dict.fromkeys(AGENTS, -1.0)
-        self.action_high = dict.fromkeys(AGENTS, 1.0)
-        self.shield_dims = dict.fromkeys(AGENTS, SHIELD_DIMS)
-        self.obs_low = dict.fromkeys(AGENTS, -OBS_BOUND)
-        self.obs_high = dict.fromkeys(AGENTS, OBS_BOUND)
-        self._release_rules = None  # `release_guard`'s rule, made on first use
         self._clear()
         self._state = self._build_state()
         self.obs_dim = {a: int(self.observe(a).shape[1]) for a in AGENTS}
 
     # -- reset ---------------------------------------------------------------------------------------
     def _poses(self, generator: torch.Generator | None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Object poses for a reset: the ranges' centres, or uniform samples without overlaps."""
-        lay = self.layout
-        centre = lambda r: np.array([(r[0][0] + r[0][1]) / 2, (r[1][0] + r[1][1]) / 2])  # noqa: E731
-        draw = centre if generator is None else (lambda r: _uniform(generator, r))
-        radius = {"red": lay.plate_radius, "blue": lay.plate_radius, "green": lay.plate_radius}
-        radius["ketchup"] = lay.ketchup_radius
-        ranges = {
-            "red": lay.red_range,
-            "blue": lay.blue_range,
-            "ketchup": lay.ketchup_range,
-            "green": lay.green_park_range,
-        }
-        for _ in range(100):  # rejection sampling: the discs keep 2 cm apart
-            xy = {k: draw(r) for k, r in ranges.items()}
-            names = list(xy)
-            if all(
-                np.linalg.norm(xy[a] - xy[b]) > radius[a] + radius[b] + 0.02
-                for i, a in enumerate(names)
-                for b in names[i + 1 :]
-            ):
-                break
-        up = np.array([1.0, 0.0, 0.0, 0.0])
-        top = lay.table_top + 2 * lay.plate_half_height
-        return {
-            "red": (np.r_[xy["red"], lay.plate_z], up),
-            "bun": (np.r_[xy["red"], lay.bun_z], up),
-            "blue": (np.r_[xy["blue"], lay.plate_z], up),
-            "sausage": (np.r_[xy["blue"], top + lay.sausage_radius], _SAUSAGE_QUAT),
-            "ketchup": (np.r_[xy["ketchup"], lay.ketchup_z], up),
-            "green": (np.r_[xy["green"], lay.plate_z], up),
-        }
+        """Object poses for a reset (`rules.draw`: the ranges' centres, or uniform samples without
+        overlaps), float64; the customer's step and spot drawn with them are kept for `reset`."""
+        xy, arrival, spot = draw(self.layout, 1, generator)
+        pos = object_positions(self.layout, xy)[0].numpy()
+        self._customer = (int(arrival[0]), spot[0].numpy())
+        quat = {"sausage": _SAUSAGE_QUAT}
+        return {name: (pos[k], quat.get(name, _UP)) for k, name in enumerate(OBJECTS)}
 
     def _clear(self) -> None:
         self.grip = dict.fromkeys(AGENTS, 0.0)
@@ -159,9 +89,7 @@ class KitchenWorld(BatchedWorld):
         self.ready = 0.0
         self.switch_on_target = False
         self.t = 0
-        lo, hi = self.layout.customer_steps
-        self.customer_time = (lo + hi) // 2
-        self.customer_spot = np.array([sum(r) / 2 for r in self.layout.customer_range])
+        self.customer_time, self.customer_spot = self._customer  # drawn with the poses
         self.stand = self.scene.read()["obj_pos"][OBJECTS.index("ketchup")].copy()
 
     def reset(self, mask: torch.Tensor, generator: torch.Generator) -> None:
@@ -170,10 +98,6 @@ class KitchenWorld(BatchedWorld):
         self.scene.set_object_poses(self._poses(generator if self.randomize else None))
         self.scene.reset()
         self._clear()
-        if self.randomize:
-            lo, hi = self.layout.customer_steps
-            self.customer_time = int(torch.randint(lo, hi + 1, (1,), generator=generator))
-            self.customer_spot = _uniform(generator, self.layout.customer_range)
         self._state = self._build_state()
 
     # -- step ----------------------------------------------------------------------------------------
@@ -194,27 +118,14 @@ class KitchenWorld(BatchedWorld):
         command = {a: np.r_[np.clip(act[a][:6], -1, 1), 1.0 if self.grip[a] >= 0.5 else -1.0] for a in AGENTS}
         self.scene.step(self.scene.action_vector(command))
         self.t += 1
-        if self.t == self.customer_time:  # the customer puts the green plate in the serve region
-            self.scene.move_object("green", np.r_[self.customer_spot, lay.plate_z], [1.0, 0.0, 0.0, 0.0])
+        spot = torch.from_numpy(np.asarray(self.customer_spot, dtype=np.float64))[None]
+        rows, green = self.rules.arrivals(torch.tensor([self.t]), torch.tensor([self.customer_time]), spot)
+        if len(rows):  # the customer puts the green plate in the serve region
+            self.scene.move_object("green", green[0].numpy(), _UP)
         state = self._build_state()
-        on_grill, on_bun, over = (float(v) for v in self._rules(state, "jaco")[0])
-        sausage = OBJECTS.index("sausage")
-        free_sausage = all(self.attached[a][sausage] == 0 for a in AGENTS)
-        if free_sausage and on_grill > 0 and float(state.switch_angle[0]) > lay.switch_threshold:
-            self.cook_time += 1
-        if (
-            self.held["jaco"] == OBJECTS.index("ketchup")
-            and over > 0
-            and self._tilt(state) >= self.ketchup_tilt
-        ):
-            self.ketchup_time += 1
-        cooked = self.cook_time >= lay.cook_steps and self.ketchup_time >= lay.ketchup_steps
-        if cooked and on_bun > 0 and self.held["jaco"] != sausage:
-            self.ready = 1.0
-        f = lambda x: torch.tensor([x], dtype=torch.float32)  # noqa: E731
-        self._state = replace(
-            state, cook_time=f(self.cook_time), ketchup_time=f(self.ketchup_time), hotdog_ready=f(self.ready)
-        )
+        cook, ketchup, ready = self.rules.timers(state)
+        self.cook_time, self.ketchup_time, self.ready = float(cook[0]), float(ketchup[0]), float(ready[0])
+        self._state = replace(state, cook_time=cook, ketchup_time=ketchup, hotdog_ready=ready)
 
     def _hold(self, agent: str) -> np.ndarray:
         """The angular-velocity command that turns `agent`'s gripper back to its orientation at reset."""
@@ -225,48 +136,31 @@ class KitchenWorld(BatchedWorld):
         mujoco.mju_quat2Vel(axis, error, 1.0)
         return HOLD_GAIN * axis
 
-    def _tilt(self, state: KitchenState) -> float:
-        _, x, y, _ = state.obj_quat[0, OBJECTS.index("ketchup")].tolist()
-        return math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y))))
-
     def _close(self, agent: str) -> None:
-        """The gripper closed: grasp the nearest graspable object within reach, or toggle the switch."""
+        """The gripper closed: the rule (`KitchenRules.grasp`) on this state, carried out in the scene: the
+        object grasped (and what its plate carries) welded to the hand, or the switch toggled."""
         if self.held[agent] >= 0:
             return
-        dist = self.layout.reach_radius - self._reach[agent](self._state, agent)[0].numpy()
-        for i in np.argsort(dist):
-            target = self._reach_targets[agent][i]
-            if dist[i] > self.layout.grasp_radius:
-                break
-            if target == "switch":
-                self.switch_on_target = not self.switch_on_target
-                self.scene.set_switch_target(self.layout.switch_on_angle if self.switch_on_target else 0.0)
-                return
-            k = OBJECTS.index(target)
-            if any(self.attached[other][k] for other in AGENTS):  # in someone's hand or on a held plate
-                continue
-            self.scene.attach(agent, target)
-            self.held[agent] = k
-            self.attached[agent][k] = 1.0
-            for obj in self._carried(target):
-                self.scene.attach(target, obj)
-                self.attached[agent][OBJECTS.index(obj)] = 1.0
+        f32 = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))[None]  # noqa: E731
+        held = {a: torch.tensor([self.held[a]]) for a in AGENTS}
+        attached = {a: f32(self.attached[a]) for a in AGENTS}
+        on = self.layout.switch_on_angle
+        target = torch.tensor([on if self.switch_on_target else 0.0])
+        row, closing = torch.zeros(1, dtype=torch.long), torch.ones(1, dtype=torch.bool)
+        out = self.rules.grasp(agent, self._state, row, closing, held, attached, target)
+        if out is None:  # nothing within reach
             return
-
-    def _carried(self, plate: str) -> list[str]:
-        """What lies on `plate` and goes with it: the bun if on it, the sausage if on the bun or plate."""
-        lay = self.layout
-        pos = self._state.obj_pos[0].numpy()
-        p = pos[OBJECTS.index(plate)]
-        out = []
-        for obj in CARRIED_BY.get(plate, ()):
-            k = OBJECTS.index(obj)
-            if any(self.attached[a][k] for a in AGENTS):
-                continue
-            q = pos[k]
-            if np.linalg.norm(q[:2] - p[:2]) < lay.plate_radius and 0.0 < q[2] - p[2] < 0.08:
-                out.append(obj)
-        return out
+        k = int(out[0][0])
+        if k < 0:  # the switch
+            self.switch_on_target = not self.switch_on_target
+            self.scene.set_switch_target(on if self.switch_on_target else 0.0)
+            return
+        self.scene.attach(agent, OBJECTS[k])
+        self.held[agent] = k
+        self.attached[agent] = out[1][0].numpy().astype(np.float64)
+        for obj in CARRIED_BY.get(OBJECTS[k], ()):
+            if self.attached[agent][OBJECTS.index(obj)]:
+                self.scene.attach(OBJECTS[k], obj)
 
     def _open(self, agent: str) -> None:
         self.scene.release(agent)
@@ -338,54 +232,6 @@ class KitchenWorld(BatchedWorld):
             customer_time=f(float(self.customer_time)),
             t=f(float(self.t)),
         )
-
-    def get_state(self) -> KitchenState:
-        return self._state
-
-    def state_rows(self, state: KitchenState, index: torch.Tensor) -> KitchenState:
-        return state.rows(index)
-
-    def predicates(self, agent: str, state: KitchenState) -> torch.Tensor:
-        return self.plans[agent](state, agent)
-
-    def predict(self, agent: str, state: KitchenState, action: torch.Tensor) -> KitchenState:
-        d = self.dynamics[agent]
-        return state.predict(agent, action, d.gain, d.damping, d.dt, self.layout.gripper_rate)
-
-    def linearize(
-        self, agent: str, state: KitchenState, action: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """What `tltl_bench.rl.shield.linearize` computes for this world, without its per-predicate loop:
-        (N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian."""
-        return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
-
-    def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
-        """The predicate columns of `agent` that depend on another robot's action (``Apart``)."""
-        cols = coupled_columns(self.plans[agent])
-        return {b: cols for b in self.agents if b != agent}
-
-    def linearize_joint(
-        self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
-    ):
-        """`linearize` at the state predicted under every robot's action, with the Jacobians by the
-        other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
-        `ahead`, two steps on, for its look-ahead)."""
-        return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
-
-    def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor):
-        """What letting go would do, for the shield (`BatchedWorld.release_guard`): the path level's rule
-        for where a released object comes to rest (`PathKitchenWorld.release_guard`: straight down onto
-        the highest surface under it) with this world's model. robosuite's physics lets it fall the
-        same way; the rule is the shield's prediction of it, as the linear model is of the arm's motion."""
-        if self._release_rules is None:
-            from tltl_bench.envs.kitchen.path import PathKitchenWorld
-
-            self._release_rules = PathKitchenWorld(self.predicate_keys, 1, self.layout, randomize=False)
-        return self._release_rules.release_guard(agent, state, action, predict=self.predict)
-
-    def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
-        return observation(self.library, self._state, agent)
 
     def render(self, i: int = 0) -> np.ndarray:
         """An RGB image of the kitchen (MuJoCo offscreen rendering)."""
