@@ -18,18 +18,19 @@ from torchrl.envs import check_env_specs
 from tltl_bench.automata import build_fspa, check_feasibility
 from tltl_bench.envs import make, make_parallel_env, registered
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
+from tltl_bench.envs.kitchen.linearize import jacobian
 from tltl_bench.envs.kitchen.predicates import (
     BOUND,
     FAMILIES,
     PredicateLibrary,
     all_keys,
     is_actionable,
-    jacobian,
 )
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.envs.torchrl import SpecTorchEnv
 from tltl_bench.logic.spec import load_spec
 from tltl_bench.rl.shield import linearize
+from tltl_bench.util.lazy import whole
 
 from conftest import TASKS
 
@@ -131,7 +132,7 @@ def test_fast_linearisation_matches_autograd_through_the_plain_graph(library):
         plan = library.plan(keys)
         action = torch.rand(3, 7, generator=torch.Generator().manual_seed(1)) * 2 - 1
         predict = lambda s, a: s.predict("jaco", a, gain=0.004, damping=0.7, dt=0.05, gripper_rate=0.25)  # noqa: E731
-        fast = jacobian(plan, predict(state, action), "jaco")
+        fast = [whole(x) for x in jacobian(plan, predict(state, action), "jaco")]
         plain = linearize(lambda s, plan=plan: plan(s, "jaco"), predict, state, action)
         assert torch.allclose(fast[0], plain[0]) and torch.allclose(fast[1], plain[1], atol=1e-4)
         assert fast[1][..., 3:6].abs().max() == 0  # the angular velocity moves no predicate of the model
@@ -181,7 +182,7 @@ def test_world_linearize_matches_the_shields(env):
     state = w.get_state()
     action = torch.rand(1, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
     for agent in AGENTS:
-        values, jac = w.linearize(agent, state, action)
+        values, jac = (whole(x) for x in w.linearize(agent, state, action))
         ref = linearize(
             lambda s, a=agent: w.predicates(a, s), lambda s, u, a=agent: w.predict(a, s, u), state, action
         )
@@ -204,7 +205,7 @@ def test_joint_linearization_has_the_other_robots_jacobian_in_the_coupled_column
         a_me = actions[agent].clone().requires_grad_(True)
         a_other = actions[other].clone().requires_grad_(True)
         ref = w.plans[agent](w.predict(agent, w.predict(other, state, a_other), a_me), agent)
-        assert torch.allclose(values, ref.detach(), atol=1e-6)
+        assert torch.allclose(whole(values), ref.detach(), atol=1e-6)
         d_me, d_other = torch.autograd.grad(ref[0, cols].sum(), (a_me, a_other))
         assert torch.allclose(jac.rows(torch.tensor([0]), cols)[0, 0], d_me[0], atol=1e-4)
         got = cross[other].rows(torch.tensor([0]), cols)[0, 0]

@@ -18,6 +18,7 @@ from tltl_bench.envs import make, make_parallel_env
 from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, load_grill
 from tltl_bench.envs.kitchen.path import PathKitchenWorld
 from tltl_bench.envs.torchrl import make_torch_env
+from tltl_bench.util.lazy import whole
 
 GRILL = load_grill()
 SAFE_BOX = [f"SafeBox({f})" for f in FACES]
@@ -689,7 +690,7 @@ def _wandered(seed: int, draws: int, steps: int, n: int = 64):
 
 def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
     # `linearize` defers the Jacobian; the shield reads only the rows it corrects. Those rows must be
-    # the whole Jacobian's rows exactly, and any other use must see the whole tensor.
+    # the whole Jacobian's rows exactly; it is not a tensor, so arithmetic on it is refused.
     w, g, state = _wandered(seed=3, draws=0, steps=3)
     for a in AGENTS:
         act = torch.rand(64, 7, generator=g) * 2 - 1
@@ -699,14 +700,17 @@ def test_the_lazy_jacobian_gives_the_same_rows_alone_as_whole():
         assert type(part) is torch.Tensor
         whole = jac.materialize()
         assert torch.equal(part, whole[ix]) and torch.equal(jac.rows(ix), part)
-        assert torch.equal(jac * 1.0, whole) and jac.shape == (64, len(values[0]), 7)
+        assert type(whole) is torch.Tensor and jac.shape == whole.shape == (64, values.shape[1], 7)
+        with pytest.raises(TypeError):
+            jac * 1.0
         assert whole.abs().sum() > 0
 
 
 def test_exact_predicate_derivatives_match_central_differences():
     # The families the shield reads (and the grippers') have exact derivatives by z = (Δp, g'); they
     # must agree with central differences, including a target the hand holds (it moves with it: 0).
-    from tltl_bench.envs.kitchen.predicates import FAMILIES, _central_differences, all_keys
+    from tltl_bench.envs.kitchen.linearize import _central_differences
+    from tltl_bench.envs.kitchen.predicates import FAMILIES, all_keys
 
     w, _, s = _wandered(seed=5, draws=2, steps=15)
     held = {a: s.attached[a].clone() for a in AGENTS}
@@ -728,16 +732,22 @@ def test_exact_predicate_derivatives_match_central_differences():
             assert exact[::2, red].abs().max() == 0 and exact[1::2, red].abs().max() > 0.5
 
 
-def test_the_lazy_linearisation_converts_like_a_tensor():
-    import copy
-    import pickle
+def test_the_lazy_linearisation_is_read_through_the_protocol_helpers():
+    from tltl_bench.util.lazy import LazyColumns, LazyRows, columns, less_margin, rows
 
     core = make("cook_serve-v0", backend="path", num_envs=3, stages=None)
     core.reset(seed=0)
     values, jac = core.world.linearize("jaco", core.world.get_state(), torch.zeros(3, 7))
-    plain = jac.materialize()
-    assert values.tolist() == values.materialize().tolist() and values.numpy().shape == tuple(values.shape)
-    assert torch.equal(copy.deepcopy(jac), plain) and torch.equal(pickle.loads(pickle.dumps(jac)), plain)
+    assert isinstance(values, LazyColumns) and isinstance(jac, LazyRows)
+    plain, plain_jac = whole(values), jac.materialize()
+    assert type(plain) is torch.Tensor and plain.shape == values.shape
+    cols, ix = torch.tensor([2, 0]), torch.tensor([1])
+    assert torch.equal(columns(values, cols), plain.index_select(1, cols))
+    assert torch.equal(rows(jac, ix, cols), plain_jac[ix][:, cols])
+    margin = torch.linspace(0.0, 0.1, values.shape[1])
+    assert torch.equal(whole(less_margin(values, margin)), plain - margin)
+    with pytest.raises(TypeError):
+        values + 1.0
 
 
 def test_tighten_lowers_reached_on_and_over_where_that_only_makes_the_task_harder():
@@ -763,8 +773,8 @@ def test_tighten_lowers_reached_on_and_over_where_that_only_makes_the_task_harde
         assert torch.allclose(tight.predicates(agent, state), tight.world.predicates(agent, state) - shift)
         values, jac = tight._linearize(agent, state, torch.zeros(4, 7))
         values0, jac0 = plain._linearize(agent, plain.world.get_state(), torch.zeros(4, 7))
-        assert torch.allclose(values, values0 - shift)
-        assert torch.allclose(torch.as_tensor(jac), torch.as_tensor(jac0))
+        assert torch.allclose(whole(values), whole(values0) - shift)
+        assert torch.allclose(whole(jac), whole(jac0))
     assert "Reached(red)" in tight.runtimes["baxter"].compiled.predicates
     with pytest.raises(ValueError, match="Onn"):
         SpecCore(tight.world, {a: tight.runtimes[a].spec for a in AGENTS}, tighten={"Onn": 0.01})

@@ -24,7 +24,7 @@ may differ by predicate, e.g. by how far the model is off on it)
 solved for the whole batch by `tltl_bench.qp.solve_batch` (checked against piqp). Environments whose
 RL action already satisfies every condition are not sent to the solver (ā = 0), and only the rows sent
 read the Jacobian; an environment may supply it (and the predicted values) lazily, as the kitchen does
-(`predicates.LazyJacobian`, `LazyValues`: any object with ``rows(ix)`` / ``columns(cols)``), so that it
+(`tltl_bench.util.lazy`'s `LazyRows` and `LazyColumns`, such as the kitchen's `linearize.LazyJacobian` and `LazyValues`), so that it
 is computed for those rows and the barriers' columns only.
 
 **Fallback.** A QP can be infeasible (a barrier already below its margin and unable to get back within
@@ -629,9 +629,8 @@ class _Ahead:
     def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
         return lazy.rows(self.second, ix, cols) - self.keep * lazy.rows(self.first, ix, cols)
 
-    def index_select(self, dim: int, ix: torch.Tensor):  # the general layout reads rows whole
-        assert dim == 0
-        return self.rows(ix)
+    def materialize(self) -> torch.Tensor:
+        return lazy.whole(self.second) - self.keep * lazy.whole(self.first)
 
 
 def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:

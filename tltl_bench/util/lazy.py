@@ -32,7 +32,7 @@ class DeferredFields:
 @runtime_checkable
 class LazyColumns(Protocol):
     """(N, P) predicate values that a world computes by column when read (the kitchen's
-    `tltl_bench.envs.kitchen.predicates.LazyValues`): what the shield and the core may ask of them. A
+    `tltl_bench.envs.kitchen.linearize.LazyValues`): what the shield and the core may ask of them. A
     plain tensor is the eager case of the same values."""
 
     def columns(self, cols: torch.Tensor) -> torch.Tensor:
@@ -53,6 +53,9 @@ class LazyRows(Protocol):
     def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
         """(len(ix), P or len(cols), A) rows `ix`, in the columns `cols` (default all)."""
 
+    def materialize(self) -> torch.Tensor:
+        """(N, P, A) every row, as a plain tensor."""
+
 
 def columns(values, cols: torch.Tensor) -> torch.Tensor:
     """(N, len(cols)) columns `cols` of (N, P) values, lazy (`LazyColumns`) or a tensor."""
@@ -60,8 +63,8 @@ def columns(values, cols: torch.Tensor) -> torch.Tensor:
 
 
 def whole(values) -> torch.Tensor:
-    """(N, P) values as a plain tensor, lazy (`LazyColumns`) or already one."""
-    return values.materialize() if isinstance(values, LazyColumns) else values
+    """Values or a Jacobian as a plain tensor, lazy (`LazyColumns`, `LazyRows`) or already one."""
+    return values.materialize() if isinstance(values, (LazyColumns, LazyRows)) else values
 
 
 def less_margin(values, margin: torch.Tensor):

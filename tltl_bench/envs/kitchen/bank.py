@@ -34,8 +34,8 @@ HERE = Path(__file__).resolve().parent
 PACKAGE = HERE.parent.parent
 SOURCES = (
     *(f"envs/kitchen/{name}" for name in (
-        "bank.py", "expert.py", "layout.py", "path.py", "predicates.py", "rules.py", "scene.py", "state.py",
-        "world.py", "cook_serve.py",
+        "bank.py", "expert.py", "layout.py", "linearize.py", "path.py", "predicates.py", "rules.py", "scene.py",
+        "state.py", "world.py", "cook_serve.py",
     )),
     "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/core.py", "rl", "qp", "util",
 )  # fmt: skip

@@ -39,15 +39,9 @@ from tltl_bench.envs.kitchen.layout import (
     Layout,
     load_grill,
 )
-from tltl_bench.envs.kitchen.predicates import (
-    PredicateLibrary,
-    coupled_columns,
-    is_actionable,
-    jacobian,
-    joint_linearization,
-    observation,
-)
-from tltl_bench.envs.kitchen.state import KitchenState
+from tltl_bench.envs.kitchen.linearize import coupled_columns, jacobian, joint_linearization
+from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable
+from tltl_bench.envs.kitchen.state import KitchenState, observation
 
 DROP_LIMIT = 0.015
 """A sausage let go with its bottom more than this (metres) above the surface below it rolls (`ROLL`)."""
@@ -415,7 +409,7 @@ class KitchenBackend(BatchedWorld):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """What `tltl_bench.rl.shield.linearize` computes for this world, without its per-predicate loop:
         (N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian, from one
-        batched evaluation (`predicates.jacobian`)."""
+        batched evaluation (`linearize.jacobian`)."""
         return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
 
     def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
@@ -427,7 +421,7 @@ class KitchenBackend(BatchedWorld):
         self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
     ):
         """`linearize` at the state predicted under every robot's action, with the Jacobians by the
-        other robots' actions (`predicates.joint_linearization`: the shield's coupled barriers; with
+        other robots' actions (`linearize.joint_linearization`: the shield's coupled barriers; with
         `ahead`, two steps on, for its look-ahead)."""
         return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
 
@@ -459,7 +453,7 @@ class KitchenBackend(BatchedWorld):
         return rows, released, self.predict(agent, state.rows(rows), keep), keep
 
     def observe(self, agent: str) -> torch.Tensor:
-        """(N, obs_dim) the agent's world features: `predicates.observation`, shared by every backend."""
+        """(N, obs_dim) the agent's world features: `state.observation`, shared by every backend."""
         return observation(self.library, self._state, agent)
 
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from tltl_bench.envs.kitchen.layout import OBJECTS
+from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS
+from tltl_bench.util.lazy import DeferredFields
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,7 @@ class KitchenState:
         the 22 tensors, and at N in the thousands each indexing costs a torch op's overhead whatever M
         is. The values are those of this state when read: it must not be written in place meanwhile
         (no state is; the world writes new tensors)."""
-        return _Rows(self, index)
+        return _Rows.of(self, index)
 
     def predict(
         self,
@@ -119,11 +120,11 @@ class KitchenState:
             self,
             eef_pos={**self.eef_pos, agent: self.eef_pos[agent] + delta},
             gripper={**self.gripper, agent: grip},
-            obj_pos=self._carried(self.attached[agent], delta),
+            obj_pos=self.carried(self.attached[agent], delta),
             origin=Prediction(agent, self, action, gain, gripper_rate * free),
         )
 
-    def _carried(self, attached: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    def carried(self, attached: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """(N, K, 3) the object centres with the `attached` ones (N, K) moved by `delta` (N, 3).
 
         The dense ``obj_pos + attached[..., None] * delta[:, None, :]`` broadcasts over two short inner
@@ -145,33 +146,57 @@ class KitchenState:
         return self.obj_pos.index_copy(0, rows, moved)
 
 
-class _Rows(KitchenState):
-    """`KitchenState.rows`: each field is `_index` of `_source`'s, computed on first read and kept.
+@dataclass(frozen=True)
+class _Rows(DeferredFields, KitchenState):
+    """`KitchenState.rows`: a state whose fields are given as functions, each called when the field is
+    first read (`DeferredFields`)."""
 
-    Built with fields (as `dataclasses.replace` does), it is an ordinary, eager state."""
+    _deferred = tuple(f for f in KitchenState.__dataclass_fields__ if f != "origin")
 
-    def __init__(self, *args, **fields) -> None:
-        if fields or len(args) != 2:
-            super().__init__(*args, **fields)
-            return
-        source, index = args
-        object.__setattr__(self, "_source", source)
-        object.__setattr__(self, "_index", index)
+    @staticmethod
+    def of(source: KitchenState, index: torch.Tensor) -> _Rows:
+        def field(name: str):
+            def compute():
+                v = getattr(source, name)
+                if isinstance(v, Mapping):
+                    return {k: x.index_select(0, index) for k, x in v.items()}
+                return v.index_select(0, index)
 
-    def __getattr__(self, name: str):  # only called for attributes not set yet: the fields not read
-        if name == "origin":  # some rows of a state are not a prediction
-            object.__setattr__(self, name, None)
-            return None
-        if name not in KitchenState.__dataclass_fields__:
-            raise AttributeError(name)
-        v, ix = getattr(self._source, name), self._index
-        value = (
-            {k: x.index_select(0, ix) for k, x in v.items()}
-            if isinstance(v, Mapping)
-            else v.index_select(0, ix)
-        )
-        object.__setattr__(self, name, value)
-        return value
+            return compute
+
+        return _Rows(**{name: field(name) for name in _Rows._deferred})
+
+
+def observation(library, state: KitchenState, agent: str) -> torch.Tensor:
+    """(N, 54) an agent's world features, the same for every backend (see ``cook_serve.py``, "Spaces"):
+    own pose, velocity and gripper; the other robot's position and gripper; the switch; the objects; the
+    ketchup stand; the timers and flags; what this agent holds (one-hot). `library`: the predicate
+    library, whose geometry gives the serve region."""
+    s = state
+    n = s.num_envs
+    other = AGENTS[1 - AGENTS.index(agent)]
+    lay = library.layout
+    green = s.obj("green")[:, :2] - library.serve_c
+    present = ((library.serve_half - green.abs()).amin(dim=1, keepdim=True) > 0).float()
+    parts = [
+        s.eef_pos[agent],
+        s.eef_quat[agent],
+        s.eef_vel[agent],
+        s.gripper[agent][:, None],
+        s.eef_pos[other],
+        s.gripper[other][:, None],
+        s.switch_angle[:, None],
+        s.knob_pos,
+        s.obj_pos.reshape(n, -1),
+        s.obj_quat[:, OBJECTS.index("ketchup")],
+        s.stand_pos,
+        (s.cook_time / lay.cook_steps).clamp(max=2.0)[:, None],
+        (s.ketchup_time / lay.ketchup_steps).clamp(max=2.0)[:, None],
+        s.hotdog_ready[:, None],
+        present,
+        s.attached[agent],
+    ]
+    return torch.cat(parts, dim=1)
 
 
 @dataclass(frozen=True)
