@@ -101,7 +101,7 @@ def breakdown(core, steps: int, warm: int) -> dict[str, float]:
     steps of each part's wall-clock time (with more than one thread, CPU time would miss the other
     threads' share). The machine is shared: the median keeps most of a neighbour's load out, which
     totals cannot."""
-    from tltl_bench.rl.shield import correct_jointly
+    from tltl_bench.rl.joint import correct_jointly
 
     n, world = core.num_envs, core.world
     acts = _actions(n, 9, seed=1)

@@ -152,7 +152,7 @@ def main(argv=None) -> int:
             if r > 1 + SPEED_TOLERANCE:
                 status = 1
     notes = json.dumps({k: v for k, v in result.items() if k != "probes"} | {"digests": result["probes"]})
-    if args.against == REFERENCE and args.size == "full":
+    if args.against == REFERENCE and args.size == "full" and not args.no_speed:  # the whole comparison only
         perf.write("compare_release", figures, threads=1, notes=notes)
     return status
 

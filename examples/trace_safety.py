@@ -30,7 +30,8 @@ import torch
 from tltl_bench.bench.model_error import barrier_columns
 from tltl_bench.bench.safety import SCENARIO_OPTIONS, STRESS_OFFSET, _stress_actions, run_options
 from tltl_bench.envs import make
-from tltl_bench.rl.shield import correct_jointly
+from tltl_bench.rl.joint import correct_jointly
+from tltl_bench.util import lazy
 
 
 def barrier_table(compiled) -> tuple[torch.Tensor, list[str], torch.Tensor]:
@@ -117,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
                 executed = dict(
                     zip(core.agents, (r.action.clamp(-1.0, 1.0) for r in correct_jointly(calls, cross)))
                 )
-                predicted = core.shield_prediction(args.agent, state, executed)[0][0, cols] * signs
+                predicted = (
+                    lazy.columns(core.shield_prediction(args.agent, state, executed)[0], cols)[0] * signs
+                )
                 eef = core.world.predict(args.agent, state, executed[args.agent]).eef_pos[args.agent][0]
                 obs, _r, term, trunc, info = core.step(acts)
             values = (core.world_values(args.agent)[0, cols] * signs).tolist()

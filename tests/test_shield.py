@@ -196,11 +196,11 @@ def test_per_state_barrier_tables_match_the_per_step_selection(agent):
     # corrections in every state.
     shield = _kitchen_shields()[agent]
     assert shield._static
-    general = CBFShield(shield.fspa, shield.config)
+    general = CBFShield(shield.compiled, shield.config)
     general._static = False
     g = torch.Generator().manual_seed(0)
-    n, p = 3000, len(shield.fspa.predicates)
-    q = torch.randint(0, shield.fspa.num_states, (n,), generator=g)
+    n, p = 3000, len(shield.compiled.predicates)
+    q = torch.randint(0, shield.compiled.num_states, (n,), generator=g)
     vt = torch.rand(n, p, generator=g) * 0.2 - 0.02
     vp = vt + (torch.rand(n, p, generator=g) - 0.5) * 0.1
     jac = torch.randn(n, p, 7, generator=g) * 0.05
@@ -225,8 +225,8 @@ def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
 
     shield = _kitchen_shields()[0]
     g = torch.Generator().manual_seed(1)
-    n, p = 2000, len(shield.fspa.predicates)
-    q = torch.randint(0, shield.fspa.num_states, (n,), generator=g)
+    n, p = 2000, len(shield.compiled.predicates)
+    q = torch.randint(0, shield.compiled.num_states, (n,), generator=g)
     vt = torch.rand(n, p, generator=g) * 0.2 - 0.02
     vp = vt + (torch.rand(n, p, generator=g) - 0.5) * 0.1
     jac = torch.randn(n, p, 7, generator=g) * 0.05
@@ -235,7 +235,7 @@ def test_rows_left_out_of_the_qp_are_those_whose_qp_optimum_is_zero():
     cfg, dims = shield.config, torch.tensor(shield.config.dims)
     cols, sign, sel, _ = shield._barriers(q, vt)
     h_t, h_p = vt.gather(1, cols) * sign, vp.gather(1, cols) * sign
-    delta = torch.tensor([cfg.margin_of(k) for k in shield.fspa.predicates])[cols]  # by predicate
+    delta = torch.tensor([cfg.margin_of(k) for k in shield.compiled.predicates])[cols]  # by predicate
     rhs = (h_p - delta) - (1 - cfg.alpha) * (h_t - delta)
     G = -(jac[..., dims].gather(1, cols[..., None].expand(-1, -1, len(dims))) * sign[..., None])
     lb, ub = -1 - a[:, dims], 1 - a[:, dims]
@@ -262,7 +262,7 @@ def _apart_calls(shields, p, a, dt=0.05):
     vp = (torch.linalg.vector_norm(d_pred, dim=1) - GAP)[:, None]
     u = d_pred / torch.linalg.vector_norm(d_pred, dim=1, keepdim=True)
     own = [dt * u[:, None, :], -dt * u[:, None, :]]  # ∂Apart/∂a_1, ∂Apart/∂a_2: (N, 1, 2)
-    calls = [(shields[i], shields[i].fspa.initial(len(vt)), a[i], vt, vp, own[i]) for i in range(2)]
+    calls = [(shields[i], shields[i].compiled.initial(len(vt)), a[i], vt, vp, own[i]) for i in range(2)]
     cols = torch.tensor([0])
     cross = {(0, 1): (cols, own[1]), (1, 0): (cols, own[0])}
     return calls, cross, vt
@@ -270,7 +270,7 @@ def _apart_calls(shields, p, a, dt=0.05):
 
 @pytest.mark.parametrize("piqp_below", [1_000, 0])  # piqp per problem, the batched solver
 def test_a_coupled_barrier_is_kept_by_one_qp_over_both_actions(piqp_below):
-    from tltl_bench.rl.shield import correct_jointly
+    from tltl_bench.rl.joint import correct_jointly
 
     alpha = 0.5
     c = CompiledFSPA(build_fspa(APART), predicates=("Apart",))
@@ -324,7 +324,7 @@ def test_each_share_of_a_coupled_barrier_is_kept_alone(piqp_below):
     holds as commanded (the gap stays), but a robot stopped where it stands (a contact, a joint limit)
     would leave the other's approach unguarded. With each share alone, the robot that comes on brakes
     so that the condition holds with the other held still; the one making way is left alone."""
-    from tltl_bench.rl.shield import correct_jointly
+    from tltl_bench.rl.joint import correct_jointly
 
     alpha = 0.5
     c = CompiledFSPA(build_fspa(APART), predicates=("Apart",))

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from tltl_bench.logic.ast import parse_key
+from tltl_bench.util import lazy
 
 OUT = Path(__file__).resolve().parent.parent / "envs" / "kitchen" / "config" / "model_error.json"
 KINDS = ("expert", "random")
@@ -95,7 +96,7 @@ def measure(backend: str, kind: str, steps: int = 2400, noise: float = 0.3, seed
                 acts = {a: torch.zeros_like(v) if done[a] else v.clamp(-1.0, 1.0) for a, v in acts.items()}
                 state = core.world.get_state()
                 predicted = {
-                    a: core.shield_prediction(a, state, acts, joint=joint)[0][:, cols[a]].clone()
+                    a: lazy.columns(core.shield_prediction(a, state, acts, joint=joint)[0], cols[a]).clone()
                     for a in agents
                 }
                 _obs, _r, term, trunc, _info = core.step(acts)

@@ -27,8 +27,9 @@ import torch
 from tltl_bench.envs.stages import StageBank
 from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
+from tltl_bench.rl.joint import correct_jointly
 from tltl_bench.rl.runtime import AgentRuntime
-from tltl_bench.rl.shield import ShieldConfig, correct_jointly, linearize
+from tltl_bench.rl.shield import ShieldConfig, linearize
 from tltl_bench.util import lazy
 from tltl_bench.util.lazy import DeferredFields
 

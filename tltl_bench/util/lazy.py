@@ -78,3 +78,17 @@ def rows(jac, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tenso
         return jac.rows(ix) if cols is None else jac.rows(ix, cols)
     out = jac.index_select(0, ix)
     return out if cols is None else out.index_select(1, cols)
+
+
+class RowsDifference:
+    """The lazy Jacobian ``second − keep·first`` of two Jacobians (lazy, `LazyRows`, or tensors),
+    computed by rows when read (the shield's look-ahead conditions: ∇h(ŝ₂) − keep·∇h(ŝ₁))."""
+
+    def __init__(self, second, first, keep: float) -> None:
+        self.second, self.first, self.keep = second, first, keep
+
+    def rows(self, ix: torch.Tensor, cols: torch.Tensor | None = None) -> torch.Tensor:
+        return rows(self.second, ix, cols) - self.keep * rows(self.first, ix, cols)
+
+    def materialize(self) -> torch.Tensor:
+        return whole(self.second) - self.keep * whole(self.first)

@@ -103,7 +103,7 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
 - **Both robots at once.** ``Apart`` reads both end effectors (the distance between the two forearms,
   each the segment from its grip site to its wrist in the held orientation, `Layout.forearm`), so its
   barrier depends on both robots' actions: the state is predicted under both, and that barrier is kept by one QP over both robots'
-  stacked actions (`tltl_bench.rl.shield.correct_jointly`; ``shield_options={"coupling":
+  stacked actions (`tltl_bench.rl.joint.correct_jointly`; ``shield_options={"coupling":
   "per-agent"}`` is the earlier rule, each robot's shield holding the other still).
 - **One step ahead.** An arm ends a step with a velocity that carries into the next (after a sharp
   command, faster than its mean speed over the step: ``v'·dt = vel_damping·v·dt + vel_gain·a``, also
