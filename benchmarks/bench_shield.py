@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import perf
 
 from tltl_bench.envs import make
-from tltl_bench.rl.shield import linearize
+from tltl_bench.util.autograd import linearize_by_autograd
 
 FIGURES: dict[str, dict] = {}
 
@@ -49,7 +49,7 @@ def main() -> None:
         q = rt.compiled.initial(n)
 
         def lin(world=world, state=state, action=action):
-            return linearize(
+            return linearize_by_autograd(
                 lambda s: world.predicates("robot", s),
                 lambda s, u: world.predict("robot", s, u),
                 state,

@@ -79,13 +79,13 @@ def test_the_pettingzoo_front_with_goal_features_passes_the_api_test(env_id):
 
 
 def test_nav2d_closed_form_jacobian_is_autograds():
-    from tltl_bench.rl.shield import linearize
+    from tltl_bench.util.autograd import linearize_by_autograd
 
     world = make("nav2d-v0", num_envs=32).world
     world.reset(torch.ones(32, dtype=torch.bool), torch.Generator().manual_seed(0))
     action = torch.rand(32, 2) * 2 - 1
     values, jac = world.linearize("robot", world.pos, action)
-    ref_values, ref_jac = linearize(
+    ref_values, ref_jac = linearize_by_autograd(
         lambda s: world.predicates("robot", s), lambda s, u: world.predict("robot", s, u), world.pos, action
     )
     torch.testing.assert_close(values, ref_values)

@@ -18,7 +18,7 @@ from torchrl.envs import check_env_specs
 from tltl_bench.automata import build_fspa, check_feasibility
 from tltl_bench.envs import make, make_parallel_env, registered
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
-from tltl_bench.envs.kitchen.linearize import jacobian
+from tltl_bench.envs.kitchen.linearize import linearize_plan
 from tltl_bench.envs.kitchen.predicates import (
     BOUND,
     FAMILIES,
@@ -29,7 +29,7 @@ from tltl_bench.envs.kitchen.predicates import (
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.envs.torchrl import SpecTorchEnv
 from tltl_bench.logic.spec import load_spec
-from tltl_bench.rl.shield import linearize
+from tltl_bench.util.autograd import linearize_by_autograd
 from tltl_bench.util.lazy import whole
 
 from conftest import TASKS
@@ -132,8 +132,8 @@ def test_fast_linearisation_matches_autograd_through_the_plain_graph(library):
         plan = library.plan(keys)
         action = torch.rand(3, 7, generator=torch.Generator().manual_seed(1)) * 2 - 1
         predict = lambda s, a: s.predict("jaco", a, gain=0.004, damping=0.7, dt=0.05, gripper_rate=0.25)  # noqa: E731
-        fast = [whole(x) for x in jacobian(plan, predict(state, action), "jaco")]
-        plain = linearize(lambda s, plan=plan: plan(s, "jaco"), predict, state, action)
+        fast = [whole(x) for x in linearize_plan(plan, predict(state, action), "jaco")]
+        plain = linearize_by_autograd(lambda s, plan=plan: plan(s, "jaco"), predict, state, action)
         assert torch.allclose(fast[0], plain[0]) and torch.allclose(fast[1], plain[1], atol=1e-4)
         assert fast[1][..., 3:6].abs().max() == 0  # the angular velocity moves no predicate of the model
 
@@ -183,13 +183,13 @@ def test_world_linearize_matches_the_shields(env):
     action = torch.rand(1, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
     for agent in AGENTS:
         values, jac = (whole(x) for x in w.linearize(agent, state, action))
-        ref = linearize(
+        ref = linearize_by_autograd(
             lambda s, a=agent: w.predicates(a, s), lambda s, u, a=agent: w.predict(a, s, u), state, action
         )
         assert torch.equal(values, ref[0]) and torch.allclose(jac, ref[1], atol=1e-4)
 
 
-def test_joint_linearization_has_the_other_robots_jacobian_in_the_coupled_columns(env):
+def test_linearize_joint_has_the_other_robots_jacobian_in_the_coupled_columns(env):
     """The shield's coupled barriers: agent a's predicates at the state predicted under both robots'
     actions, with their Jacobian by each robot's action, equal autograd through both predictions."""
     env.reset(seed=4)

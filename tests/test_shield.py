@@ -13,7 +13,8 @@ from tltl_bench.envs import make
 from tltl_bench.logic import parse
 from tltl_bench.qp import solve_piqp
 from tltl_bench.rl.product import CompiledFSPA
-from tltl_bench.rl.shield import CBFShield, ShieldConfig, linearize
+from tltl_bench.rl.shield import CBFShield, ShieldConfig
+from tltl_bench.util.autograd import linearize_by_autograd
 
 KEYS = ("In(A)", "In(B)", "In(C)", "In(D)")
 NAV = parse("(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D)")
@@ -32,7 +33,7 @@ def dyn(p, a):
 
 def shield_step(shield, q, p, a):
     vt = preds(p)
-    vp, jac = linearize(preds, dyn, p, a)
+    vp, jac = linearize_by_autograd(preds, dyn, p, a)
     return shield.correct(q, a, vt, vp, jac), vt, vp, jac
 
 
@@ -49,7 +50,7 @@ def test_correction_is_the_qp_optimum_and_keeps_the_barrier():
     assert float(h_next) >= 0.5 * float(h_t) - 1e-5
     # the same QP through piqp: min ‖ā‖² s.t. the linearised CBF rows, ā in the box
     cols = torch.tensor([2, 3])  # at q0 the barriers keep the robot out of C and D
-    vp, jac = linearize(preds, dyn, p, a)
+    vp, jac = linearize_by_autograd(preds, dyn, p, a)
     G = (jac[0, cols] * 1.0).numpy()  # h = −f, so −∇h·ā ≤ h(ŝ) − (1 − α)h(s) reads ∇f·ā ≤ ...
     d = shield.config.margin  # the CBF condition is kept on h − δ
     h = ((-vp[0, cols] - d) - 0.5 * (-vt[0, cols] - d)).numpy()

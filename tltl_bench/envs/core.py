@@ -29,8 +29,9 @@ from tltl_bench.logic.ast import parse_key
 from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.joint import correct_jointly
 from tltl_bench.rl.runtime import AgentRuntime
-from tltl_bench.rl.shield import ShieldConfig, linearize
+from tltl_bench.rl.shield import ShieldConfig
 from tltl_bench.util import lazy
+from tltl_bench.util.autograd import linearize_by_autograd
 from tltl_bench.util.lazy import DeferredFields
 
 GOAL_LITERALS = 2
@@ -353,7 +354,7 @@ class SpecCore:
         if hasattr(self.world, "linearize"):  # a world may give the Jacobian in one batched pass
             vals, jac = self.world.linearize(agent, state, action)
             return (self._less_margin(agent, vals) if values else None), jac
-        return linearize(
+        return linearize_by_autograd(
             lambda s: self.predicates(agent, s),
             lambda s, u: self.world.predict(agent, s, u),
             state,

@@ -4,6 +4,7 @@ This layer sees predicate values and their gradients only: it never imports a si
 """
 
 from tltl_bench.rl.product import CompiledFSPA, RewardInfo
-from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult, linearize
+from tltl_bench.rl.shield import CBFShield, ShieldConfig, ShieldResult
+from tltl_bench.util.autograd import linearize_by_autograd
 
-__all__ = ["CBFShield", "CompiledFSPA", "RewardInfo", "ShieldConfig", "ShieldResult", "linearize"]
+__all__ = ["CBFShield", "CompiledFSPA", "RewardInfo", "ShieldConfig", "ShieldResult", "linearize_by_autograd"]

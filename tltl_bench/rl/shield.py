@@ -43,22 +43,45 @@ velocity, clipped to the bounds), which keeps h(s_{t+1}) = h(s_t) only for a mod
 Every fallback is counted and reported; nothing is raised.
 
 The shield sees only predicate values and their gradients with respect to the action: the environment
-supplies them (`linearize` computes them by autograd from torch predicate and dynamics functions).
+supplies them (`tltl_bench.util.autograd.linearize_by_autograd` computes them by autograd from torch predicate and dynamics functions).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from tltl_bench.rl import kernels
 from tltl_bench.rl.joint import correct_jointly
-from tltl_bench.rl.product import CompiledFSPA
 from tltl_bench.util import compiled, lazy
 from tltl_bench.util.lazy import DeferredFields
+
+
+class TrapGuards(Protocol):
+    """What the shield reads of an automaton (`tltl_bench.rl.product.CompiledFSPA` provides it): the
+    clauses of the guards into the trap, b(q, q_Tr), with their literals as predicate columns.
+
+    ``clauses`` lists every clause of every edge (C of them); ``trap_mask`` (Q, C) marks those of the
+    edges from q into the trap; ``lit_index``, ``lit_sign`` and ``lit_actionable`` (C, L) give each
+    clause's literals: the predicate column, +1 or −1 (0 pads a shorter clause), whether the agent can act
+    on it. ``predicates`` names the P columns of the values the shield is given."""
+
+    num_states: int
+    predicates: tuple[str, ...]
+    clauses: Sequence[object]
+    trap_mask: torch.Tensor
+    lit_index: torch.Tensor
+    lit_sign: torch.Tensor
+    lit_actionable: torch.Tensor
+    device: torch.device
+    dtype: torch.dtype
+
+    def literal_values(self, values: torch.Tensor, clauses: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, K, L) the robustness of the literals of `clauses` (N, K) (padding: +RHO_MAX)."""
 
 
 @dataclass
@@ -174,9 +197,9 @@ class ShieldResult(DeferredFields):
 
 
 class CBFShield:
-    """Batched CBF shield for one agent's compiled FSPA."""
+    """Batched CBF shield for one agent's automaton (`TrapGuards`: its compiled FSPA)."""
 
-    def __init__(self, compiled: CompiledFSPA, config: ShieldConfig | None = None) -> None:
+    def __init__(self, compiled: TrapGuards, config: ShieldConfig | None = None) -> None:
         self.compiled = compiled
         self.config = config or ShieldConfig()
         dev = compiled.device
@@ -617,33 +640,3 @@ class _Posed:
         the alone ones, last)."""
         parts = [p.rhs for p in (self, self.ahead, self.alone) if p is not None]
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-
-
-def linearize(
-    predicates: Callable[[object], torch.Tensor],
-    dynamics: Callable[[object, torch.Tensor], object],
-    state: object,
-    action: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Predicate values at the predicted next state and their gradients with respect to the action.
-
-    Args:
-        predicates: state → (N, P) predicate values (torch, differentiable).
-        dynamics: (state, action) → predicted next state (the linear end-effector model of Eq. 15).
-        state: the current state (any structure `dynamics` accepts).
-        action: (N, A) the RL action.
-
-    Returns:
-        (N, P) values at ŝ and (N, P, A) ∂values/∂action. Environments are independent, so one
-        backward pass per predicate over the batch sum gives every environment's gradient.
-    """
-    a = action.detach().clone().requires_grad_(True)
-    with torch.enable_grad():
-        values = predicates(dynamics(state, a))
-        grads = []
-        for p in range(values.shape[1]):
-            (g,) = torch.autograd.grad(
-                values[:, p].sum(), a, retain_graph=p + 1 < values.shape[1], allow_unused=True
-            )
-            grads.append(torch.zeros_like(a) if g is None else g)
-    return values.detach(), torch.stack(grads, dim=1)

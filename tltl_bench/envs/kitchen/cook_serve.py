@@ -203,7 +203,7 @@ offscreen (headless: MuJoCo's EGL by default, or OSMesa with ``MUJOCO_GL=osmesa`
 Speed: robosuite's physics and controllers take most of a step. The PettingZoo front runs torch on one
 intra-op thread inside ``reset`` and ``step`` (one-row tensors gain nothing from threads, and on a busy
 machine an OpenMP region can stall for milliseconds), and the world answers the shield's linearisation
-with one batched evaluation (`predicates.jacobian`). ``benchmarks/bench_kitchen.py`` measures the
+with one batched evaluation (`linearize.linearize_plan`). ``benchmarks/bench_kitchen.py`` measures the
 ratio to bare robosuite and the cost of each part.
 
 Version history

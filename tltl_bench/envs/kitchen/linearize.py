@@ -1,8 +1,8 @@
 """The shield's linearisation of the kitchen's predicates: values at a predicted state and their Jacobian.
 
-`jacobian` gives a plan's values at a state `KitchenState.predict` made and their derivatives by the
+`linearize_plan` gives a plan's values at a state `KitchenState.predict` made and their derivatives by the
 action, exact where the families have derivatives (`PredicateFamily.grad`) and by central differences
-elsewhere; `joint_linearization` adds the derivatives by the other robots' actions in the columns that
+elsewhere; `linearize_joint` adds the derivatives by the other robots' actions in the columns that
 couple them (``Apart``). Both are lazy (`LazyValues`, `LazyJacobian`): the shield reads only its
 barriers' columns, and only the rows it poses a QP for.
 """
@@ -19,7 +19,7 @@ from tltl_bench.envs.kitchen.state import KitchenState, Prediction
 from tltl_bench.logic.ast import parse_key
 
 FD_STEP = 1e-3
-"""The central-difference step of `jacobian`: 1 mm of end-effector displacement, 0.001 of gripper."""
+"""The central-difference step of `linearize_plan`: 1 mm of end-effector displacement, 0.001 of gripper."""
 
 
 class _Lazy:
@@ -85,7 +85,7 @@ class LazyValues(_Lazy):
         return LazyValues(self.shape, self.dtype, compute)
 
 
-def jacobian(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
+def linearize_plan(plan: PredicatePlan, state: KitchenState, agent: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, P) predicate values at a predicted state and (N, P, A) their derivatives by the action.
 
     The state must come from `KitchenState.predict` (its `origin` says how). The Jacobian with respect
@@ -198,7 +198,7 @@ def coupled_columns(plan: PredicatePlan) -> torch.Tensor:
     return torch.tensor([i for i, f in enumerate(flags) if f], dtype=torch.long)
 
 
-def joint_linearization(
+def linearize_joint(
     world, agent: str, state: KitchenState, actions: Mapping[str, torch.Tensor], ahead: bool = False,
     joint: bool = True,
 ):  # fmt: skip
@@ -206,9 +206,9 @@ def joint_linearization(
     action, and by each other robot's action in the columns that couple them.
 
     The other robots are predicted first (their linear models, `world.dynamics`), then `agent`, so the
-    values and the own Jacobian are `jacobian`'s at that joint prediction. The cross Jacobians are
+    values and the own Jacobian are `linearize_plan`'s at that joint prediction. The cross Jacobians are
     taken by central differences in the other robot's z (its displacement, which what it holds
-    shares, and its gripper; see `jacobian`) and chained to its action; they are computed when read
+    shares, and its gripper; see `linearize_plan`) and chained to its action; they are computed when read
     (`LazyJacobian`: the shield reads the rows of the environments it corrects jointly, in the
     coupled columns). With `ahead`, every robot is predicted two steps on, its action and then a step
     of zero action (`Dynamics.ahead`: the shield's look-ahead). Without `joint`, the other robots are
@@ -228,7 +228,7 @@ def joint_linearization(
         slopes[b] = (base.origin.gain, base.origin.grip_slope.detach())
     predicted = base.predict(agent, actions[agent].detach(), *constants(agent))
     plan = world.plans[agent]
-    values, jac = jacobian(plan, predicted, agent)
+    values, jac = linearize_plan(plan, predicted, agent)
     n, p = predicted.num_envs, len(plan.keys)
     cross = {}
     for b in others:
@@ -252,4 +252,4 @@ def joint_linearization(
     return values, jac, cross
 
 
-__all__ = ["FD_STEP", "LazyJacobian", "LazyValues", "coupled_columns", "jacobian", "joint_linearization"]
+__all__ = ["FD_STEP", "LazyJacobian", "LazyValues", "coupled_columns", "linearize_joint", "linearize_plan"]

@@ -66,9 +66,9 @@ class PredicateFamily:
         fn: ``fn(library, state, agent, args_list) -> (N, len(args_list))``.
         grad: optional, ``grad(library, state, agent, args_list) -> (N, len(args_list), 4)``: the exact
             derivatives by z = (Δp, g'), the agent's end-effector displacement (which what it holds
-            shares) and its gripper (see `jacobian`); without it they are taken by central differences.
+            shares) and its gripper (see `linearize.linearize_plan`); without it they are taken by central differences.
         couples: the value reads the other robot's end effector, so it also depends on the other
-            robot's action (its Jacobian has columns for both; `joint_linearization`). The shield keeps
+            robot's action (its Jacobian has columns for both; `linearize_joint`). The shield keeps
             such a barrier with one QP over both robots' actions.
     """
 

@@ -39,7 +39,7 @@ from tltl_bench.envs.kitchen.layout import (
     Layout,
     load_grill,
 )
-from tltl_bench.envs.kitchen.linearize import coupled_columns, jacobian, joint_linearization
+from tltl_bench.envs.kitchen.linearize import coupled_columns, linearize_joint, linearize_plan
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable
 from tltl_bench.envs.kitchen.state import KitchenState, observation
 
@@ -407,10 +407,10 @@ class KitchenBackend(BatchedWorld):
     def linearize(
         self, agent: str, state: KitchenState, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """What `tltl_bench.rl.shield.linearize` computes for this world, without its per-predicate loop:
+        """What `tltl_bench.util.autograd.linearize_by_autograd` computes for this world, without its per-predicate loop:
         (N, P) values at the state predicted under `action` and (N, P, A) their action Jacobian, from one
-        batched evaluation (`linearize.jacobian`)."""
-        return jacobian(self.plans[agent], self.predict(agent, state, action.detach()), agent)
+        batched evaluation (`linearize.linearize_plan`)."""
+        return linearize_plan(self.plans[agent], self.predict(agent, state, action.detach()), agent)
 
     def coupled_columns(self, agent: str) -> dict[str, torch.Tensor]:
         """The predicate columns of `agent` that depend on another robot's action (``Apart``)."""
@@ -421,9 +421,9 @@ class KitchenBackend(BatchedWorld):
         self, agent: str, state: KitchenState, actions, ahead: bool = False, joint: bool = True
     ):
         """`linearize` at the state predicted under every robot's action, with the Jacobians by the
-        other robots' actions (`linearize.joint_linearization`: the shield's coupled barriers; with
+        other robots' actions (`linearize.linearize_joint`: the shield's coupled barriers; with
         `ahead`, two steps on, for its look-ahead)."""
-        return joint_linearization(self, agent, state, actions, ahead=ahead, joint=joint)
+        return linearize_joint(self, agent, state, actions, ahead=ahead, joint=joint)
 
     def release_guard(self, agent: str, state: KitchenState, action: torch.Tensor):
         """What letting go would do, for the shield (`BatchedWorld.release_guard`).

@@ -206,7 +206,7 @@ class Prediction:
     The predicted state depends on the action only through z = (Δp, g'), the agent's end-effector
     displacement (which attached objects share) and its new gripper state, with ∂Δp/∂a_v = diag(gain) and
     ∂g'/∂a_g = `grip_slope` (zero where the gripper is clamped at 0 or 1). See
-    `predicates.jacobian`.
+    `linearize.linearize_plan`.
     """
 
     agent: str
