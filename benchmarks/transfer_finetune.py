@@ -5,7 +5,7 @@ paper"): a `ppo-fspa-cbf-kb` checkpoint trained with an earlier kitchen configur
 `--frames` more under this release's training options (the checkpoint's key is rewritten to them, so the
 trainer resumes its weights, optimiser and curriculum), then its policy runs `--trials` trials of one
 robot, the scripted expert playing the other, in the chosen backend. `--eval-tighten` sets the margin
-the evaluated agents' automata read (the benchmark's kitchen uses `tasks.TIGHTEN`; 0 is the task's own
+the evaluated agents' automata read (the benchmark's kitchen uses ``tighten`` of ``tasks/benchmark.toml``; 0 is the task's own
 automaton); trials are scored on the task's predicates either way. `--orientation free` evaluates with
 the angular-velocity action passed to the robots (the benchmark's kitchen holds the grippers' orientation);
 `--frames 0` evaluates the checkpoint's weights as they are. Prints one table row.
@@ -24,7 +24,7 @@ import torch
 
 from tltl_bench.algos.config import load_method
 from tltl_bench.bench.evaluate import evaluate
-from tltl_bench.bench.tasks import TIGHTEN, get_task
+from tltl_bench.bench.tasks import get_task
 
 
 def main(argv: list[str]) -> int:
@@ -36,7 +36,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--agent", choices=("jaco", "baxter"), default="jaco")
     ap.add_argument("--trials", type=int, default=12)
     ap.add_argument("--seed", type=int, default=10_000, help="the first trial's seed")
-    ap.add_argument("--eval-tighten", type=float, default=TIGHTEN)
+    ap.add_argument("--eval-tighten", type=float, default=get_task("cook_serve").evals[0].options["tighten"])
     ap.add_argument("--orientation", choices=("hold", "free"), default="hold", help="in the evaluation")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)

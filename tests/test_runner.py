@@ -195,11 +195,38 @@ def test_a_larger_budget_goes_on_from_the_checkpoint_and_keeps_the_runs_history(
 
 def test_the_kitchen_trains_without_catch_up_and_is_evaluated_with_it():
     """Catch-up is for robosuite's drift: trained with it, a path-level policy let go at the task's edge."""
-    from tltl_bench.bench.tasks import CATCH_UP, get_task
+    from tltl_bench.bench.tasks import get_task
 
     task = get_task("cook_serve")
     assert task.options["catch_up"] == 0 and task.options["tighten"] > 0
-    assert task.evals and all(ev.options["catch_up"] == CATCH_UP > 0 for ev in task.evals)
+    assert task.evals and all(ev.options["catch_up"] > 0 for ev in task.evals)
+
+
+def test_a_tasks_file_that_does_not_fit_the_schema_is_refused_with_its_table_and_key(tmp_path):
+    from tltl_bench.bench.tasks import TASK_FILE, TASKS, load_tasks
+
+    assert load_tasks(TASK_FILE) == TASKS
+    bad = {
+        '[t]\nenv = "nav2d-v0"\nstpes = 10\n': r"\[t\]: unknown key 'stpes'; did you mean 'steps'\?",
+        "[t]\noptions = {}\n": r"\[t\]: missing 'env'",
+        '[t]\nenv = "nav2d-v0"\ntrials = 0\n': r"'trials' must be at least 1",
+        '[t]\nenv = "nav2d-v0"\n[[t.eval]]\nlabel = "a"\nbatch = "one"\n': r"#1: 'batch' must be int",
+        '[t]\nenv = "nav2d-v0"\n[[t.eval]]\nlabel = "a"\n[[t.eval]]\nlabel = "a"\n': "two evaluations",
+        '[t]\nenv = "nav2d-v0"\n[[t.eval]]\nlabel = "a"\npartner = "human"\n': "partner must be one of",
+        "[t\nenv = 1": "tasks file",
+    }
+    for i, (text, message) in enumerate(bad.items()):
+        path = tmp_path / f"bad{i}.toml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            load_tasks(path)
+    good = tmp_path / "good.toml"
+    good.write_text(
+        '[t]\nenv = "nav2d-v0"\nshared = { horizon = 50 }\n[[t.eval]]\nlabel = "a"\noptions = { horizon = 60 }\n'
+    )
+    task = load_tasks(good)["t"]
+    assert task.options == {"horizon": 50} and task.evals[0].options == {"horizon": 60}
+    assert task.evals[0].env_id == "nav2d-v0" and (task.trials, task.steps) == (30, 400)
 
 
 def test_a_change_to_the_results_or_the_docs_does_not_mark_the_code_dirty():

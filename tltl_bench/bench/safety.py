@@ -24,8 +24,8 @@ Scenarios (`SCENARIOS`), all with both robots moving at once and the shield on:
   run's evaluation on the backend (`run_options`).
 
 The scripted scenarios run the kitchen with `SCENARIO_OPTIONS`: the grippers keep their orientation, as
-in every environment of the benchmark's kitchen (`tltl_bench.bench.tasks.KITCHEN`), and so the shield
-has the margins measured for that rule (`tltl_bench.envs.kitchen.cook_serve.shield_margins`).
+in every environment of the benchmark's kitchen (its ``shared`` options in ``tasks/benchmark.toml``),
+and so the shield has the margins measured for that rule (`tltl_bench.envs.kitchen.cook_serve.shield_margins`).
 
 Results go to one JSON file (default ``results/safety.json``) keyed by scenario and backend, each entry
 stamped with the command, the commit and the fingerprint of the code that made it; `measure` with an

@@ -1,10 +1,18 @@
-"""Benchmark tasks: which environment a method trains in, and where and how it is evaluated."""
+"""Benchmark tasks: which environment a method trains in, and where and how it is evaluated.
+
+The tasks are data: ``tasks/benchmark.toml`` (`TASK_FILE`), read by `load_tasks` with a schema, so that a
+mistake names its table and key.
+"""
 
 from __future__ import annotations
 
+import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from tltl_bench.logic.errors import closest
+from tltl_bench.logic.spec import TASK_DIR
 
 
 @dataclass(frozen=True)
@@ -45,90 +53,75 @@ class BenchTask:
     steps: int = 400
 
 
-# Every method, in training and in every evaluation, observes the FSPA's goal features
-# (`tltl_bench.envs.core.SpecCore.goal`): a departure from the paper's observation (s, q), documented with
-# its effect in the README ("Departures from the paper").
-OBSERVATION = {"goal_features": True}
+TASK_FILE = TASK_DIR / "benchmark.toml"
+"""The benchmark's tasks (the file's comments give the reasons for each setting)."""
 
-TIGHTEN = 0.015
-"""In the kitchen each agent's automaton reads ``Reached``, ``On`` and ``Over`` tightened by 1.5 cm
-(``tighten``), in training and in every evaluation, and every trial is scored on the task's own
-predicates. The fingers close and open over several steps and a hand still moving drags what it grasps
-or lets go: a grasp or placement learnt to hold by a hair at the path level fails in the physics
-kitchen. The automaton's state is part of what the policy observes, so the tightened automaton is the
-policy's; the score is not (a departure from the paper, with its measured effect in the README).
+_TASK_KEYS = {"env": str, "shared": dict, "options": dict, "trials": int, "steps": int, "eval": list}
+_EVAL_KEYS = {"label": str, "env": str, "options": dict, "batch": int, "trials": int, "partner": str}
+_PARTNERS = ("expert",)
 
-The kitchen's grippers also keep their orientation (``hold_orientation``): no kitchen task needs a
-rotation (``ketchup_tilt`` is 0), and in robosuite a rotation command drags the grip site sideways, which
-the path level, where the policies learn, does not model."""
 
-CATCH_UP = 10
-"""In the kitchen an agent's tightened automaton takes an edge the world's own predicates have offered
-for 10 steps in a row (``catch_up``): in robosuite a grasp made while the hand still moves, or an object
-that drops a little off its mark when let go, holds the task's predicate but never the tightened one,
-and the tightened automaton would wait there for the rest of the episode (a departure from the paper,
-with its measured effect in the README).
+def _check(where: str, table: object, schema: Mapping[str, type], required: Sequence[str]) -> dict:
+    """`table` as a dict whose keys are in `schema` and whose values have its types; `where` names it
+    in the message of a mistake."""
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: expected a table, got {type(table).__name__}")
+    for key, value in table.items():
+        if key not in schema:
+            guess = closest(key, schema)
+            hint = f"; did you mean {guess!r}?" if guess else f"; known keys: {', '.join(schema)}"
+            raise ValueError(f"{where}: unknown key {key!r}{hint}")
+        kind = schema[key]
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ValueError(f"{where}: {key!r} must be {kind.__name__}, got {value!r}")
+        if kind is int and value < 1:
+            raise ValueError(f"{where}: {key!r} must be at least 1, got {value}")
+    missing = [k for k in required if k not in table]
+    if missing:
+        raise ValueError(f"{where}: missing {', '.join(repr(k) for k in missing)}")
+    return table
 
-In evaluation only: the kitchen trains with none (``catch_up = 0`` in the task's training options). At
-the path level the world does what the model says, so there catch-up fires only where a placement met
-the task's predicate but not the tightened one, and a policy trained with it learnt to let go at the
-task's edge (the ketchup bottle dropped 3.7 cm from the stand's centre, 3 mm inside `On`) and failed in
-robosuite, where a released object drifts on by about a centimetre."""
 
-KITCHEN = {"tighten": TIGHTEN, "catch_up": CATCH_UP, "hold_orientation": True, **OBSERVATION}
-"""What every kitchen environment of the benchmark has on, in training and in evaluation (catch-up in
-evaluation only: `CATCH_UP`)."""
+def load_tasks(path: str | Path = TASK_FILE) -> dict[str, BenchTask]:
+    """The tasks of a tasks file (see `TASK_FILE` for the format). A file that does not fit the schema
+    raises ValueError naming the file, the table and the key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"tasks file {path}: {err}") from None
+    tasks = {}
+    for name, table in data.items():
+        t = _check(f"tasks file {path}: [{name}]", table, _TASK_KEYS, ("env",))
+        shared = t.get("shared", {})
+        evals, labels = [], set()
+        for i, ev in enumerate(t.get("eval", [])):
+            e = _check(f"tasks file {path}: [[{name}.eval]] #{i + 1}", ev, _EVAL_KEYS, ("label",))
+            if e["label"] in labels:
+                raise ValueError(f"tasks file {path}: [{name}] has two evaluations labelled {e['label']!r}")
+            if e.get("partner", _PARTNERS[0]) not in _PARTNERS:
+                raise ValueError(
+                    f"tasks file {path}: [[{name}.eval]] {e['label']!r}: partner must be one of {_PARTNERS}"
+                )
+            labels.add(e["label"])
+            evals.append(
+                EvalSpec(
+                    e["label"],
+                    e.get("env", t["env"]),
+                    {**shared, **e.get("options", {})},
+                    batch=e.get("batch"),
+                    trials=e.get("trials"),
+                    partner=e.get("partner"),
+                )
+            )
+        options = {**shared, **t.get("options", {})}
+        trials, steps = t.get("trials", 30), t.get("steps", 400)
+        tasks[name] = BenchTask(name, t["env"], options, tuple(evals), trials=trials, steps=steps)
+    return tasks
 
-GAIN_NOISE = 0.25
-"""In training (not in evaluation), each path-kitchen episode draws each arm's end-effector gains, per
-axis, from ±25 % about the fitted model (``gain_noise``). robosuite's OSC moves an arm further per unit
-action along some axes and in some configurations than the fitted model does (Baxter carrying the plate, traced:
-28 % further along y than the earlier scalar model); a policy trained against one exact model stops where that model
-would have stopped, overshoots in robosuite and does not come back (a departure from the paper, with its
-measured effect in the README)."""
 
-TASKS: dict[str, BenchTask] = {
-    "nav2d": BenchTask(
-        "nav2d",
-        "nav2d-v0",
-        options=dict(OBSERVATION),
-        evals=(EvalSpec("default", "nav2d-v0", dict(OBSERVATION)),),
-    ),
-    # The kitchen. Methods train on the batched path-level kitchen, in episodes of 200 steps (the
-    # curriculum starts them in random stages of the task, so short episodes see many stages; the
-    # paper probes Jaco's stages over 200 steps), and are evaluated from the start of the task in both
-    # backends (the paper learns at the path level and executes on the robots).
-    #
-    # * 800 evaluation steps, not the paper's 400: the scripted expert itself needs 436-514 steps for
-    #   both tasks (64 randomised path episodes), so a 400-step cut would fail every method.
-    # * Each robot is evaluated with the other played by the scripted expert (partner="expert"):
-    #   Baxter can serve only once a hot dog is ready, and its score must not hang on Jaco's policy.
-    # * The robosuite evaluations run 10 trials per robot, not 30: a trial is up to 800 physics-kitchen
-    #   steps at 10-40 steps/s (20-80 s), and every run of a suite pays it.
-    # * The team evaluations ("path-team", "robosuite-team") run both learnt policies together, with no
-    #   scripted partner: Baxter serves only what Jaco cooks.
-    "cook_serve": BenchTask(
-        "cook_serve",
-        "cook_serve-v0",
-        options={"backend": "path", "horizon": 200, "gain_noise": GAIN_NOISE, **KITCHEN, "catch_up": 0},
-        evals=(
-            EvalSpec("path", "cook_serve-v0", {"backend": "path", **KITCHEN}, partner="expert"),
-            EvalSpec(
-                "robosuite",
-                "cook_serve-v0",
-                {"backend": "robosuite", **KITCHEN},
-                batch=1,
-                trials=10,
-                partner="expert",
-            ),
-            EvalSpec("path-team", "cook_serve-v0", {"backend": "path", **KITCHEN}),
-            EvalSpec(
-                "robosuite-team", "cook_serve-v0", {"backend": "robosuite", **KITCHEN}, batch=1, trials=10
-            ),
-        ),
-        steps=800,
-    ),
-}
+TASKS: dict[str, BenchTask] = load_tasks()
+"""The benchmark's tasks, from `TASK_FILE`."""
 
 
 def get_task(name: str) -> BenchTask:
