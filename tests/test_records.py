@@ -90,7 +90,7 @@ def test_a_file_added_to_the_package_leaves_a_commits_records_current_and_a_chan
     _touch(root / "tltl_bench" / "rl" / "product.py")
     (root / "tltl_bench" / "logic" / "kb.py").unlink()
     assert records.changed_since(sha, root=root) == ["tltl_bench/logic/kb.py", "tltl_bench/rl/product.py"]
-    _touch(root / "tltl_bench" / "cli.py")  # not numbers code
+    _touch(root / "tltl_bench" / "cli" / "runs.py")  # not numbers code
     assert records.changed_since(sha, root=root) == ["tltl_bench/logic/kb.py", "tltl_bench/rl/product.py"]
 
 

@@ -102,7 +102,10 @@ def commit() -> str | None:
 
 # -- the code behind a record's numbers ------------------------------------------------------------------
 NOT_NUMBERS = (
-    "tltl_bench/cli.py",
+    "tltl_bench/cli/__init__.py",
+    "tltl_bench/cli/runs.py",
+    "tltl_bench/cli/spec.py",
+    "tltl_bench/cli/usage.py",
     "tltl_bench/bench/runner.py",
     "tltl_bench/bench/ray_executor.py",
     "tltl_bench/bench/records.py",
