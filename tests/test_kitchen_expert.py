@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from tltl_bench.bench.expert_episodes import run_expert
-from tltl_bench.envs.core import BatchedWorld, SpecCore
+from tltl_bench.envs.base import BatchedWorld
+from tltl_bench.envs.core import SpecCore
 from tltl_bench.envs.kitchen.expert import BOX_INSET, KitchenExpert
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS, Layout
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable

@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tltl_bench.envs.core import BatchedWorld, SpecCore
+from tltl_bench.envs.base import BatchedWorld
+from tltl_bench.envs.core import SpecCore
 from tltl_bench.logic.spec import load_spec, task_path
 
 WALLS = ("west", "east", "south", "north")

@@ -8,7 +8,7 @@ each stage (every entry into a new joint FSPA state of the agents, and every `ev
 stays), each with the FSPA states of all agents at that moment. `SpecCore.reset` restores one that
 matches the requested state, so the world, every agent's automaton state and the observation agree.
 
-A world that supports banks implements two methods (see `tltl_bench.envs.core.BatchedWorld`):
+A world that supports banks implements two methods (see `tltl_bench.envs.base.BatchedWorld`):
 
 * ``snapshot() -> dict[str, Tensor]``: its full state, every entry with a leading N dimension;
 * ``restore(mask, rows: dict[str, Tensor])``: set the environments in `mask` (in order) to those rows.

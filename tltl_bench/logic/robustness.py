@@ -33,9 +33,8 @@ recognised through ``sys.modules``, so this layer costs nothing to users without
 from __future__ import annotations
 
 import functools
-import math
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from functools import singledispatch
 from typing import Any
 
@@ -43,9 +42,12 @@ import numpy as np
 
 from tltl_bench.logic import ast
 from tltl_bench.logic.errors import SpecError, closest
-
-RHO_MAX: float = 1e9
-"""Robustness of `true` (and −RHO_MAX of `false`, and of a strong next at the last step)."""
+from tltl_bench.logic.signals import (
+    RHO_MAX,
+    NumpyOps,
+    Ops,
+    TorchOps,
+)
 
 Trace = Mapping[str, Any]
 
@@ -137,7 +139,7 @@ class _Evaluator:
     instead of a running one, and U keeps one accumulator instead of a signal.
     """
 
-    def __init__(self, values: dict[str, Any], ops: _Ops, shape: tuple[int, ...]) -> None:
+    def __init__(self, values: dict[str, Any], ops: Ops, shape: tuple[int, ...]) -> None:
         self.values = values
         self.ops = ops
         self.shape = shape
@@ -290,216 +292,11 @@ def _(node: ast.Then, ev: _Evaluator) -> Any:
 
 
 # --------------------------------------------------------------------------------------------------
-# Array backends: the same few operations over numpy arrays and torch tensors, time on the last axis
-# --------------------------------------------------------------------------------------------------
-
-# Up to this many traces, U runs as one plain-float loop per trace: a numpy or torch call per step
-# costs about as much as a Python step on a dozen floats.
-_FLOAT_LOOP_MAX_BATCH = 8
-
-
-def _until_floats(phi: list[float], psi: list[float]) -> list[float]:
-    """The U recurrence on plain floats: for one trace, far faster than an array call per step."""
-    n = len(psi)
-    out = [0.0] * n
-    acc = out[-1] = psi[-1]
-    for t in range(n - 2, -1, -1):
-        p = phi[t]
-        if p < acc:
-            acc = p
-        q = psi[t]
-        if q > acc:
-            acc = q
-        out[t] = acc
-    return out
-
-
-def _until_rows(phi: Any, psi: Any, first: bool) -> list:
-    """`_until_floats` on each trace of a small batch, given as nested lists of shape (B, T)."""
-    rows = [_until_floats(p, q) for p, q in zip(phi, psi)]
-    return [row[0] for row in rows] if first else rows
-
-
-class _Ops:
-    """Interface of a backend; see `_NumpyOps` and `_TorchOps`."""
-
-    neg: Callable[[Any], Any]
-    maximum: Callable[[Any, Any], Any]
-    minimum: Callable[[Any, Any], Any]
-
-    def full(self, shape: tuple[int, ...], value: float) -> Any:
-        raise NotImplementedError
-
-    def next(self, x: Any) -> Any:
-        raise NotImplementedError
-
-    def suffix_max(self, x: Any) -> Any:
-        raise NotImplementedError
-
-    def suffix_min(self, x: Any) -> Any:
-        raise NotImplementedError
-
-    def max_last(self, x: Any) -> Any:
-        raise NotImplementedError
-
-    def min_last(self, x: Any) -> Any:
-        raise NotImplementedError
-
-    def until(self, phi: Any, psi: Any) -> Any:
-        raise NotImplementedError
-
-    def until_first(self, phi: Any, psi: Any) -> Any:
-        raise NotImplementedError
-
-    def own(self, x: Any, alias: bool) -> Any:
-        raise NotImplementedError
-
-
-class _NumpyOps(_Ops):
-    neg = staticmethod(np.negative)
-    maximum = staticmethod(np.maximum)
-    minimum = staticmethod(np.minimum)
-
-    def __init__(self, dtype: np.dtype) -> None:
-        self.dtype = dtype
-
-    def full(self, shape: tuple[int, ...], value: float) -> np.ndarray:
-        return np.full(shape, value, dtype=self.dtype)
-
-    def next(self, x: np.ndarray) -> np.ndarray:
-        out = np.empty_like(x)
-        out[..., :-1] = x[..., 1:]
-        out[..., -1] = -RHO_MAX
-        return out
-
-    def suffix_max(self, x: np.ndarray) -> np.ndarray:
-        # Accumulate into a reversed view of a fresh array: the result is contiguous, and later
-        # element-wise operations on negative-stride views run about twice as slow.
-        out = np.empty_like(x)
-        np.maximum.accumulate(x[..., ::-1], axis=-1, out=out[..., ::-1])
-        return out
-
-    def suffix_min(self, x: np.ndarray) -> np.ndarray:
-        out = np.empty_like(x)
-        np.minimum.accumulate(x[..., ::-1], axis=-1, out=out[..., ::-1])
-        return out
-
-    def max_last(self, x: np.ndarray) -> np.ndarray:
-        return x.max(axis=-1)
-
-    def min_last(self, x: np.ndarray) -> np.ndarray:
-        return x.min(axis=-1)
-
-    def until(self, phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
-        if psi.ndim == 1:
-            return np.array(_until_floats(phi.tolist(), psi.tolist()), dtype=self.dtype)
-        if _batch_size(psi) <= _FLOAT_LOOP_MAX_BATCH:
-            rows = _until_rows(_rows(phi).tolist(), _rows(psi).tolist(), first=False)
-            return np.array(rows, dtype=self.dtype).reshape(psi.shape)
-        # Step along the last axis in place. Strided columns beat transposing to time-first and back
-        # (measured: 4.7 ms against 12 ms for 1024 × 400).
-        out = np.empty_like(psi)
-        out[..., -1] = psi[..., -1]
-        for t in range(psi.shape[-1] - 2, -1, -1):
-            step = out[..., t]
-            np.minimum(phi[..., t], out[..., t + 1], out=step)
-            np.maximum(psi[..., t], step, out=step)
-        return out
-
-    def until_first(self, phi: np.ndarray, psi: np.ndarray) -> Any:
-        if psi.ndim == 1:
-            return self.dtype.type(_until_floats(phi.tolist(), psi.tolist())[0])
-        if _batch_size(psi) <= _FLOAT_LOOP_MAX_BATCH:
-            firsts = _until_rows(_rows(phi).tolist(), _rows(psi).tolist(), first=True)
-            return np.array(firsts, dtype=self.dtype).reshape(psi.shape[:-1])
-        acc = psi[..., -1].copy()
-        for t in range(psi.shape[-1] - 2, -1, -1):
-            np.minimum(phi[..., t], acc, out=acc)
-            np.maximum(psi[..., t], acc, out=acc)
-        return acc
-
-    def own(self, x: Any, alias: bool) -> Any:
-        if not isinstance(x, np.ndarray) or x.ndim == 0:
-            return x[()]  # a numpy scalar: the value at t = 0 of one trace
-        return x.copy() if alias else np.ascontiguousarray(x)
-
-
-class _TorchOps(_Ops):
-    def __init__(self, torch: Any, dtype: Any, device: Any) -> None:
-        self.torch = torch
-        self.dtype = dtype
-        self.device = device
-        self.neg = torch.neg
-        self.maximum = torch.maximum
-        self.minimum = torch.minimum
-
-    def full(self, shape: tuple[int, ...], value: float) -> Any:
-        return self.torch.full(shape, value, dtype=self.dtype, device=self.device)
-
-    def next(self, x: Any) -> Any:
-        pad = x.new_full((*x.shape[:-1], 1), -RHO_MAX)
-        return self.torch.cat([x[..., 1:], pad], dim=-1)
-
-    def suffix_max(self, x: Any) -> Any:
-        return self.torch.cummax(x.flip(-1), dim=-1).values.flip(-1)
-
-    def suffix_min(self, x: Any) -> Any:
-        return self.torch.cummin(x.flip(-1), dim=-1).values.flip(-1)
-
-    def max_last(self, x: Any) -> Any:
-        return x.amax(dim=-1)
-
-    def min_last(self, x: Any) -> Any:
-        return x.amin(dim=-1)
-
-    def _floats_ok(self, phi: Any, psi: Any) -> bool:
-        # Plain floats lose the autograd graph: only without gradients, and only for a few traces.
-        grad = phi.requires_grad or psi.requires_grad
-        return not grad and _batch_size(psi) <= _FLOAT_LOOP_MAX_BATCH
-
-    def until(self, phi: Any, psi: Any) -> Any:
-        torch = self.torch
-        if self._floats_ok(phi, psi):
-            rows = _until_rows(_rows(phi).tolist(), _rows(psi).tolist(), first=False)
-            return torch.tensor(rows, dtype=self.dtype, device=self.device).reshape(psi.shape)
-        # Collect the steps and stack them (no in-place writes), so that autograd sees a plain graph.
-        acc = psi[..., -1]
-        steps = [acc]
-        for t in range(psi.shape[-1] - 2, -1, -1):
-            acc = torch.maximum(psi[..., t], torch.minimum(phi[..., t], acc))
-            steps.append(acc)
-        steps.reverse()
-        return torch.stack(steps, dim=-1)
-
-    def until_first(self, phi: Any, psi: Any) -> Any:
-        torch = self.torch
-        if self._floats_ok(phi, psi):
-            firsts = _until_rows(_rows(phi).tolist(), _rows(psi).tolist(), first=True)
-            return torch.tensor(firsts, dtype=self.dtype, device=self.device).reshape(psi.shape[:-1])
-        acc = psi[..., -1]
-        for t in range(psi.shape[-1] - 2, -1, -1):
-            acc = torch.maximum(psi[..., t], torch.minimum(phi[..., t], acc))
-        return acc
-
-    def own(self, x: Any, alias: bool) -> Any:
-        return x.clone() if alias else x.contiguous()
-
-
-def _batch_size(x: Any) -> int:
-    return math.prod(x.shape[:-1])
-
-
-def _rows(x: Any) -> Any:
-    """The traces of a batch as rows of a 2-D array (a single trace is one row)."""
-    return x.reshape(-1, x.shape[-1])
-
-
-# --------------------------------------------------------------------------------------------------
 # Input checks
 # --------------------------------------------------------------------------------------------------
 
 
-def _prepare(formula: ast.Formula, trace: Trace) -> tuple[dict[str, Any], _Ops, tuple[int, ...]]:
+def _prepare(formula: ast.Formula, trace: Trace) -> tuple[dict[str, Any], Ops, tuple[int, ...]]:
     """Check the trace against the formula; return its values as arrays of one dtype, the backend, the shape."""
     if not hasattr(trace, "keys") or not hasattr(trace, "__getitem__"):
         raise SpecError(
@@ -567,7 +364,7 @@ def _length_of(value: Any) -> int:
     return int(shape[-1]) if len(shape) else 1
 
 
-def _as_numpy(raw: dict[str, Any]) -> tuple[dict[str, np.ndarray], _NumpyOps]:
+def _as_numpy(raw: dict[str, Any]) -> tuple[dict[str, np.ndarray], NumpyOps]:
     arrays = {}
     for k, v in raw.items():
         try:
@@ -579,10 +376,10 @@ def _as_numpy(raw: dict[str, Any]) -> tuple[dict[str, np.ndarray], _NumpyOps]:
     dtype = np.result_type(*arrays.values())
     if dtype.kind != "f":
         dtype = np.dtype(np.float64)
-    return {k: a.astype(dtype, copy=False) for k, a in arrays.items()}, _NumpyOps(dtype)
+    return {k: a.astype(dtype, copy=False) for k, a in arrays.items()}, NumpyOps(dtype)
 
 
-def _as_torch(torch: Any, raw: dict[str, Any]) -> tuple[dict[str, Any], _TorchOps]:
+def _as_torch(torch: Any, raw: dict[str, Any]) -> tuple[dict[str, Any], TorchOps]:
     tensors = [v for v in raw.values() if isinstance(v, torch.Tensor)]
     device = tensors[0].device
     floats = [t.dtype for t in tensors if t.dtype.is_floating_point]
@@ -599,7 +396,7 @@ def _as_torch(torch: Any, raw: dict[str, Any]) -> tuple[dict[str, Any], _TorchOp
             a = np.asarray(v)
             _check_kind(k, a.dtype.kind, str(a.dtype))
             values[k] = torch.as_tensor(a, dtype=dtype, device=device)
-    return values, _TorchOps(torch, dtype, device)
+    return values, TorchOps(torch, dtype, device)
 
 
 def _check_kind(key: str, kind: str, name: str) -> None:
@@ -612,8 +409,8 @@ def _check_kind(key: str, kind: str, name: str) -> None:
         raise SpecError(f"the values of `{key}` are not real numbers (dtype {name})")
 
 
-def _check_finite(values: dict[str, Any], ops: _Ops) -> None:
-    if isinstance(ops, _TorchOps):
+def _check_finite(values: dict[str, Any], ops: Ops) -> None:
+    if isinstance(ops, TorchOps):
         # A sum is finite iff every term is (NaN and ±inf propagate), unless finite terms overflow,
         # which only sends us to the exact search below. One reduction and one device sync for all
         # keys, against an element-wise isfinite per key that costs more than the evaluation itself.
@@ -621,7 +418,7 @@ def _check_finite(values: dict[str, Any], ops: _Ops) -> None:
         if bool(ops.torch.isfinite(total)):
             return
     for key, value in values.items():
-        if isinstance(ops, _TorchOps):
+        if isinstance(ops, TorchOps):
             bad = ~ops.torch.isfinite(value.detach())
             if not bool(bad.any()):
                 continue

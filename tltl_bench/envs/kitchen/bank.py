@@ -37,7 +37,8 @@ SOURCES = (
         "bank.py", "expert.py", "layout.py", "linearize.py", "path.py", "predicates.py", "rules.py", "scene.py",
         "state.py", "world.py", "cook_serve.py",
     )),
-    "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/core.py", "rl", "qp", "util",
+    "envs/kitchen/config", "envs/kitchen/assets", "envs/stages.py", "envs/base.py", "envs/core.py", "rl", "qp",
+    "util",
 )  # fmt: skip
 """Files and folders (relative to the package) whose content enters the cache key: the world, its
 physics and controllers, the expert, the recording, and the FSPA stepping and shield it runs under."""

@@ -26,7 +26,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from tltl_bench.envs.core import BatchedWorld
+from tltl_bench.envs.base import BatchedWorld
 from tltl_bench.envs.kitchen.layout import (
     ACTION_DIM,
     AGENTS,
