@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-TASKS = ROOT / "tasks"
+SPECS = ROOT / "tasks"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # `from strategies import ...`
 
 

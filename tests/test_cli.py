@@ -8,9 +8,9 @@ import pytest
 
 from tltl_bench.cli import main
 
-from conftest import TASKS, require_system
+from conftest import SPECS, require_system
 
-NAV = str(TASKS / "nav2d.tltl")
+NAV = str(SPECS / "nav2d.tltl")
 
 
 def run(capsys, *argv):
@@ -120,7 +120,7 @@ def test_usage_errors(capsys):
 
 
 def test_every_shipped_spec_checks_feasible(capsys):
-    specs = sorted(str(p) for p in TASKS.glob("*.tltl"))
+    specs = sorted(str(p) for p in SPECS.glob("*.tltl"))
     code, out, _ = run(capsys, "check", *specs)
     assert code == 0 and "nav2d" in out and "infeasible" not in out
 

@@ -27,7 +27,7 @@ from tltl_bench.logic.robustness import robustness
 from tltl_bench.logic.spec import load_spec
 
 import strategies
-from conftest import TASKS, require_system
+from conftest import SPECS, require_system
 
 NAV2D = "(F A | F B) & F C & (!C U (A | B)) & G !D"
 GRASPED = "F(Reached & Open) & F Closed & (!Closed U (Reached & Open))"
@@ -299,7 +299,7 @@ def test_chain_of_21_then_steps_is_linear_and_fast():
 
 
 def test_nav2d_spec_file_with_knowledge():
-    spec = load_spec(TASKS / "nav2d.tltl", require_task=True)
+    spec = load_spec(SPECS / "nav2d.tltl", require_task=True)
     fspa = build_fspa(spec.task, spec.knowledge)
     assert len(fspa.states) == 4
     (qf,) = fspa.accepting
@@ -374,7 +374,7 @@ def test_render_svg(tmp_path):
 
 
 def test_feasible_nav2d_has_a_shortest_witness():
-    spec = load_spec(TASKS / "nav2d.tltl", require_task=True)
+    spec = load_spec(SPECS / "nav2d.tltl", require_task=True)
     result = check_feasibility(spec.task, spec.knowledge)
     assert result.feasible and not result.conflict
     assert len(result.witness) == 2  # A (or B), then C: the fact forbids both at once

@@ -32,7 +32,7 @@ from tltl_bench.logic.spec import load_spec
 from tltl_bench.util.autograd import linearize_by_autograd
 from tltl_bench.util.lazy import whole
 
-from conftest import TASKS
+from conftest import SPECS
 
 HOMES = {"jaco": (-0.203, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
 NON_ACTIONABLE = {"Holding", "Cooked", "KetchupApplied", "HotDogReady", "CustomerPresent"}
@@ -145,7 +145,7 @@ SIZES = {"cook.tltl": ((23, 45), (24, 69)), "serve.tltl": ((8, 16), (8, 22))}
 
 @pytest.mark.parametrize("name", ["cook.tltl", "serve.tltl"])
 def test_specs_are_feasible_and_use_only_kitchen_predicates(name, library):
-    spec = load_spec(TASKS / name, require_task=True)
+    spec = load_spec(SPECS / name, require_task=True)
     assert check_feasibility(spec.task, spec.knowledge).feasible
     keys = spec.predicate_keys()
     library.plan(keys)  # every instance exists

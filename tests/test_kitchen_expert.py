@@ -21,7 +21,7 @@ from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.logic.spec import load_spec
 
-from conftest import TASKS
+from conftest import SPECS
 
 HOMES = {"jaco": (-0.203, -0.268, 1.007), "baxter": (0.010, 0.204, 0.985)}
 KNOB = (-0.175, -0.33, 0.826)
@@ -98,7 +98,7 @@ class StubWorld(BatchedWorld):
 
 @pytest.fixture(scope="module")
 def specs():
-    return {"jaco": load_spec(TASKS / "cook.tltl"), "baxter": load_spec(TASKS / "serve.tltl")}
+    return {"jaco": load_spec(SPECS / "cook.tltl"), "baxter": load_spec(SPECS / "serve.tltl")}
 
 
 def stub_core(specs, n: int = 1) -> SpecCore:

@@ -9,7 +9,7 @@ import pytest
 from tltl_bench.logic import Atom, SpecError, parse
 from tltl_bench.logic.spec import load_spec, loads_spec
 
-from conftest import TASKS
+from conftest import SPECS
 
 KITCHEN_KB = """\
 predicate Reached(obj) "the end effector is at obj"
@@ -27,7 +27,7 @@ def write(tmp_path, name, text):
 
 
 def test_nav2d_spec_loads():
-    spec = load_spec(TASKS / "nav2d.tltl", require_task=True)
+    spec = load_spec(SPECS / "nav2d.tltl", require_task=True)
     assert spec.name == "nav2d"
     assert spec.task == parse("(F In(A) | F In(B)) & F In(C) & (!In(C) U (In(A) | In(B))) & G !In(D)")
     assert spec.predicate_keys(with_knowledge=False) == ("In(A)", "In(B)", "In(C)", "In(D)")
