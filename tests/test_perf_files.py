@@ -38,6 +38,9 @@ def test_a_benchmark_record_says_how_it_was_made_and_how_much_it_spread(path):
     assert rec["machine"]["cores"] >= 1 and rec["machine"]["torch_threads"] >= 1
     for name, fig in rec["figures"].items():
         assert fig["min"] <= fig["median"] <= fig["max"], name
+        if fig["unit"] == "bool":  # a check, not a timing: one yes or no (compare_release's identity)
+            assert fig["repeats"] == len(fig["samples"]) == 1 and fig["samples"][0] in (0.0, 1.0), name
+            continue
         assert fig["repeats"] == len(fig["samples"]) >= (3 if fig["unit"] == "ratio" else 5), name
 
 
