@@ -7,11 +7,14 @@ given on demand by `SpecParallelEnv.explain`.
 Nothing the benchmark runs steps through this front: training, evaluation, the safety checks, the probes
 and the demonstrations run the batched core (`tests/test_clients.py` checks that a run never steps a
 front), so its code is not part of the fingerprint of a record's numbers (`tltl_bench.bench.records`).
+
+Where the core allows it (`tltl_bench.envs.fast.unsupported`: nav2d), a step is taken by `FastStep`, the
+core's step on NumPy arrays of the one environment, with the same numbers (`tests/test_fast_front.py`)
+and a fraction of the batched core's per-step overhead (`benchmarks/bench_fronts.py`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import ClassVar
 
@@ -21,25 +24,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from tltl_bench.envs.core import AgentStepInfo, SpecCore
-
-
-@contextlib.contextmanager
-def single_threaded():
-    """Run torch on one intra-op thread inside the block, then restore the caller's setting.
-
-    The front's tensors have one row: parallel kernels gain nothing, and on a busy machine an OpenMP
-    region can stall for a scheduler slice (a (1, 70, 12) ``min(dim=-1)`` took 12 ms on two threads and
-    11 µs on one). Switching costs about 30 µs a step.
-    """
-    n = torch.get_num_threads()
-    if n == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+from tltl_bench.envs.fast import FastInfo, FastStep, single_threaded, unsupported
 
 
 def info_dict(info: AgentStepInfo, i: int = 0) -> dict:
@@ -69,16 +54,34 @@ class SpecParallelEnv(ParallelEnv):
     `info[agent]` holds, from `reset` on: ``fspa_state``, ``cbf_values``, ``cbf_min``,
     ``shield_correction`` (‖ā‖), ``shield_intervened``, ``shield_fallback``, ``accepted`` and
     ``violation`` (`info_dict`). ``explain(agent)`` gives the last step's reward in words.
+
+    Args:
+        core: a `SpecCore` of one environment.
+        render_mode: None or ``"rgb_array"``.
+        name: the environment's name in `metadata`.
+        fast: step with `FastStep` (the same numbers at a fraction of the cost): None (the default)
+            where the core allows it (`tltl_bench.envs.fast.unsupported`), True always (ValueError
+            where it cannot), False never (every step through the batched core).
     """
 
     metadata: ClassVar[dict] = {"name": "spec_env", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(self, core: SpecCore, render_mode: str | None = None, name: str | None = None) -> None:
+    def __init__(
+        self,
+        core: SpecCore,
+        render_mode: str | None = None,
+        name: str | None = None,
+        fast: bool | None = None,
+    ) -> None:
         if core.num_envs != 1:
             raise ValueError("the PettingZoo front runs one environment; use the batched core for more")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        why = unsupported(core)
+        if fast and why is not None:
+            raise ValueError(f"fast=True: this environment's core needs the batched step ({why})")
         self.core = core
+        self._fast = FastStep(core) if why is None and fast is not False else None
         self.render_mode = render_mode
         if name:
             self.metadata = {**self.metadata, "name": name}
@@ -101,6 +104,11 @@ class SpecParallelEnv(ParallelEnv):
                 np.full(w.action_dim[a], w.action_high[a], dtype=np.float32),
                 dtype=np.float32,
             )
+
+    @property
+    def fast(self) -> bool:
+        """Whether steps are taken by `FastStep` (see the ``fast`` argument)."""
+        return self._fast is not None
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_spaces[agent]
@@ -138,15 +146,19 @@ class SpecParallelEnv(ParallelEnv):
         obs, infos = self.core.reset(seed=seed, initial_states=initial, strict=True)
         self.agents = list(self.possible_agents)
         self._last = dict(infos)
+        if self._fast is not None:
+            self._fast.load()
         return self._obs(obs), {a: info_dict(infos[a]) for a in self.agents}
 
     def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() after the episode ended: call reset()")
+        if self._fast is not None:  # torch only in its QPs, which it runs on one thread
+            return self._step_fast(actions)
         with single_threaded():
             return self._step(actions)
 
     def _step(self, actions: dict):
-        if not self.agents:
-            raise RuntimeError("step() after the episode ended: call reset()")
         full = {}
         for a in self.possible_agents:
             if a in actions and a in self.agents:
@@ -164,6 +176,28 @@ class SpecParallelEnv(ParallelEnv):
         self.agents = [a for a in live if not (te[a] or tr[a])]
         return o, r, te, tr, inf
 
+    def _step_fast(self, actions: dict):
+        fast, live = self._fast, list(self.agents)
+        full = {}
+        for a in self.possible_agents:
+            dim = self.core.world.action_dim[a]
+            if a in actions and a in self.agents:
+                full[a] = np.asarray(actions[a], dtype=np.float32).reshape(dim)
+            else:  # an agent that is done (or gave no action) stands still
+                full[a] = np.zeros(dim, dtype=np.float32)
+        obs, rew, term, trunc, infos = fast.step(full)
+        fast.store()  # the core (and a world a caller holds) as the step left it
+        o = {}
+        for a in live:
+            space = self._obs_spaces[a]
+            o[a] = np.minimum(np.maximum(obs[a], space.low, out=obs[a]), space.high, out=obs[a])
+        inf = {a: infos[a].info for a in live}
+        self._last = infos
+        te = {a: term[a] for a in live}
+        tr = {a: trunc[a] for a in live}
+        self.agents = [a for a in live if not (te[a] or tr[a])]
+        return o, {a: rew[a] for a in live}, te, tr, inf
+
     def explain(self, agent: str) -> str:
         """The agent's reward of the last `step` in words: the automaton's transition, the clause it
         follows and the literal whose robustness is the reward (``"q0 → q1 via clause `In(B) & ...`:
@@ -177,7 +211,10 @@ class SpecParallelEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; agents: {self.possible_agents}")
         if agent not in self._last:
             raise ValueError("nothing to explain before the first reset()")
-        return self.core.explain(agent, self._last[agent])
+        last = self._last[agent]
+        if isinstance(last, FastInfo):
+            return last.explain(self.core, agent)
+        return self.core.explain(agent, last)
 
     def render(self):
         if self.render_mode is None:

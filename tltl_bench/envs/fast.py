@@ -1,0 +1,492 @@
+"""The PettingZoo front's step at N = 1 without the batched core's per-step overhead.
+
+A step of the batched core (`SpecCore.step`) is a few hundred torch operations on tensors of one row:
+at N = 1 their dispatch, not their arithmetic, is the step's cost. `FastStep` takes the same step on
+NumPy arrays of one environment, with the core's own compiled loops (numba) for the automaton's edge and
+reward (`CompiledFSPA`'s tables), the shield's barrier test and the assembly of its QP (`CBFShield`'s
+tables), and the core's own QP solves (`tltl_bench.rl.joint`) in the steps where the shield corrects the
+action. The world's part is a `WorldModel`: the world's dynamics, predicates, their action Jacobian and
+its observation for one environment, in NumPy, with the batched world's arithmetic (float32, the same
+operations in the same order).
+
+The numbers are the core's: `tests/test_fast_front.py` steps both over seeded random episodes and
+compares every observation, reward, termination and info. Resets go through the core itself (they are
+one step in two hundred), after which the fast step reads the core's state (``load``); after each step
+it writes its state back (``store``), so that the core and its world stay as the step left them.
+
+A core is stepped this way when `unsupported` finds nothing it lacks: a world with a model
+(`MODELS`), and none of the core's options that the fast step does not carry out (goal features,
+tightened predicates, coupled or look-ahead barriers, the kitchen's release guard). Otherwise the front
+steps the batched core, as it always has.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+import numba
+import numpy as np
+import torch
+
+from tltl_bench.envs.core import SpecCore
+from tltl_bench.envs.nav2d import Nav2dWorld
+from tltl_bench.logic.robustness import RHO_MAX
+from tltl_bench.qp import solve_piqp
+from tltl_bench.rl import kernels
+from tltl_bench.rl.joint import _solve, recover
+from tltl_bench.rl.product import RewardInfo, _advance_range
+
+_F32 = np.float32
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run torch on one intra-op thread inside the block, then restore the caller's setting.
+
+    The front's tensors have one row: parallel kernels gain nothing, and on a busy machine an OpenMP
+    region can stall for a scheduler slice (a (1, 70, 12) ``min(dim=-1)`` took 12 ms on two threads and
+    11 µs on one). Switching costs about 30 µs a step.
+    """
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def norm(v: np.ndarray) -> np.ndarray:
+    """‖v‖ over the last axis of a float32 array as torch's `vector_norm` computes it on CPU: the squares
+    summed by fused multiply-adds, v₀² then each further vᵢ² added and rounded once (the same bits for up
+    to three components; beyond, torch sums in vector lanes and the two may differ in the last bit)."""
+    acc = v[..., 0] * v[..., 0]
+    for k in range(1, v.shape[-1]):
+        x = v[..., k].astype(np.float64)
+        acc = (acc.astype(np.float64) + x * x).astype(_F32)
+    return np.sqrt(acc)
+
+
+class WorldModel(Protocol):
+    """One environment of a batched world in NumPy, with the world's arithmetic.
+
+    ``load`` reads environment 0 of the world's state and ``store`` writes it back; between them the
+    model holds the state. Arrays are float32: ``predicates`` (P,) in the world's column order,
+    ``linearize`` the (P,) values at the state predicted under an action and their (P, A) Jacobian by it,
+    ``observe`` writes the world's (obs_dim,) features of an agent into the start of `out`."""
+
+    def load(self, world) -> None: ...
+
+    def store(self, world) -> None: ...
+
+    def step(self, actions: Mapping[str, np.ndarray]) -> None: ...
+
+    def predicates(self, agent: str) -> np.ndarray: ...
+
+    def linearize(self, agent: str, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def observe(self, agent: str, out: np.ndarray) -> None: ...
+
+
+class Nav2dModel:
+    """`Nav2dWorld` at N = 1 (`WorldModel`): a point robot, p' = p + step_size · a; predicates and
+    their Jacobian in one compiled pass (`_nav2d_values`)."""
+
+    def __init__(self, world: Nav2dWorld) -> None:
+        self.step_size = _F32(world.step_size)
+        self.centres = world.centres.numpy().astype(_F32)
+        self.radii = world.radii.numpy().astype(_F32)
+        self.half = _F32(world.layout.half_size)
+        self.pos = np.zeros(2, dtype=_F32)
+        p = len(self.radii) + 4
+        self._jac = np.empty((p, 2), dtype=_F32)
+        self._still = np.zeros(2, dtype=_F32)
+
+    def load(self, world: Nav2dWorld) -> None:
+        self.pos = world.pos[0].numpy().astype(_F32)
+
+    def store(self, world: Nav2dWorld) -> None:
+        world.pos = torch.from_numpy(self.pos[None])  # no copy: `step` makes a new array
+
+    def step(self, actions: Mapping[str, np.ndarray]) -> None:
+        self.pos = self.pos + self.step_size * actions["robot"]
+
+    def predicates(self, agent: str) -> np.ndarray:
+        values = np.empty(len(self.radii) + 4, dtype=_F32)
+        _nav2d_values(self.pos, self._still, self.step_size, self.centres, self.radii, self.half, values,
+                      self._jac, False)  # fmt: skip
+        return values
+
+    def linearize(self, agent: str, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        values = np.empty(len(self.radii) + 4, dtype=_F32)
+        jac = np.empty_like(self._jac)
+        _nav2d_values(
+            self.pos, action, self.step_size, self.centres, self.radii, self.half, values, jac, True
+        )
+        return values, jac
+
+    def observe(self, agent: str, out: np.ndarray) -> None:
+        out[:2] = self.pos
+        out[2 : 2 + self.centres.size] = (self.centres - self.pos).ravel()
+
+
+@numba.njit(cache=True, nogil=True)
+def _nav2d_values(pos, action, step, centres, radii, half, values, jac, predicted):
+    """`Nav2dWorld.predicates` at p (``predicted`` False) or, with `Nav2dWorld.linearize`'s Jacobian,
+    at p + step·a: In(r) = d_r − ‖p − c_r‖ (the norm as torch's, `norm`), then the four walls."""
+    x, y = pos[0], pos[1]
+    if predicted:
+        x, y = x + step * action[0], y + step * action[1]
+    r = len(radii)
+    for k in range(r):
+        dx, dy = x - centres[k, 0], y - centres[k, 1]
+        acc = np.float32(np.float64(dx * dx) + np.float64(dy) * np.float64(dy))
+        dist = np.sqrt(acc)
+        values[k] = radii[k] - dist
+        if predicted:
+            if dist > 0:
+                scale = max(dist, np.float32(1e-12))
+                jac[k, 0], jac[k, 1] = step * (-dx / scale), step * (-dy / scale)
+            else:
+                jac[k, 0], jac[k, 1] = np.float32(0), np.float32(0)
+    values[r], values[r + 1], values[r + 2], values[r + 3] = half + x, half - x, half + y, half - y
+    if predicted:
+        zero = np.float32(0)
+        jac[r, 0], jac[r, 1], jac[r + 1, 0], jac[r + 1, 1] = step, zero, -step, zero
+        jac[r + 2, 0], jac[r + 2, 1], jac[r + 3, 0], jac[r + 3, 1] = zero, step, zero, -step
+
+
+MODELS: dict[type, Callable[[object], WorldModel]] = {Nav2dWorld: Nav2dModel}
+"""World class → its `WorldModel`'s factory (of the world); `register_model` adds one."""
+
+
+def register_model(world_type: type, factory: Callable[[object], WorldModel]) -> None:
+    """Let the PettingZoo front step worlds of `world_type` with `FastStep` (`factory(world)` makes
+    the model)."""
+    MODELS[world_type] = factory
+
+
+def unsupported(core: SpecCore) -> str | None:
+    """Why `FastStep` cannot step `core` (None: it can)."""
+    if core.num_envs != 1:
+        return "the fast step runs one environment"
+    if type(core.world) not in MODELS:
+        return f"no N = 1 model of {type(core.world).__name__}"
+    if core.goal_features:
+        return "goal features"
+    if core.tighten or core.catch_up:
+        return "tightened predicates"
+    if core._coupled is not None or core._ahead:
+        return "coupled or look-ahead barriers"
+    if getattr(core.world, "release_guard", None) is not None:
+        return "a release guard"
+    if not all(rt.shield._static for rt in core.runtimes.values()):
+        return "a shield whose barriers depend on the values"
+    return None
+
+
+@dataclass
+class FastInfo:
+    """One agent's step as `FastStep` took it: the `info` of the PettingZoo front, and what
+    `SpecCore.explain` reads (the state before the step, the reward's explanation, the values at
+    s_{t+1})."""
+
+    info: dict
+    q_prev: int
+    reward_info: tuple[float, bool, int, int]
+    values_next: np.ndarray
+
+    def explain(self, core: SpecCore, agent: str) -> str:
+        reward, waiting, clause, literal = self.reward_info
+        info = RewardInfo(
+            reward=torch.tensor([reward]),
+            waiting=torch.tensor([waiting]),
+            clause=torch.tensor([clause]),
+            literal=torch.tensor([literal]),
+        )
+        values = torch.from_numpy(self.values_next[None])
+        return core.runtimes[agent].compiled.explain(self.q_prev, info, 0, values)
+
+
+class _Agent:
+    """One agent's tables for `FastStep`, as NumPy arrays (from its `AgentRuntime`)."""
+
+    def __init__(self, core: SpecCore, agent: str) -> None:
+        rt = core.runtimes[agent]
+        c, sh, w = rt.compiled, rt.shield, core.world
+        self.fspa_tables = c._kernel_tables
+        self.is_trap = c.is_trap.numpy()
+        self.accepting = c.accepting.numpy()
+        self.num_states = c.num_states
+        self.features = w.obs_dim[agent]
+        self.action_dim = w.action_dim[agent]
+        self.low = np.broadcast_to(np.asarray(w.action_low[agent], dtype=_F32), (self.action_dim,))
+        self.high = np.broadcast_to(np.asarray(w.action_high[agent], dtype=_F32), (self.action_dim,))
+        cfg = sh.config
+        self.shield = sh
+        self.long, self.flt = sh._tables()
+        self.width = sh._width
+        self.slots = sh._slots
+        self.used = sh._used.numpy()
+        self.delta = sh._delta.index_select(0, sh._used).numpy().astype(_F32)
+        self.keep = _F32(1.0 - cfg.alpha)
+        dims = np.arange(self.action_dim) if cfg.dims is None else np.asarray(cfg.dims, dtype=np.int64)
+        self.dims = dims
+        self.s_low = np.broadcast_to(np.asarray(cfg.action_low, dtype=_F32), (len(dims),))
+        self.s_high = np.broadcast_to(np.asarray(cfg.action_high, dtype=_F32), (len(dims),))
+        self.rho_max = float(np.asarray(RHO_MAX, dtype=_F32))
+        b, i64 = self.width, np.int64
+        # buffers of the compiled passes, reused every step
+        self.q_buf = np.zeros(1, dtype=i64)
+        self.adv = (
+            np.empty(1, i64), np.empty(1, i64), np.empty(1, _F32), np.empty(1, i64), np.empty(1, i64),
+            np.empty(1, i64), np.empty(1, _F32), np.empty(1, i64), np.empty(1, np.bool_),
+        )  # fmt: skip
+        self.h = np.empty((1, b), _F32)
+        self.rhs = np.empty((1, b), _F32)
+        self.need = np.empty(1, np.bool_)
+        self.zero = np.zeros(1, dtype=i64)
+        self.ok = sh._ok.numpy()
+        self.low_buf = np.empty(1, _F32)
+        self.ints = np.empty(6, i64)
+        self.floats = np.empty(3, _F32)
+
+    def after(self, q: int, values: np.ndarray, action: np.ndarray):
+        """`AgentRuntime.step` at one environment and the front's barrier report, in one compiled pass
+        (`_after_step`): (q_{t+1}, reward, violated, accepted, cbf_min, cbf_values, and the reward's
+        explanation (the Eq. 11 reward, waiting, clause, literal))."""
+        self.q_buf[0] = q
+        cbf = np.empty(self.slots, _F32)
+        ints, floats = self.ints, self.floats
+        _after_step(
+            values[None], self.q_buf, action, self.fspa_tables, self.rho_max, self.adv, self.long, self.flt,
+            self.width, self.is_trap, self.accepting, self.h, self.low_buf, cbf, ints, floats,
+        )  # fmt: skip
+        q_next, waiting, clause, literal, violated, accepted = ints.tolist()
+        reward, eq11, cbf_min = floats.tolist()
+        return (
+            q_next,
+            reward,
+            bool(violated),
+            bool(accepted),
+            cbf_min,
+            cbf,
+            (eq11, bool(waiting), clause, literal),
+        )
+
+
+@numba.njit(cache=True, nogil=True)
+def _after_step(values, q, action, tables, rho_max, adv, long, flt, b, is_trap, accepting, h, low, cbf, ints,
+                floats):  # fmt: skip
+    """One environment's `CompiledFSPA.advance` (`_advance_range`, then `CompiledFSPA._reward`), the
+    violation's penalty of `AgentRuntime.step`, the barriers of q_t at s_{t+1} (`kernels.barrier_values`)
+    and the front's report of them (`tltl_bench.envs.pettingzoo.info_dict`: the layout's posed values in
+    slot order, then +inf). Writes ints (q_next, waiting, clause, literal, violated, accepted) and floats
+    (reward, the Eq. 11 reward, cbf_min)."""
+    _advance_range(values, q, tables, rho_max, adv, 0, 1)
+    q_next, _edge, best, clause, literal, task_clause, task_best, task_literal, task_positive = adv
+    qt, qn = q[0], q_next[0]
+    waiting = best[0] == -np.inf
+    use = waiting and task_clause[0] >= 0 and (task_best[0] <= 0 or task_positive[0])
+    reward, c, j = best[0], clause[0], literal[0]
+    if use:
+        reward, c, j = task_best[0], task_clause[0], task_literal[0]
+    waiting = waiting and not use
+    if waiting:  # −‖a‖, summed as torch's `vector_norm` does (`norm`)
+        acc = action[0] * action[0]
+        for k in range(1, action.shape[0]):
+            acc = np.float32(np.float64(acc) + np.float64(action[k]) * np.float64(action[k]))
+        reward = -np.sqrt(acc)
+    eq11 = reward
+    kernels.barrier_values(q, long, flt, b, values, h, low)
+    violated = is_trap[qn] and not is_trap[qt]
+    if violated:
+        penalty = low[0] if np.isfinite(low[0]) else np.float32(-1.0)
+        reward = min(penalty, np.float32(0.0))
+    # the reported layout: slot long[q, 2b + k] holds barrier k (NaN where unused)
+    slots = cbf.shape[0]
+    layout = np.full(slots, np.nan, dtype=np.float32)
+    for k in range(b):
+        layout[long[qt, 2 * b + k]] = h[0, k] + flt[qt, 2 * b + k]
+    m = 0
+    for s in range(slots):
+        if not np.isnan(layout[s]):
+            cbf[m] = layout[s]
+            m += 1
+    for s in range(m, slots):
+        cbf[s] = np.inf
+    ints[0], ints[1], ints[2], ints[3] = qn, waiting, c, j
+    ints[4], ints[5] = violated, accepting[qn]
+    floats[0], floats[1], floats[2] = reward, eq11, low[0]
+
+
+class FastStep:
+    """`SpecCore.step` of a one-environment core (`unsupported` says which), on NumPy arrays.
+
+    ``load`` reads the core's state (after a reset); ``step`` takes a step from the agents' float32
+    actions and returns what the PettingZoo front returns, with a `FastInfo` per agent; ``store`` writes
+    the state back into the core."""
+
+    def __init__(self, core: SpecCore) -> None:
+        why = unsupported(core)
+        if why is not None:
+            raise ValueError(f"FastStep cannot step this core: {why}")
+        self.core = core
+        self.model = MODELS[type(core.world)](core.world)
+        self.agents = tuple(core.agents)
+        self._agents = {a: _Agent(core, a) for a in self.agents}
+        self.q = dict.fromkeys(self.agents, 0)
+        self.values = {}
+        self.t = 0
+
+    def load(self) -> None:
+        core = self.core
+        self.model.load(core.world)
+        for a in self.agents:
+            self.q[a] = int(core.q[a][0])
+            self.values[a] = core.values[a][0].numpy().astype(_F32)
+        self.t = int(core.t[0])
+
+    def store(self) -> None:
+        core = self.core
+        self.model.store(core.world)
+        for a in self.agents:
+            core.q[a] = torch.from_numpy(np.array([self.q[a]]))
+            core.values[a] = torch.from_numpy(self.values[a][None])  # a new array every step
+        core.t = torch.from_numpy(np.array([self.t]))
+
+    # -- the shield --------------------------------------------------------------------------------
+    def _pose(self, a: str, action: np.ndarray):
+        """The barrier test of the action (`CBFShield._pose_rows`, static layout): whether it needs the
+        QP, and what the QP is posed from."""
+        g = self._agents[a]
+        a_sub = action[g.dims]
+        lb, ub = g.s_low - a_sub, g.s_high - a_sub
+        vals_pred, jac = self.model.linearize(a, action)
+        g.q_buf[0] = self.q[a]
+        rhs = g.rhs
+        kernels.barrier_test(
+            g.q_buf, g.long, g.flt, g.width, self.values[a][None], vals_pred[g.used][None], lb[None], ub[None],
+            g.delta, g.keep, g.h, rhs, g.need, g.low_buf,
+        )  # fmt: skip
+        if not g.need[0]:
+            return False, None
+        return True, (jac, rhs.copy(), lb, ub, a_sub)
+
+    def _problem(self, a: str, posed):
+        """`CBFShield._rows` of the one row (`kernels.assemble`): G (1, K, D), h (1, K), the real rows
+        (1, K), lb, ub and the fallback hold (1, D)."""
+        g = self._agents[a]
+        jac, rhs, lb, ub, a_sub = posed
+        b, nd = g.width, len(g.dims)
+        out = (
+            np.empty((1, b, nd), _F32), np.empty((1, b), _F32), np.empty((1, b), np.bool_),
+            np.empty((1, nd), _F32), np.empty((1, nd), _F32), np.empty((1, nd), _F32),
+        )  # fmt: skip
+        kernels.assemble(
+            g.zero, g.q_buf, g.long, g.flt, g.ok, b, np.ascontiguousarray(jac[g.used][None]), g.dims, rhs,
+            lb[None], ub[None], a_sub[None], *out,
+        )  # fmt: skip
+        G, h, sel, lb_ix, ub_ix, hold = out
+        return G, h, lb_ix, ub_ix, sel, hold
+
+    def _shield(self, proposed: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float, bool]]:
+        """Each agent's corrected action, ‖ā‖ and whether its QP fell back (`correct_jointly` without
+        coupled barriers)."""
+        posed = {a: self._pose(a, proposed[a]) for a in self.agents}
+        todo = [a for a in self.agents if posed[a][0]]
+        out = {a: (proposed[a], 0.0, False) for a in self.agents}
+        if not todo:
+            return out
+        with single_threaded():
+            return self._solve(proposed, posed, todo, out)
+
+    def _solve(self, proposed, posed, todo, out):
+        """The QPs of the agents `todo`, solved as `correct_jointly` solves them (piqp on each below
+        ``piqp_below`` rows in all, else the batched solver); `out` with their corrected actions."""
+        below = min(self._agents[a].shield.config.piqp_below for a in self.agents)
+        problems = {}
+        for a in todo:
+            self._agents[a].q_buf[0] = self.q[a]
+            problems[a] = self._problem(a, posed[a][1])
+        t = torch.from_numpy
+        if len(todo) < below:  # `_solve_each`, on NumPy arrays
+            solved = {a: _piqp(*problems[a]) for a in todo}
+        else:
+            by_width: dict[int, list[str]] = {}
+            for a in todo:
+                by_width.setdefault(problems[a][0].shape[2], []).append(a)
+            solved = {}
+            for group in by_width.values():
+                x, ok = _solve([tuple(t(v) for v in problems[a]) for a in group], 0)
+                solved.update({a: (x[k].numpy(), bool(ok[k])) for k, a in enumerate(group)})
+        for a in todo:
+            g = self._agents[a]
+            x, ok = solved[a]
+            if not ok and g.shield.config.fallback == "recover":
+                x = recover(*(t(v) for v in problems[a]))[0].numpy()
+            correction = np.zeros(g.action_dim, dtype=_F32)
+            correction[g.dims] = x.astype(_F32)
+            out[a] = (proposed[a] + correction, float(norm(correction)), not ok)
+        return out
+
+    # -- the step ----------------------------------------------------------------------------------
+    def step(self, actions: Mapping[str, np.ndarray]):
+        """One step from every agent's (A,) float32 action: per agent the world features followed by
+        the one-hot FSPA state, the reward, terminated, truncated and a `FastInfo` (dicts by agent)."""
+        core, model = self.core, self.model
+        shielded = self._shield(actions) if core.shield_on else None
+        executed = {}
+        for a in self.agents:
+            g = self._agents[a]
+            act = actions[a] if shielded is None else shielded[a][0]
+            executed[a] = np.minimum(np.maximum(act, g.low), g.high)
+        model.step(executed)
+        self.t += 1
+        obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}
+        for a in self.agents:
+            g = self._agents[a]
+            values = model.predicates(a)
+            q = self.q[a]
+            q_next, reward, violated, accepted, cbf_min, cbf, explained = g.after(q, values, executed[a])
+            _, norm, fell = shielded[a] if shielded is not None else (None, 0.0, False)
+            info = {
+                "fspa_state": q_next,
+                "cbf_values": cbf,
+                "cbf_min": math.inf if math.isnan(cbf_min) else cbf_min,
+                "shield_correction": norm,
+                "shield_intervened": norm > 1e-7,
+                "shield_fallback": fell,
+                "accepted": accepted,
+                "violation": violated,
+            }
+            infos[a] = FastInfo(info, q, explained, values)
+            self.q[a], self.values[a] = q_next, values
+            rewards[a] = reward
+            terminated[a] = accepted or bool(g.is_trap[q_next])
+            truncated[a] = self.t >= core.horizon and not terminated[a]
+            o = np.zeros(g.features + g.num_states, dtype=_F32)
+            model.observe(a, o)
+            o[g.features + q_next] = 1
+            obs[a] = o
+        return obs, rewards, terminated, truncated, infos
+
+
+def _piqp(G, h, lb, ub, sel, hold, tol: float = 1e-6) -> tuple[np.ndarray, bool]:
+    """`tltl_bench.rl.joint._solve_each` of one problem (arrays with a leading 1): piqp's answer, or the
+    hold where piqp finds none or one that breaks the constraints by more than `tol`."""
+    rows = sel[0]
+    Gi, hi = G[0][rows].astype(np.float64), h[0][rows].astype(np.float64)
+    x = solve_piqp(Gi, hi, lb[0].astype(np.float64), ub[0].astype(np.float64))
+    if x is None:
+        return hold[0], False
+    viol = max(
+        float((Gi @ x - hi).max()) if rows.any() else 0.0, float((lb[0] - x).max()), float((x - ub[0]).max())
+    )
+    return (x.astype(_F32), True) if viol <= tol else (hold[0], False)
