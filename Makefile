@@ -32,8 +32,11 @@ system-deps:
 	  fi; \
 	else echo "system-deps: no apt-get or not root; install $(SYSTEM_PACKAGES) by hand if needed"; fi
 
+# The suite in TEST_WORKERS processes (pytest-xdist), a test file to a process so that each file's
+# module fixtures are built once; TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(VENV)/bin/tltl-bench bench

@@ -30,46 +30,75 @@ def _same(x, y, where: str) -> None:
         assert x == y or (x != x and y != y), (where, x, y)
 
 
-def _episodes(options: dict, episodes: int, seed: int, reset_options=None) -> dict:
-    fast = SpecParallelEnv(make("nav2d-v0", **options))
-    core = SpecParallelEnv(make("nav2d-v0", **options), fast=False)
+def _episodes(options: dict, episodes: int, seed: int, reset_options=None, spread: float = 1.0, cores=None):
+    """Step a fast front and a batched-core front side by side with the same actions, comparing
+    everything each returns; counts of what the steps did."""
+    fast, core = cores or (
+        SpecParallelEnv(make("nav2d-v0", **options)),
+        SpecParallelEnv(make("nav2d-v0", **options), fast=False),
+    )
     assert fast.fast and not core.fast
     rng = np.random.default_rng(seed)
-    counts = {"steps": 0, "intervened": 0, "violations": 0, "accepted": 0}
+    counts = dict.fromkeys(("steps", "intervened", "fallback", "violation", "accepted", "waiting"), 0)
     for ep in range(episodes):
         _same(fast.reset(seed=ep, options=reset_options), core.reset(seed=ep, options=reset_options), "reset")
         while core.agents:
-            # actions drawn towards the obstacle half of the time, so that the shield has work
-            act = rng.uniform(-1, 1, 2).astype(np.float32)
+            # half of the actions head for the middle of the arena (the obstacle), so that the shield works
+            act = rng.uniform(-spread, spread, 2).astype(np.float32)
             if rng.random() < 0.5:
-                act = np.clip(-core.core.world.pos[0].numpy() * 3, -1, 1).astype(np.float32)
+                act = np.clip(-core.core.world.pos[0].numpy() * 3, -spread, spread).astype(np.float32)
             step = {"robot": act}
             got, want = fast.step(step), core.step(step)
             _same(got, want, f"episode {ep} step {counts['steps']}")
             assert fast.agents == core.agents
-            assert fast.explain("robot") == core.explain("robot")
+            explained = core.explain("robot")
+            assert fast.explain("robot") == explained
             info = want[4]["robot"]
             counts["steps"] += 1
-            counts["intervened"] += info["shield_intervened"]
-            counts["violations"] += info["violation"]
-            counts["accepted"] += info["accepted"]
-        # the core under the fast front is up to date with its steps
+            counts["waiting"] += "reward −‖a‖" in explained and not info["accepted"]
+            for key in ("intervened", "fallback"):
+                counts[key] += info[f"shield_{key}"]
+            for key in ("violation", "accepted"):
+                counts[key] += info[key]
+        # the core under the fast front is as the core's own steps left it
         assert fast.core.world.pos.equal(core.core.world.pos)
         assert fast.core.q["robot"].equal(core.core.q["robot"])
         assert fast.core.values["robot"].equal(core.core.values["robot"])
         assert fast.core.t.equal(core.core.t)
-    assert np.array_equal(fast.render(), core.render()) if fast.render_mode else True
     return counts
 
 
 def test_shielded_steps_are_the_cores():
     counts = _episodes({"shield": True}, episodes=6, seed=0)
-    assert counts["intervened"] > 20 and counts["violations"] == 0
+    assert counts["intervened"] > 20 and counts["violation"] == 0
+
+
+@pytest.mark.parametrize(
+    "options, spread",
+    [
+        ({"shield_options": {"piqp_below": 0}}, 1.0),  # the batched solver, not piqp
+        ({"shield_options": {"literals": "all"}}, 1.0),
+        ({}, 3.0),  # actions out of their bounds: clipped, and the shield's bound conditions
+    ],
+    ids=["batched-solver", "all-literals", "out-of-bounds"],
+)
+def test_the_shields_options_are_the_cores(options, spread):
+    counts = _episodes({"horizon": 80, **options}, episodes=4, seed=4, spread=spread)
+    assert counts["intervened"] > 10
+
+
+@pytest.mark.parametrize("fallback", ["recover", "hold"])
+def test_infeasible_qps_fall_back_as_the_cores(fallback):
+    # barriers kept far from their predicates' zero with α = 1: many QPs cannot keep them
+    margins = {"*": 1e-3, "In(D)": 0.4, "Inside": 0.3}
+    options = {"alpha": 1.0, "horizon": 60, "shield_options": {"margin": margins, "fallback": fallback}}
+    counts = _episodes(options, episodes=3, seed=5)
+    assert counts["fallback"] > 0
 
 
 def test_unshielded_steps_are_the_cores_violations_included():
     counts = _episodes({"shield": False, "horizon": 60}, episodes=10, seed=1)
-    assert counts["violations"] > 0
+    assert counts["violation"] > 0
 
 
 def test_mid_task_starts_are_the_cores():
@@ -78,8 +107,40 @@ def test_mid_task_starts_are_the_cores():
     )
 
 
+def _waiting_core():
+    """nav2d with In(A) and In(B) the environment's (not actionable): the first state waits (−‖a‖)."""
+    from tltl_bench.envs.core import SpecCore
+    from tltl_bench.envs.nav2d import Nav2dWorld
+    from tltl_bench.logic.spec import load_spec, task_path
+
+    world = Nav2dWorld()
+    world.actionable = {"robot": {k: k not in ("In(A)", "In(B)") for k in world.predicate_keys["robot"]}}
+    return SpecCore(world, {"robot": load_spec(task_path("nav2d.tltl"), require_task=True)}, horizon=60)
+
+
+def test_the_waiting_reward_is_the_cores():
+    cores = SpecParallelEnv(_waiting_core()), SpecParallelEnv(_waiting_core(), fast=False)
+    counts = _episodes({}, episodes=3, seed=6, cores=cores)
+    assert counts["waiting"] > 10
+
+
+def test_a_state_set_between_steps_is_the_next_steps_start():
+    import torch
+
+    fast, core = SpecParallelEnv(make("nav2d-v0")), SpecParallelEnv(make("nav2d-v0"), fast=False)
+    act = {"robot": np.array([0.3, -0.2], dtype=np.float32)}
+    for env in (fast, core):
+        env.reset(seed=0)
+        env.step(act)
+        env.core.world.set_state(torch.tensor([[0.9, -0.9]]))
+    _same(fast.step(act), core.step(act), "after set_state")
+    for env in (fast, core):
+        env.core.reset(seed=7)  # the core's own reset, under the front
+    _same(fast.step(act), core.step(act), "after the core's reset")
+
+
 def test_the_shield_switched_mid_episode_and_render():
-    fast = SpecParallelEnv(make("nav2d-v0"), render_mode="rgb_array")
+    fast = SpecParallelEnv(make("nav2d-v0"), render_mode="rgb_array", fast=True)
     core = SpecParallelEnv(make("nav2d-v0"), render_mode="rgb_array", fast=False)
     fast.reset(seed=3), core.reset(seed=3)
     rng = np.random.default_rng(3)
@@ -92,19 +153,32 @@ def test_the_shield_switched_mid_episode_and_render():
 
 
 def test_where_the_fast_step_does_not_apply():
+    from tltl_bench.envs.core import SpecCore
+
     assert unsupported(make("nav2d-v0")) is None
     assert unsupported(make("nav2d-v0", goal_features=True)) == "goal features"
     assert unsupported(make("nav2d-v0", num_envs=2)) is not None
+    assert unsupported(make("nav2d-v0", shield_options={"clauses": "argmax"})) is not None
+    core = make("nav2d-v0")
+    core.__class__ = type("MyCore", (SpecCore,), {})
+    assert "not SpecCore" in unsupported(core)
     kitchen = make("cook_serve-v0", backend="path")
     assert unsupported(kitchen) is not None
     assert not SpecParallelEnv(kitchen).fast  # the front steps the batched core there, as before
     with pytest.raises(ValueError, match="fast=True"):
         SpecParallelEnv(kitchen, fast=True)
+    with pytest.raises(ValueError, match="fast must be"):
+        SpecParallelEnv(make("nav2d-v0"), fast="yes")
 
 
 def test_norm_sums_as_torch_does():
     import torch
 
-    x = torch.randn(5000, 3)
-    for k in (1, 2, 3):
-        assert np.array_equal(norm(x[:, :k].numpy()), torch.linalg.vector_norm(x[:, :k], dim=-1).numpy())
+    from tltl_bench.envs.fast import MAX_NORM_DIM
+
+    x = torch.randn(3000, MAX_NORM_DIM)
+    for k in range(1, MAX_NORM_DIM + 1):
+        for row in x[:, :k]:  # one row at a time, as the core's tensors at N = 1
+            assert np.array_equal(
+                norm(row[None].numpy()), torch.linalg.vector_norm(row[None], dim=-1).numpy()
+            )

@@ -12,11 +12,15 @@ operations in the same order).
 The numbers are the core's: `tests/test_fast_front.py` steps both over seeded random episodes and
 compares every observation, reward, termination and info. Resets go through the core itself (they are
 one step in two hundred), after which the fast step reads the core's state (``load``); after each step
-it writes its state back (``store``), so that the core and its world stay as the step left them.
+it writes its state back (``store``), so that the core and its world stay as the step left them, and a
+state set on the core between steps (its own reset, a world state set) is read again before the next.
+The core's ``shield_on`` and ``horizon`` are read every step; the shield's and the world's settings (α,
+the margins, the action bounds, the arena) when the fast step is made.
 
 A core is stepped this way when `unsupported` finds nothing it lacks: a world with a model
-(`MODELS`), and none of the core's options that the fast step does not carry out (goal features,
-tightened predicates, coupled or look-ahead barriers, the kitchen's release guard). Otherwise the front
+(`MODELS`), actions of at most `MAX_NORM_DIM` components, and none of the core's options that the fast
+step does not carry out (goal features, tightened predicates, coupled or look-ahead barriers, the
+kitchen's release guard, barriers chosen by the values). Otherwise the front
 steps the batched core, as it always has.
 """
 
@@ -41,6 +45,12 @@ from tltl_bench.rl.joint import _solve, recover
 from tltl_bench.rl.product import RewardInfo, _advance_range
 
 _F32 = np.float32
+_NO_CORRECTION = _F32(0.0)
+_INTERVENED = _F32(1e-7)
+"""‖ā‖ above this is an intervention (`CBFShield._finish`, a float32 comparison)."""
+MAX_NORM_DIM = 3
+"""`norm` sums as torch does up to this many components; a world whose actions have more is stepped by
+the batched core (`unsupported`)."""
 
 
 @contextlib.contextmanager
@@ -76,14 +86,18 @@ def norm(v: np.ndarray) -> np.ndarray:
 class WorldModel(Protocol):
     """One environment of a batched world in NumPy, with the world's arithmetic.
 
-    ``load`` reads environment 0 of the world's state and ``store`` writes it back; between them the
-    model holds the state. Arrays are float32: ``predicates`` (P,) in the world's column order,
-    ``linearize`` the (P,) values at the state predicted under an action and their (P, A) Jacobian by it,
-    ``observe`` writes the world's (obs_dim,) features of an agent into the start of `out`."""
+        ``load`` reads environment 0 of the world's state and ``store`` writes it back; between them the
+        model holds the state. ``state_of`` is the object that holds the world's state, compared by
+        identity with the one ``store`` left (a state set on the world since is read again). Arrays are float32: ``predicates`` (P,) in the world's column order,
+        ``linearize`` the (P,) values at the state predicted under the agent's action (the other agents held
+    still: the fast step has no coupled barriers) and their (P, A) Jacobian by it,
+        ``observe`` writes the world's (obs_dim,) features of an agent into the start of `out`."""
 
     def load(self, world) -> None: ...
 
     def store(self, world) -> None: ...
+
+    def state_of(self, world) -> object: ...
 
     def step(self, actions: Mapping[str, np.ndarray]) -> None: ...
 
@@ -113,6 +127,9 @@ class Nav2dModel:
 
     def store(self, world: Nav2dWorld) -> None:
         world.pos = torch.from_numpy(self.pos[None])  # no copy: `step` makes a new array
+
+    def state_of(self, world: Nav2dWorld) -> torch.Tensor:
+        return world.pos
 
     def step(self, actions: Mapping[str, np.ndarray]) -> None:
         self.pos = self.pos + self.step_size * actions["robot"]
@@ -174,8 +191,12 @@ def register_model(world_type: type, factory: Callable[[object], WorldModel]) ->
 
 def unsupported(core: SpecCore) -> str | None:
     """Why `FastStep` cannot step `core` (None: it can)."""
+    if type(core) is not SpecCore:
+        return f"{type(core).__name__} is not SpecCore itself"
     if core.num_envs != 1:
         return "the fast step runs one environment"
+    if max(core.world.action_dim.values()) > MAX_NORM_DIM:
+        return f"actions of more than {MAX_NORM_DIM} components (‖a‖ is summed in another order)"
     if type(core.world) not in MODELS:
         return f"no N = 1 model of {type(core.world).__name__}"
     if core.goal_features:
@@ -344,22 +365,36 @@ class FastStep:
         self.q = dict.fromkeys(self.agents, 0)
         self.values = {}
         self.t = 0
+        self._held: tuple = ()  # what `store` last put into the core (`_moved`)
 
     def load(self) -> None:
+        """Read the core's state (FSPA states, predicate values at s_t, the step count, the world's)."""
         core = self.core
         self.model.load(core.world)
         for a in self.agents:
             self.q[a] = int(core.q[a][0])
             self.values[a] = core.values[a][0].numpy().astype(_F32)
         self.t = int(core.t[0])
+        self.store()
 
     def store(self) -> None:
+        """Write the state back into the core, as the core's own step leaves it."""
         core = self.core
         self.model.store(core.world)
         for a in self.agents:
-            core.q[a] = torch.from_numpy(np.array([self.q[a]]))
+            core.q[a] = torch.from_numpy(np.array([self.q[a]], dtype=np.int64))
             core.values[a] = torch.from_numpy(self.values[a][None])  # a new array every step
-        core.t = torch.from_numpy(np.array([self.t]))
+        core.t = torch.from_numpy(np.array([self.t], dtype=np.int64))
+        self._held = self._holding()
+
+    def _holding(self) -> tuple:
+        core = self.core
+        return (self.model.state_of(core.world), core.t, *core.q.values(), *core.values.values())
+
+    def _moved(self) -> bool:
+        """Whether the core's state was set by someone else since `store` (a reset of the core itself,
+        a world state set): then the next step starts from it, as the core's would."""
+        return len(self._held) == 0 or any(x is not y for x, y in zip(self._holding(), self._held))
 
     # -- the shield --------------------------------------------------------------------------------
     def _pose(self, a: str, action: np.ndarray):
@@ -401,7 +436,7 @@ class FastStep:
         coupled barriers)."""
         posed = {a: self._pose(a, proposed[a]) for a in self.agents}
         todo = [a for a in self.agents if posed[a][0]]
-        out = {a: (proposed[a], 0.0, False) for a in self.agents}
+        out = {a: (proposed[a], _NO_CORRECTION, False) for a in self.agents}
         if not todo:
             return out
         with single_threaded():
@@ -433,13 +468,19 @@ class FastStep:
                 x = recover(*(t(v) for v in problems[a]))[0].numpy()
             correction = np.zeros(g.action_dim, dtype=_F32)
             correction[g.dims] = x.astype(_F32)
-            out[a] = (proposed[a] + correction, float(norm(correction)), not ok)
+            out[a] = (proposed[a] + correction, norm(correction), not ok)
         return out
 
     # -- the step ----------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, np.ndarray]):
         """One step from every agent's (A,) float32 action: per agent the world features followed by
         the one-hot FSPA state, the reward, terminated, truncated and a `FastInfo` (dicts by agent)."""
+        if self._moved():
+            self.load()
+        with np.errstate(all="ignore"):  # as torch: an inf or NaN action propagates without a warning
+            return self._step(actions)
+
+    def _step(self, actions: Mapping[str, np.ndarray]):
         core, model = self.core, self.model
         shielded = self._shield(actions) if core.shield_on else None
         executed = {}
@@ -455,13 +496,13 @@ class FastStep:
             values = model.predicates(a)
             q = self.q[a]
             q_next, reward, violated, accepted, cbf_min, cbf, explained = g.after(q, values, executed[a])
-            _, norm, fell = shielded[a] if shielded is not None else (None, 0.0, False)
+            _, size, fell = shielded[a] if shielded is not None else (None, _NO_CORRECTION, False)
             info = {
                 "fspa_state": q_next,
                 "cbf_values": cbf,
                 "cbf_min": math.inf if math.isnan(cbf_min) else cbf_min,
-                "shield_correction": norm,
-                "shield_intervened": norm > 1e-7,
+                "shield_correction": float(size),
+                "shield_intervened": bool(size > _INTERVENED),  # in float32, as the core's test
                 "shield_fallback": fell,
                 "accepted": accepted,
                 "violation": violated,
@@ -486,7 +527,12 @@ def _piqp(G, h, lb, ub, sel, hold, tol: float = 1e-6) -> tuple[np.ndarray, bool]
     x = solve_piqp(Gi, hi, lb[0].astype(np.float64), ub[0].astype(np.float64))
     if x is None:
         return hold[0], False
+    t = torch.from_numpy
     viol = max(
-        float((Gi @ x - hi).max()) if rows.any() else 0.0, float((lb[0] - x).max()), float((x - ub[0]).max())
+        float((t(Gi) @ t(x.copy()) - t(hi)).max())
+        if rows.any()
+        else 0.0,  # torch's matmul, as the core's test
+        float((lb[0] - x).max()),
+        float((x - ub[0]).max()),
     )
     return (x.astype(_F32), True) if viol <= tol else (hold[0], False)

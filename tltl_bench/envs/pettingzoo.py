@@ -77,6 +77,8 @@ class SpecParallelEnv(ParallelEnv):
             raise ValueError("the PettingZoo front runs one environment; use the batched core for more")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if fast not in (None, True, False):
+            raise ValueError(f"fast must be None, True or False, got {fast!r}")
         why = unsupported(core)
         if fast and why is not None:
             raise ValueError(f"fast=True: this environment's core needs the batched step ({why})")
