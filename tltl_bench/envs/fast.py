@@ -149,8 +149,15 @@ class Nav2dModel:
         return values, jac
 
     def observe(self, agent: str, out: np.ndarray) -> None:
-        out[:2] = self.pos
-        out[2 : 2 + self.centres.size] = (self.centres - self.pos).ravel()
+        _nav2d_observe(self.pos, self.centres, out)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nav2d_observe(pos, centres, out):
+    """`Nav2dWorld.observe`: the position, then the offset to each region's centre."""
+    out[0], out[1] = pos[0], pos[1]
+    for k in range(centres.shape[0]):
+        out[2 + 2 * k], out[3 + 2 * k] = centres[k, 0] - pos[0], centres[k, 1] - pos[1]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -366,6 +373,7 @@ class FastStep:
         self.values = {}
         self.t = 0
         self._held: tuple = ()  # what `store` last put into the core (`_moved`)
+        self._longs: dict[int, torch.Tensor] = {}
 
     def load(self) -> None:
         """Read the core's state (FSPA states, predicate values at s_t, the step count, the world's)."""
@@ -382,10 +390,18 @@ class FastStep:
         core = self.core
         self.model.store(core.world)
         for a in self.agents:
-            core.q[a] = torch.from_numpy(np.array([self.q[a]], dtype=np.int64))
+            core.q[a] = self._long(self.q[a])
             core.values[a] = torch.from_numpy(self.values[a][None])  # a new array every step
-        core.t = torch.from_numpy(np.array([self.t], dtype=np.int64))
+        core.t = self._long(self.t)
         self._held = self._holding()
+
+    def _long(self, v: int) -> torch.Tensor:
+        """A (1,) long tensor of `v`, one per value (the core replaces its state tensors, never writes
+        into them)."""
+        t = self._longs.get(v)
+        if t is None:
+            t = self._longs[v] = torch.tensor([v], dtype=torch.long)
+        return t
 
     def _holding(self) -> tuple:
         core = self.core
@@ -477,6 +493,8 @@ class FastStep:
         the one-hot FSPA state, the reward, terminated, truncated and a `FastInfo` (dicts by agent)."""
         if self._moved():
             self.load()
+        if all(np.isfinite(a).all() for a in actions.values()):
+            return self._step(actions)
         with np.errstate(all="ignore"):  # as torch: an inf or NaN action propagates without a warning
             return self._step(actions)
 
