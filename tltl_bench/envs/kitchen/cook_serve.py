@@ -125,9 +125,9 @@ with the gripper. Orientation is not predicted (the angular velocity is not shie
   number, a mapping by predicate name with ``"*"`` for the rest, or either per robot) and a method
   file's ``[env.shield_options]`` replace it.
 - **Letting go.** The model carries a held object with the hand; where it is let go, it falls. The
-  world predicts where it comes to rest (`PathKitchenWorld.release_guard`, the path level's rule:
-  straight down onto the highest surface under it; the robosuite world uses the same rule for its
-  physics, `KitchenWorld.release_guard`), and a gripper that would let go where the object at rest
+  world predicts where it comes to rest (`KitchenBackend.release_guard` in ``rules.py``, which both
+  worlds share: straight down onto the highest surface under it, the path level's rule, which the
+  robosuite world uses for its physics too), and a gripper that would let go where the object at rest
   breaks a barrier keeps hold instead (a Baxter that holds the red plate below its grasp point before
   the hot dog is ready, and drops it, would otherwise end with the grasp point at its hand:
   ``Reached(red)``).

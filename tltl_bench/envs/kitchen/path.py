@@ -32,7 +32,7 @@ Dynamics (per agent, dt = 0.05 s, the constants of ``config/dynamics.json``):
   orientation (the robosuite world holds it there with a feedback command; see `KitchenWorld`).
 * **Gripper**: ``g' = clip(g + 0.25·a[6], 0, 1)``.
 
-Rules, as in ``cook_serve.py``: a grasp attaches the nearest graspable object within 4.5 cm of the grip
+Rules, as in ``cook_serve.py`` (`rules.KitchenRules`, which the robosuite world shares): a grasp attaches the nearest graspable object within 4.5 cm of the grip
 site when g rises through ½ (Jaco: sausage, bottle neck; Baxter: the red plate's rim point), unless it
 is held by the other agent; one object in hand; a grasped red plate carries the bun and the sausage lying
 on it. Attached objects translate with the grip site (the model's rule) and turn with the gripper's
@@ -108,7 +108,7 @@ HOME_QUATS = {
 }
 """The grip sites' orientations (w, x, y, z) at the initial pose, measured in the robosuite kitchen."""
 
-_SAUSAGE, _BUN, _KETCHUP, _RED, _BLUE, _GREEN = range(len(OBJECTS))
+_BUN, _KETCHUP, _GREEN = (OBJECTS.index(name) for name in ("bun", "ketchup", "green"))
 
 SLIDE_LIFT = 0.005
 """A held object whose bottom is less than this (metres) above the counter's top does not slide on it:
