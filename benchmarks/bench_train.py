@@ -1,8 +1,9 @@
 """Training speed: env only, collection (env + policy) and full PPO training, in frames per second.
 
 Run: ``.venv/bin/python benchmarks/bench_train.py [--task cook_serve|nav2d|all] [--repeats R]
-[--rounds K] [--baseline DIR | --baseline-set KEY=VALUE ...] [--threads T] [--out FILE]``; prints a
-markdown table and writes ``results/perf/bench_train.json`` (`perf`).
+[--rounds K] [--baseline DIR | --baseline-set KEY=VALUE ... | --seeds S ... [--iterations I]]
+[--threads T] [--out FILE]``; prints a markdown table and writes ``results/perf/bench_train.json``
+(with ``--seeds``: ``bench_train_seeds.json``; `perf`).
 
 Each task is measured at its default configuration: the `ppo-fspa-cbf-kb` method file's budget, batch
 shape and networks for the task (``baselines/ppo-fspa-cbf-kb.toml`` of the checkout being timed) and the
@@ -16,6 +17,13 @@ runs for at least a second, each training repeat is one iteration of about a sec
   (the observation normalisation included), as the trainer collects it;
 * **full training**: the frames per second of whole training iterations of `train_ppo` (collection,
   GAE and the PPO update of every agent), the trainer's own ``fps``.
+
+``--seeds S [S ...]`` measures instead the speed-up of training S seeds together in one process
+(`tltl_bench.algos.ppo_seeds.train_ppo_seeds`, ``tltl-bench run --vectorize-seeds``) over the same S
+seeds trained one after another by `train_ppo` (as ``tltl-bench run`` trains them): each side trains
+``--iterations`` iterations a seed at the task's default configuration, setup included, in a fresh
+process per round after an untimed warm-up run; the two sides alternate, and each round's ratio of the
+sides' frames per second is one sample (written to ``results/perf/bench_train_seeds.json``).
 
 ``--baseline DIR`` measures another checkout (``git worktree add /tmp/prev <rev>``) with the same code
 in a subprocess, at *its* default configuration, the two in alternation (this, baseline, this, ...: one
@@ -99,6 +107,72 @@ def measure(task_name: str, repeats: int, threads: int, overrides: dict | None =
     }
 
 
+def measure_seeds(task_name: str, seeds: int, iterations: int, threads: int, together: bool) -> float:
+    """Frames per second of training `seeds` seeds `iterations` iterations each at the task's default
+    configuration: together (`train_ppo_seeds`) or one after another (`train_ppo`), setup included,
+    after one untimed warm-up iteration (compilation, caches)."""
+    import time
+
+    import torch
+
+    from tltl_bench.algos.config import load_method
+    from tltl_bench.algos.ppo import train_ppo
+    from tltl_bench.algos.ppo_seeds import train_ppo_seeds
+    from tltl_bench.bench.tasks import get_task
+
+    torch.set_num_threads(threads)
+    method = load_method("ppo-fspa-cbf-kb")
+    task = get_task(task_name)
+    config = method.config(task_name)
+    options = {**task.options, **method.env_options()}
+    config.frames = config.frames_per_batch
+    train_ppo(task.env_id, options, config, 100)  # warm-up
+    config.frames = config.frames_per_batch * iterations
+    start = time.perf_counter()
+    if together:
+        train_ppo_seeds(task.env_id, options, config, range(seeds))
+    else:
+        for seed in range(seeds):
+            train_ppo(task.env_id, options, config, seed)
+    return seeds * config.frames / (time.perf_counter() - start)
+
+
+def _seeds_in_process(task: str, seeds: int, iterations: int, threads: int, together: bool) -> float:
+    code = (
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
+        f"import bench_train; print('RESULT', bench_train.measure_seeds({task!r}, {seeds}, {iterations}, "
+        f"{threads}, {together}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=False)
+    for line in out.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return float(line[len("RESULT ") :])
+    raise RuntimeError(f"measuring {seeds} seeds of {task} failed:\n{out.stderr[-3000:]}")
+
+
+def main_seeds(tasks, counts: list[int], iterations: int, rounds: int, threads: int, out) -> None:
+    """The ``--seeds`` table: per task and seed count, both sides' frames/s and the paired speed-up."""
+    import perf
+
+    print(f"training frames/s of S seeds, {iterations} iterations a seed, median over {rounds} rounds "
+          f"(the two sides in alternation), {threads} torch threads\n")  # fmt: skip
+    print("| task | seeds | one after another | together | speed-up |\n|---|---:|---:|---:|---:|")
+    figures: dict[str, dict] = {}
+    for task in tasks:
+        for count in counts:
+            apart, together = [], []
+            for _ in range(rounds):
+                apart.append(_seeds_in_process(task, count, iterations, threads, False))
+                together.append(_seeds_in_process(task, count, iterations, threads, True))
+            ratio = perf.figure([t / a for t, a in zip(together, apart)], "ratio", quoted=True,
+                                config=f"{count} seeds, {iterations} iterations a seed")  # fmt: skip
+            figures[f"{task}/seeds{count}/speedup"] = ratio
+            print(f"| {task} | {count} | {statistics.median(apart):,.0f} | {statistics.median(together):,.0f} | "
+                  f"{ratio['median']:.2f}× (rounds {ratio['min']:.2f}–{ratio['max']:.2f}) |", flush=True)  # fmt: skip
+    path = perf.write("bench_train_seeds", figures, threads, out=out)
+    print(f"\nwrote {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
+
+
 def _run_checkout(root: Path, task: str, repeats: int, threads: int, overrides: dict | None = None) -> dict:
     """`measure` in a fresh process importing the checkout at `root`."""
     code = (
@@ -127,9 +201,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="the JSON record (default results/perf/bench_train.json)"
     )
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                        help="time S seeds trained together against one after another (3 5: both)")  # fmt: skip
+    parser.add_argument("--iterations", type=int, default=4, help="with --seeds: iterations a seed")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import perf
+
+    if args.seeds:
+        if args.baseline is not None or args.baseline_set:
+            parser.error("--seeds times two ways of training this checkout; leave out --baseline")
+        main_seeds(TASKS if args.task == "all" else (args.task,), args.seeds, args.iterations, args.rounds,
+                   args.threads, args.out)  # fmt: skip
+        return
 
     overrides = {}
     for item in args.baseline_set:

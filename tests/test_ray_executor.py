@@ -83,6 +83,56 @@ def test_a_run_whose_worker_is_killed_resumes_from_its_checkpoint(local_ray, tmp
     assert killed_at < 8 and record["evaluation"]
 
 
+def _threads_of_the_run(task, method, seed, runs, **options) -> dict:
+    import torch
+
+    return {"job": (task, method, seed), "threads": torch.get_num_threads(), "evaluation": []}
+
+
+def test_each_run_gets_the_resources_its_method_asks_for(local_ray, tmp_path):
+    import sys
+
+    from ray import cloudpickle
+
+    from tltl_bench.bench.ray_executor import run_on_ray
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this file
+    jobs = [(("nav2d", "a", 0), {}, {"num_cpus": 2, "num_gpus": 0}), (("nav2d", "b", 0), {}, {"num_cpus": 1})]
+    records = run_on_ray(jobs, tmp_path, run=_threads_of_the_run, show_progress=False)
+    assert [(r["job"][1], r["threads"]) for r in records] == [("a", 2), ("b", 1)]
+
+
+def test_a_methods_resources_are_read_and_checked(monkeypatch):
+    from tltl_bench.algos.config import MethodConfig
+
+    base = {
+        "name": "x",
+        "algorithm": "random",
+        "env": {"shield": False, "knowledge": False},
+        "random": {"frames": 0},
+    }
+    method = MethodConfig.from_dict({**base, "resources": {"num_cpus": 4, "num_gpus": 0.5}})
+    assert method.run_resources == {"num_cpus": 4, "num_gpus": 0.5}
+    assert "resources" not in method.to_dict()  # where a run ran is not what it computed
+    assert MethodConfig.from_dict(base).run_resources == {"num_cpus": 1, "num_gpus": 0}
+    for bad in ({"num_cpu": 2}, {"num_cpus": 0}, {"num_cpus": 1.5}, {"num_gpus": -1}, {"num_cpus": True}):
+        with pytest.raises(ValueError, match=r"\[resources\] takes num_cpus"):
+            MethodConfig.from_dict({**base, "resources": bad})
+    # the runner gives a Ray run its method's resources, and --cpus-per-run overrides the CPUs
+    seen = []
+    monkeypatch.setattr("tltl_bench.bench.ray_executor.run_on_ray",
+                        lambda work, runs, **kw: seen.extend(w[2] for w in work) or [])  # fmt: skip
+    asking = MethodConfig.from_dict({"name": "ppo-fspa", "algorithm": "random", "random": {"frames": 0},
+                                     "env": {"shield": False, "knowledge": False}, "resources": {"num_cpus": 2}})  # fmt: skip
+    monkeypatch.setattr("tltl_bench.algos.config.load_method", lambda name, directory=None: asking)
+    run_suite(
+        Suite("one", "", ("nav2d",), ("ppo-fspa",), (0,)), "unused", show_progress=False, executor="ray"
+    )
+    run_suite(Suite("one", "", ("nav2d",), ("ppo-fspa",), (0,)), "unused", show_progress=False, executor="ray",
+              cpus_per_run=3)  # fmt: skip
+    assert seen == [{"num_cpus": 2, "num_gpus": 0}, {"num_cpus": 3, "num_gpus": 0}]
+
+
 def _task_workers() -> list[int]:
     """The pids of the Ray workers running a run (`ray_executor._run_task`) now."""
     pids = []

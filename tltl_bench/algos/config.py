@@ -81,6 +81,10 @@ class MethodConfig:
         probe: ``[probe]``: probe the policy FSPA state by FSPA state every ``every`` training
             iterations and at the end, with ``trials`` trials per state (`tltl_bench.bench.probe`;
             PPO only; a measurement, not a hyperparameter).
+        resources: ``[resources]``: what one run of the method asks of a machine, ``num_cpus`` (an
+            integer >= 1, default 1: its torch threads and evaluation workers) and ``num_gpus`` (a number
+            >= 0, default 0), for the Ray executor (`tltl_bench.bench.ray_executor`). Where a run runs,
+            not what it computes: not part of a run's record (`to_dict`).
     """
 
     name: str
@@ -94,9 +98,13 @@ class MethodConfig:
 
     probe: Mapping[str, int] = field(default_factory=dict)
     shield_options: Mapping[str, object] = field(default_factory=dict)
+    resources: Mapping[str, float] = field(default_factory=dict)
 
-    KEYS: ClassVar[frozenset[str]] = frozenset({"name", "algorithm", "description", "tasks", "env", "probe"})
+    KEYS: ClassVar[frozenset[str]] = frozenset(
+        {"name", "algorithm", "description", "tasks", "env", "probe", "resources"}
+    )
     PROBE_KEYS: ClassVar[dict[str, int]] = {"every": 0, "trials": 30}
+    RESOURCE_KEYS: ClassVar[dict[str, float]] = {"num_cpus": 1, "num_gpus": 0}
 
     def __post_init__(self) -> None:
         where = f"method {self.name!r}" + (f" ({self.path})" if self.path else "")
@@ -135,6 +143,14 @@ class MethodConfig:
             )
         if self.probe and self.algorithm != "ppo":
             raise ValueError(f"{where}: [probe] works with algorithm 'ppo' only")
+        bad = sorted(set(self.resources) - set(self.RESOURCE_KEYS))
+        cpus, gpus = self.resources.get("num_cpus", 1), self.resources.get("num_gpus", 0)
+        if (bad or isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1
+                or isinstance(gpus, bool) or not isinstance(gpus, (int, float)) or gpus < 0):  # fmt: skip
+            raise ValueError(
+                f"{where}: [resources] takes num_cpus (an integer >= 1) and num_gpus (a number >= 0), "
+                f"got {dict(self.resources)}"
+            )
         if not self.tasks or not all(isinstance(t, str) for t in self.tasks):
             raise ValueError(f"{where}: tasks must be a non-empty list of env-id patterns")
         known = {f.name for f in fields(ALGORITHMS[self.algorithm])}
@@ -195,6 +211,7 @@ class MethodConfig:
             path=path,
             probe={**cls.PROBE_KEYS, **dict(data["probe"])} if "probe" in data else {},
             shield_options=dict(shield_options),
+            resources=dict(data.get("resources", {})),
         )
 
     def env_options(self, base: Mapping[str, object] | None = None) -> dict[str, object]:
@@ -242,9 +259,15 @@ class MethodConfig:
         name = task if isinstance(task, str) or task is None else getattr(task, "name", None)
         return Trainer(self.algorithm, self.config(name, **overrides))
 
+    @property
+    def run_resources(self) -> dict[str, float]:
+        """``[resources]`` with its defaults: ``{"num_cpus": ..., "num_gpus": ...}``."""
+        return {**self.RESOURCE_KEYS, **self.resources}
+
     def to_dict(self) -> dict:
         """The method as plain data, for run records."""
         out = asdict(self)
+        del out["resources"]  # where the run ran, not what it computed: the same run on any machine
         out["path"] = _portable(self.path) if self.path else None
         out["tasks"] = list(self.tasks)
         out["hyperparameters"] = _plain(asdict(self.config()))

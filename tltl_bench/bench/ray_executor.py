@@ -60,13 +60,13 @@ def _why(err: BaseException) -> str:
     return f"{type(cause).__name__}: {text[-1] if text else ''}".strip()
 
 
-def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os.PathLike, *,
-               run: Callable[..., dict], address: str | None = None, max_parallel: int | None = None, cpus_per_run: int = 1,
+def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict, dict]], runs: str | os.PathLike, *,
+               run: Callable[..., dict], address: str | None = None, max_parallel: int | None = None,
                show_progress: bool = True, max_retries: int = MAX_RETRIES) -> list[dict]:  # fmt: skip
-    """Run `jobs` ((task, method, seed) and `run`'s keyword arguments for it: `run` is the runner's
-    `tltl_bench.bench.runner.run_one`, given rather than imported so that the runner and this module
-    import one way) as Ray tasks of
-    `cpus_per_run` CPUs each, at most `max_parallel` at once. Returns the records in the order of
+    """Run `jobs` ((task, method, seed), `run`'s keyword arguments for it, and the Ray resources of its
+    task, ``{"num_cpus": K, "num_gpus": G}``: `run` is the runner's `tltl_bench.bench.runner.run_one`,
+    given rather than imported so that the runner and this module import one way) as Ray tasks, each
+    with ``num_cpus`` torch threads, at most `max_parallel` at once. Returns the records in the order of
     `jobs`, or raises `SuiteFailed` (with the records that finished) once every run has ended."""
     from tqdm import tqdm
 
@@ -76,7 +76,7 @@ def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os
     if started:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        remote = ray.remote(num_cpus=cpus_per_run, max_retries=max_retries)(_run_task)
+        remote = ray.remote(max_retries=max_retries)(_run_task)
         pending, running = list(jobs), {}
         records: dict[tuple[str, str, int], dict] = {}
         failures: list[tuple[tuple[str, str, int], str]] = []
@@ -85,8 +85,10 @@ def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os
                    dynamic_ncols=True)  # fmt: skip
         while pending or running:
             while pending and len(running) < limit:
-                job, options = pending.pop(0)
-                running[remote.remote(run, job, runs, options, cpus_per_run)] = job
+                job, options, resources = pending.pop(0)
+                cpus = int(resources.get("num_cpus", 1))
+                task = remote.options(num_cpus=cpus, num_gpus=resources.get("num_gpus", 0))
+                running[task.remote(run, job, runs, options, cpus)] = job
             bar.set_postfix_str(f"{len(running)} running, {len(pending)} queued, {len(failures)} failed")
             done, _ = ray.wait(list(running), num_returns=1)
             for ref in done:
@@ -107,7 +109,7 @@ def run_on_ray(jobs: Sequence[tuple[tuple[str, str, int], dict]], runs: str | os
     finally:
         if started:
             ray.shutdown()
-    finished = [records[j] for j, _ in jobs if j in records]
+    finished = [records[j] for j, _, _ in jobs if j in records]
     if failures:
         raise SuiteFailed(failures, finished)
     return finished

@@ -15,6 +15,7 @@ or, with ``keep_stale``, kept as it is (the leaderboard marks it).
 
 from __future__ import annotations
 
+import functools
 import inspect
 import json
 import shlex
@@ -122,6 +123,110 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
     that simulate one world at a time (`evaluate`'s ``workers``). `again` makes a finished run's
     evaluations (those of `evals`, or all) again from its checkpoint with the code as it is now, as after
     a change to the evaluation's code rather than its options; each entry names the commit that made it."""
+    run = _prepare(task_name, method_name, seed, runs, frames=frames, command=command, progress=progress,
+                   evals=evals, eval_workers=eval_workers, again=again, keep_stale=keep_stale, notice=notice)  # fmt: skip
+    if isinstance(run, dict):
+        return run
+    return run.finish(run.trainer.train(run.task.env_id, run.train_options, seed, **run.train_kwargs()))
+
+
+def run_seeds(task_name: str, method_name: str, seeds: Iterable[int], runs: str | Path, *,
+              frames: int | None = None, command: str = "", progress: Callable[[int, dict], None] | None = None,
+              evals: Iterable[str] | None = None, eval_workers: int = 1, again: bool = False,
+              keep_stale: bool = False, notice: Callable[[str], None] | None = None) -> list[dict]:  # fmt: skip
+    """`run_one` for several seeds of one (task, method), the seeds that still train trained together
+    in this process (`tltl_bench.algos.ppo_seeds.train_ppo_seeds`: the networks' passes batched over the
+    seeds, each seed's numbers those of its separate run); then each seed's evaluations, one after
+    another. Each seed keeps its own record and checkpoint, and each record names the seeds it was
+    trained with (``vectorized_with``). `progress` hears (seed, curve point). A method that does not
+    train with PPO alone (BC, GAIL, the random policy) runs its seeds one after another."""
+    seeds = list(dict.fromkeys(int(s) for s in seeds))
+    out: dict[int, dict] = {}
+    pending: list[_Run] = []
+    for seed in seeds:
+        run = _prepare(task_name, method_name, seed, runs, frames=frames, command=command,
+                       progress=None if progress is None else functools.partial(progress, seed), evals=evals,
+                       eval_workers=eval_workers, again=again, keep_stale=keep_stale, notice=notice)  # fmt: skip
+        if isinstance(run, dict):
+            out[seed] = run
+        else:
+            pending.append(run)
+    if len(pending) > 1 and pending[0].trainer.algorithm == "ppo":
+        from tltl_bench.algos.ppo_seeds import train_ppo_seeds
+
+        first = pending[0]
+        together = [r.seed for r in pending]
+        for r in pending:
+            r.record["vectorized_with"] = together
+        results = train_ppo_seeds(
+            first.task.env_id, first.train_options, first.trainer.config, together,
+            checkpoint_paths={r.seed: r.run_dir / "checkpoint.pt" for r in pending},
+            on_iteration={r.seed: r.on_iteration for r in pending},
+            on_policy={r.seed: r.hooks["on_policy"] for r in pending if "on_policy" in r.hooks},
+        )  # fmt: skip
+        for r in pending:
+            out[r.seed] = r.finish(results[r.seed])
+    else:
+        for r in pending:
+            out[r.seed] = r.finish(
+                r.trainer.train(r.task.env_id, r.train_options, r.seed, **r.train_kwargs())
+            )
+    return [out[s] for s in seeds]
+
+
+@dataclass
+class _Run:
+    """A run that trains (`_prepare`): its record, and what training and `finish` need."""
+
+    task: object
+    method: object
+    seed: int
+    run_dir: Path
+    rec_path: Path
+    record: dict
+    trainer: object
+    train_options: dict
+    specs: tuple
+    eval_workers: int
+    t0: float
+    progress: Callable[[dict], None] | None
+    hooks: dict = field(default_factory=dict)
+    takes_hooks: bool = True
+
+    def on_iteration(self, metrics: dict) -> None:
+        point = _curve_point(metrics)
+        # After a resume, points past the checkpoint were recorded by the killed run: replace them.
+        self.record["curves"] = [c for c in self.record["curves"] if c["frames"] < point["frames"]] + [point]
+        self.record["train_seconds"] = time.perf_counter() - self.t0
+        write_json_atomic(self.rec_path, self.record)
+        if self.progress:
+            self.progress(point)
+
+    def train_kwargs(self) -> dict:
+        return {"checkpoint_path": str(self.run_dir / "checkpoint.pt"), "on_iteration": self.on_iteration,
+                **(self.hooks if self.takes_hooks else {})}  # fmt: skip
+
+    def finish(self, result) -> dict:
+        """The owed probe, the evaluations, and the finished record."""
+        record = self.record
+        if self.hooks and not any(p["frames"] >= result.frames for p in record.get("probes", [])):
+            # a run resumed after its last checkpoint returns at once: the probe at the end is still owed
+            self.hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
+                                     "wall_time": result.wall_time}, result.act)  # fmt: skip
+        record["train_seconds"] = time.perf_counter() - self.t0
+        _evaluations(result.act, self.specs, self.task, self.method, self.seed, record, self.rec_path,
+                     self.eval_workers)  # fmt: skip
+        record["status"] = "done"
+        record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        write_json_atomic(self.rec_path, record)
+        return record
+
+
+def _prepare(task_name: str, method_name: str, seed: int, runs: str | Path, *, frames: int | None, command: str,
+             progress: Callable[[dict], None] | None, evals: Iterable[str] | None, eval_workers: int,
+             again: bool, keep_stale: bool, notice: Callable[[str], None] | None) -> dict | _Run:  # fmt: skip
+    """`run_one` up to its training: the finished record of a run with nothing to train (its owed
+    evaluations made), or the `_Run` that trains, its record written."""
     from tltl_bench.algos.config import load_method
 
     task = get_task(task_name)
@@ -186,23 +291,14 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             record = new_record(task_name, method_name, seed, config, command)
     write_json_atomic(rec_path, record)
     t0 = time.perf_counter() - float(record.get("train_seconds", 0.0))
-
-    def on_iteration(metrics: dict) -> None:
-        point = _curve_point(metrics)
-        # After a resume, points past the checkpoint were recorded by the killed run: replace them.
-        record["curves"] = [c for c in record["curves"] if c["frames"] < point["frames"]] + [point]
-        record["train_seconds"] = time.perf_counter() - t0
-        write_json_atomic(rec_path, record)
-        if progress:
-            progress(point)
-
     from tltl_bench.algos.config import TRAINERS
 
+    run = _Run(task, method, seed, run_dir, rec_path, record, trainer, train_options, specs, eval_workers, t0,
+               progress)  # fmt: skip
     # A method that trains nothing (the random policy) takes no probe hook; it is probed once, at the end,
     # with `UNTRAINED_PROBE_TRIALS` trials a state, so that the probe heat maps have a floor to compare with.
-    takes_hooks = "on_policy" in inspect.signature(TRAINERS[method.algorithm]).parameters
-    hooks = {}
-    if method.probe.get("every") or not takes_hooks:
+    run.takes_hooks = "on_policy" in inspect.signature(TRAINERS[method.algorithm]).parameters
+    if method.probe.get("every") or not run.takes_hooks:
         from tltl_bench.bench.probe import probe
 
         every = method.probe.get("every", 1)
@@ -220,20 +316,8 @@ def run_one(task_name: str, method_name: str, seed: int, runs: str | Path, *, fr
             ]
             write_json_atomic(rec_path, record)
 
-        hooks["on_policy"] = on_policy
-    result = trainer.train(task.env_id, train_options, seed,
-                           checkpoint_path=str(run_dir / "checkpoint.pt"), on_iteration=on_iteration,
-                           **(hooks if takes_hooks else {}))  # fmt: skip
-    if hooks and not any(p["frames"] >= result.frames for p in record.get("probes", [])):
-        # a run resumed after its last checkpoint returns at once: the probe at the end is still owed
-        hooks["on_policy"]({"iteration": len(result.history), "frames": result.frames,
-                            "wall_time": result.wall_time}, result.act)  # fmt: skip
-    record["train_seconds"] = time.perf_counter() - t0
-    _evaluations(result.act, specs, task, method, seed, record, rec_path, eval_workers)
-    record["status"] = "done"
-    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    write_json_atomic(rec_path, record)
-    return record
+        run.hooks["on_policy"] = on_policy
+    return run
 
 
 def _portable(arg: str) -> str:
@@ -325,13 +409,16 @@ def run_suite(
     executor: str = "local",
     address: str | None = None,
     max_parallel: int | None = None,
-    cpus_per_run: int = 1,
+    cpus_per_run: int | None = None,
+    vectorize_seeds: bool = False,
 ) -> list[dict]:
     """Run every (task, method, seed) of a suite (optionally narrowed; `evals`: only the evaluations of
     these labels, of those the suite makes; `again`: make finished runs' evaluations again; `keep_stale`:
     keep records made by other code, `run_one`), with a progress bar: one after another in this process
     (``executor="local"``), or as Ray tasks (``"ray"``: `tltl_bench.bench.ray_executor`, on the cluster at
-    `address` or a local instance, `max_parallel` at once, `cpus_per_run` CPUs each)."""
+    `address` or a local instance, `max_parallel` at once, each with its method's ``[resources]``, or
+    `cpus_per_run` CPUs where given). `vectorize_seeds`
+    (local only): the seeds of each (task, method) train together in this process (`run_seeds`)."""
     from tqdm import tqdm
 
     from tltl_bench.algos.config import load_method
@@ -356,15 +443,50 @@ def run_suite(
             labels = tuple(e for e in (labels or evals) if e in set(evals))
         return labels
 
+    if vectorize_seeds and executor != "local":
+        raise KeyError("--vectorize-seeds trains a method's seeds together in this process: it runs with "
+                       "--executor local (on Ray, each run is a task of its own)")  # fmt: skip
     if executor == "ray":
         from tltl_bench.bench.ray_executor import run_on_ray
 
-        work = [((t, m, s), {"frames": frames if frames is not None else suite.frames.get(t), "command": command,
-                             "evals": labels_of(), "eval_workers": min(eval_workers, cpus_per_run), "again": again,
-                             "keep_stale": keep_stale}) for t, m, s in jobs]  # fmt: skip
-        return run_on_ray(work, runs, run=run_one, address=address, max_parallel=max_parallel, cpus_per_run=cpus_per_run,
+        work = []
+        for t, m, s in jobs:
+            resources = load_method(m).run_resources
+            if cpus_per_run is not None:
+                resources["num_cpus"] = cpus_per_run
+            options = {"frames": frames if frames is not None else suite.frames.get(t), "command": command,
+                       "evals": labels_of(), "eval_workers": min(eval_workers, resources["num_cpus"]), "again": again,
+                       "keep_stale": keep_stale}  # fmt: skip
+            work.append(((t, m, s), options, resources))
+        return run_on_ray(work, runs, run=run_one, address=address, max_parallel=max_parallel,
                           show_progress=show_progress)  # fmt: skip
     records = []
+    if vectorize_seeds:
+        bar = tqdm(total=len(jobs), desc=f"suite {suite.name}", unit="run", disable=not show_progress,
+                   dynamic_ncols=True)  # fmt: skip
+        for task_name in tasks:
+            for method_name in methods:
+                bar.set_postfix_str(f"{task_name} {method_name} seeds {', '.join(map(str, seeds))}")
+                inner = tqdm(desc="  frames (all seeds)", unit="frame", leave=False, disable=not show_progress,
+                             dynamic_ncols=True)  # fmt: skip
+                trained: dict[int, int] = {}
+
+                def progress(seed, point, inner=inner, trained=trained):
+                    trained[seed] = point["frames"]
+                    inner.n = sum(trained.values())
+                    inner.refresh()
+
+                budget = frames if frames is not None else suite.frames.get(task_name)
+                recs = run_seeds(task_name, method_name, seeds, runs, frames=budget, command=command,
+                                 progress=progress, evals=labels_of(), eval_workers=eval_workers, again=again,
+                                 keep_stale=keep_stale, notice=bar.write)  # fmt: skip
+                inner.close()
+                for seed, rec in zip(seeds, recs):
+                    records.append(rec)
+                    bar.update(1)
+                    bar.write(f"{task_name} / {method_name} / seed {seed}: success {_summary(rec)}")
+        bar.close()
+        return records
     bar = tqdm(jobs, desc=f"suite {suite.name}", unit="run", disable=not show_progress, dynamic_ncols=True)
     for task_name, method_name, seed in bar:
         bar.set_postfix_str(f"{task_name} {method_name} seed {seed}")
@@ -382,8 +504,11 @@ def run_suite(
                       notice=bar.write)  # fmt: skip
         inner.close()
         records.append(rec)
-        summary = ", ".join(
-            f"{a} {r['success_rate']:.0%}" for ev in rec["evaluation"] for a, r in ev["agents"].items()
-        )
-        bar.write(f"{task_name} / {method_name} / seed {seed}: success {summary}")
+        bar.write(f"{task_name} / {method_name} / seed {seed}: success {_summary(rec)}")
     return records
+
+
+def _summary(rec: dict) -> str:
+    return ", ".join(
+        f"{a} {r['success_rate']:.0%}" for ev in rec["evaluation"] for a, r in ev["agents"].items()
+    )

@@ -130,9 +130,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--cpus-per-run",
         type=int,
-        default=1,
+        default=None,
         metavar="K",
-        help="with --executor ray: CPUs (torch threads) a run",
+        help="with --executor ray: CPUs (torch threads) a run, for every run (default: each method's "
+        "[resources] num_cpus, 1 where it has none)",
+    )
+    p.add_argument(
+        "--vectorize-seeds",
+        action="store_true",
+        help="train the seeds of each (task, method) together in this process, the networks' passes "
+        "batched over the seeds; each seed's numbers are those of its separate run (PPO methods; others "
+        "run one seed after another)",
     )
     p.add_argument(
         "--keep-stale",

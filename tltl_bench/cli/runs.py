@@ -25,7 +25,8 @@ def cmd_run(args) -> int:
                   eval_workers=args.eval_workers, evals=args.eval, again=args.again,
                   keep_stale=getattr(args, "keep_stale", False), executor=getattr(args, "executor", "local"),
                   address=getattr(args, "address", None), max_parallel=getattr(args, "max_parallel", None),
-                  cpus_per_run=getattr(args, "cpus_per_run", 1))  # fmt: skip
+                  cpus_per_run=getattr(args, "cpus_per_run", None),
+                  vectorize_seeds=getattr(args, "vectorize_seeds", False))  # fmt: skip
     except KeyError as err:
         raise UsageError(err.args[0]) from None
     except RuntimeError as err:
