@@ -138,16 +138,9 @@ def measure_seeds(task_name: str, seeds: int, iterations: int, threads: int, tog
 
 
 def _seeds_in_process(task: str, seeds: int, iterations: int, threads: int, together: bool) -> float:
-    code = (
-        f"import sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
-        f"import bench_train; print('RESULT', bench_train.measure_seeds({task!r}, {seeds}, {iterations}, "
-        f"{threads}, {together}))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=False)
-    for line in out.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return float(line[len("RESULT ") :])
-    raise RuntimeError(f"measuring {seeds} seeds of {task} failed:\n{out.stderr[-3000:]}")
+    """`measure_seeds` in a fresh process."""
+    call = f"bench_train.measure_seeds({task!r}, {seeds}, {iterations}, {threads}, {together})"
+    return _in_fresh_process(ROOT, call, f"{seeds} seeds of {task}")
 
 
 def main_seeds(tasks, counts: list[int], iterations: int, rounds: int, threads: int, out) -> None:
@@ -175,16 +168,23 @@ def main_seeds(tasks, counts: list[int], iterations: int, rounds: int, threads: 
 
 def _run_checkout(root: Path, task: str, repeats: int, threads: int, overrides: dict | None = None) -> dict:
     """`measure` in a fresh process importing the checkout at `root`."""
+    return _in_fresh_process(
+        root, f"bench_train.measure({task!r}, {repeats}, {threads}, {overrides!r})", str(root)
+    )
+
+
+def _in_fresh_process(root: Path, call: str, what: str):
+    """The value of `call` (an expression on the module ``bench_train``, JSON-serialisable) computed in a
+    fresh Python process that imports the checkout at `root`."""
     code = (
         f"import sys, json; sys.path.insert(0, {str(root)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
-        f"import bench_train; print('RESULT', json.dumps(bench_train.measure({task!r}, {repeats}, {threads}, "
-        f"{overrides!r})))"
+        f"import bench_train; print('RESULT', json.dumps({call}))"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=False)
     for line in out.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[len("RESULT ") :])
-    raise RuntimeError(f"measuring {root} failed:\n{out.stderr[-3000:]}")
+    raise RuntimeError(f"measuring {what} failed:\n{out.stderr[-3000:]}")
 
 
 def main(argv: list[str] | None = None) -> None:

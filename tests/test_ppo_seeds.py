@@ -12,7 +12,7 @@ import torch
 
 from tltl_bench.algos import ppo
 from tltl_bench.algos.ppo import PPOConfig, train_ppo
-from tltl_bench.algos.ppo_seeds import _batches_exactly, _set_up, _update, train_ppo_seeds
+from tltl_bench.algos.ppo_seeds import _batched_mlp, _batches_exactly, _set_up, _update, train_ppo_seeds
 from tltl_bench.bench.runner import Suite, run_one, run_suite
 from tltl_bench.bench.tasks import get_task
 
@@ -156,14 +156,24 @@ def test_a_killed_vectorized_run_resumes_each_seed_where_it_stopped(tmp_path):
 
 
 def test_the_batched_pass_is_taken_only_where_it_gives_the_same_bits():
-    assert _batches_exactly(3, 256, 32, 32)  # a GEMM either way on this shape
-    # `nn.Linear` with one output takes a matrix-vector product: batched, the bits may differ, and the
-    # probe must say so whenever they do
-    x = torch.randn(2, 64, 32)
-    w = torch.randn(2, 1, 32)
-    same = all(torch.equal(torch.baddbmm(torch.zeros(2, 1, 1), x, w.transpose(1, 2))[s], x[s] @ w[s].T)
-               for s in range(2))  # fmt: skip
-    assert _batches_exactly(2, 64, 32, 1) or not same
+    # Wherever the probe lets a layer shape batch, the batched pass on other values gives each seed's
+    # `nn.Linear` bits, forward and backward; the layers it refuses still give them (seed by seed).
+    for rows, inputs, outputs in ((256, 32, 32), (96, 32, 7), (64, 32, 1), (128, 94, 64), (4096, 64, 1)):
+        mlps = [torch.nn.Sequential(torch.nn.Linear(inputs, outputs)) for _ in range(3)]
+        x = torch.randn(3, rows, inputs)
+        g = torch.randn(3, rows, outputs)
+        batched = _batched_mlp(mlps, x)
+        grads = torch.autograd.grad(batched, [p for m in mlps for p in m.parameters()], g)
+        for s, m in enumerate(mlps):
+            alone = m(x[s])
+            own = torch.autograd.grad(alone, list(m.parameters()), g[s])
+            assert torch.equal(batched[s], alone), (rows, inputs, outputs)
+            assert all(torch.equal(a, b) for a, b in zip(grads[2 * s : 2 * s + 2], own)), (
+                rows,
+                inputs,
+                outputs,
+            )
+    assert _batches_exactly(3, 256, 32, 32)  # a GEMM either way: batched here
 
 
 def test_the_runner_trains_a_methods_seeds_together_with_the_records_of_separate_runs(tmp_path):
