@@ -7,7 +7,8 @@ allows it) and one with ``fast=False``, which steps the batched core as every ea
 did. Both take the same pre-drawn random actions (an agent whose episode ended is given none; an ended
 episode is reset, as a client's loop does) in alternating rounds (ABAB…), so that the ratio holds on a
 shared, noisy machine; each figure is the median over the rounds, and ``results/perf/bench_fronts.json``
-holds them with the rounds' paired ratios (`perf`). The robosuite kitchen's front has no fast step
+holds them with the rounds' paired ratios (`perf`) and, for a fast front, the share of its steps it
+left to the batched core (the kitchen's release-guard steps). The robosuite kitchen's front has no fast step
 (its world is MuJoCo's): its cost against bare robosuite is `bench_kitchen.py`'s.
 """
 
@@ -51,7 +52,7 @@ def steps_per_second(env: SpecParallelEnv, actions: list[dict], seed: int) -> fl
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000, help="steps per timed block (nav2d)")
-    parser.add_argument("--kitchen-steps", type=int, default=200, help="steps per timed block (kitchen)")
+    parser.add_argument("--kitchen-steps", type=int, default=1000, help="steps per timed block (kitchen)")
     parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args(argv if argv is not None else [])
     figures: dict[str, dict] = {}
@@ -73,15 +74,21 @@ def main(argv: list[str] | None = None) -> int:
         steps_per_second(fast, actions[:50], seed=99)  # warm-up: compiled kernels, caches
         steps_per_second(core, actions[:50], seed=99)
         a_runs, b_runs = [], []
+        left = fast._fast.delegated if fast.fast else 0
         for r in range(args.rounds):
             a_runs.append(steps_per_second(fast, actions, seed=r))
             b_runs.append(steps_per_second(core, actions, seed=r))
         ratios = [x / y for x, y in zip(a_runs, b_runs)]
+        # the share of the fast front's steps it left to the batched core (`FastStep.step`)
+        share = (fast._fast.delegated - left) / (steps * args.rounds) if fast.fast else None
         a, b, s = statistics.median(a_runs), statistics.median(b_runs), statistics.median(ratios)
         print(
             f"| {name} | {'yes' if fast.fast else 'no (not supported)'} | {a:,.0f} | | {b:,.0f} | {s:.2f}× |"
         )
-        figures[f"{name}: front"] = perf.figure(a_runs, "steps/s", quoted=name in QUOTED, fast=fast.fast)
+        extra = {} if share is None else {"left_to_the_core": round(share, 4)}
+        figures[f"{name}: front"] = perf.figure(
+            a_runs, "steps/s", quoted=name in QUOTED, fast=fast.fast, **extra
+        )
         figures[f"{name}: batched core"] = perf.figure(b_runs, "steps/s")
         figures[f"{name}: speed-up"] = perf.figure(ratios, "ratio")
         fast.close(), core.close()

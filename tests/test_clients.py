@@ -102,7 +102,7 @@ def test_every_info_value_is_a_number_or_an_array_and_the_reward_is_explained_on
 
 
 def test_no_run_steps_the_pettingzoo_front(tmp_path):
-    # What keeps tltl_bench/envs/pettingzoo.py and fast.py out of a record's fingerprint (records.NOT_NUMBERS): a
+    # What keeps tltl_bench/envs/pettingzoo.py, fast.py and kitchen/path_model.py out of a record's fingerprint (records.NOT_NUMBERS): a
     # nav2d run of PPO and of the random floor, and the kitchen's batched TorchRL env at N = 1, with the front's
     # reset and step made to fail.
     import subprocess
@@ -115,6 +115,8 @@ def test_no_run_steps_the_pettingzoo_front(tmp_path):
         "pettingzoo.SpecParallelEnv.reset = pettingzoo.SpecParallelEnv.step = refuse\n"
         "from tltl_bench.envs import fast\n"
         "fast.FastStep.__init__ = fast.FastStep.step = refuse\n"
+        "from tltl_bench.envs.kitchen import path_model\n"
+        "path_model.PathKitchenModel.__init__ = refuse\n"
         "from tltl_bench.bench.runner import Suite, run_suite\n"
         "from tltl_bench.envs.torchrl import make_torch_env\n"
         f"run_suite(Suite('t', '', ('nav2d',), ('ppo-fspa-cbf-kb',), (0,)), {str(tmp_path)!r}, frames=256, "

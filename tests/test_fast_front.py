@@ -162,8 +162,9 @@ def test_where_the_fast_step_does_not_apply():
     core = make("nav2d-v0")
     core.__class__ = type("MyCore", (SpecCore,), {})
     assert "not SpecCore" in unsupported(core)
-    kitchen = make("cook_serve-v0", backend="path")
-    assert unsupported(kitchen) is not None
+    assert unsupported(make("cook_serve-v0", backend="path")) is None
+    kitchen = make("cook_serve-v0", backend="path", goal_features=True)
+    assert unsupported(kitchen) == "goal features"
     assert not SpecParallelEnv(kitchen).fast  # the front steps the batched core there, as before
     with pytest.raises(ValueError, match="fast=True"):
         SpecParallelEnv(kitchen, fast=True)
@@ -182,3 +183,78 @@ def test_norm_sums_as_torch_does():
             assert np.array_equal(
                 norm(row[None].numpy()), torch.linalg.vector_norm(row[None], dim=-1).numpy()
             )
+
+
+# -- the path kitchen: coupled and look-ahead barriers, the release guard, 7-D actions --------------------
+def _kitchen(options: dict, episodes: int, steps: int, seed: int, policy: str):
+    """Step a fast and a batched-core kitchen front side by side (`_episodes` for the kitchen) with
+    the actions of `policy`: ``"meet"`` drives each hand at the other's (the coupled ``Apart``
+    barriers, shared by joint QPs), ``"expert"`` is the FSPA expert with noise (grasps, carries,
+    releases: the release guard's steps, which the batched core takes)."""
+    from tltl_bench.envs.kitchen.expert import KitchenExpert
+
+    kw = {"backend": "path", **options}
+    fast = SpecParallelEnv(make("cook_serve-v0", **kw))
+    core = SpecParallelEnv(make("cook_serve-v0", **kw), fast=False)
+    assert fast.fast and not core.fast
+    expert = KitchenExpert(core.core, noise=0.3, seed=seed)
+    rng = np.random.default_rng(seed)
+    counts = dict.fromkeys(("steps", "intervened", "fallback", "violation", "accepted"), 0)
+    for ep in range(episodes):
+        _same(fast.reset(seed=ep), core.reset(seed=ep), "reset")
+        for n in range(steps):
+            if not core.agents:
+                break
+            state = core.core.world.get_state()
+            chosen = expert.actions() if policy == "expert" else None
+            step = {}
+            for a in core.agents:
+                act = rng.uniform(-1, 1, 7).astype(np.float32)
+                if policy == "meet":
+                    other = state.eef_pos["baxter" if a == "jaco" else "jaco"][0].numpy()
+                    act *= np.float32(0.3)
+                    act[:3] += np.clip(8.0 * (other - state.eef_pos[a][0].numpy()), -1, 1).astype(np.float32)
+                elif rng.random() < 0.95:
+                    act = chosen[a][0].numpy().astype(np.float32)
+                    act[3:6] += rng.normal(0.0, 0.3, 3).astype(np.float32)
+                step[a] = act
+            got, want = fast.step(step), core.step(step)
+            _same(got, want, f"episode {ep} step {n}")
+            assert fast.agents == core.agents
+            for a, info in want[4].items():
+                assert fast.explain(a) == core.explain(a)
+                counts["intervened"] += info["shield_intervened"]
+                counts["fallback"] += info["shield_fallback"]
+                counts["violation"] += info["violation"]
+                counts["accepted"] += info["accepted"]
+            counts["steps"] += 1
+    counts.update(fast._fast.solved, delegated=fast._fast.delegated)
+    return counts
+
+
+def test_the_path_kitchens_joint_qps_are_the_cores():
+    counts = _kitchen({}, episodes=2, steps=90, seed=0, policy="meet")
+    assert counts["own"] > 10 and counts["joint"] > 50 and counts["violation"] == 0
+
+
+def test_the_path_kitchens_release_guard_and_task_are_the_cores():
+    counts = _kitchen({"horizon": 700}, episodes=1, steps=700, seed=1, policy="expert")
+    assert counts["delegated"] > 0 and counts["own"] > 0 and counts["accepted"] > 0
+
+
+def test_the_path_kitchens_fallbacks_are_the_cores():
+    # Apart kept 40 cm from its zero with α = 1: the robots driven together cannot keep it
+    options = {"alpha": 1.0, "shield_options": {"margin": {"*": 0.005, "Apart": 0.4}}}
+    counts = _kitchen(options, episodes=1, steps=60, seed=2, policy="meet")
+    assert counts["fallback"] > 0
+
+
+def test_the_path_kitchen_unshielded_and_with_actions_not_finite():
+    counts = _kitchen({"shield": False}, episodes=2, steps=60, seed=3, policy="meet")
+    assert counts["violation"] > 0
+    fast = SpecParallelEnv(make("cook_serve-v0", backend="path"))
+    core = SpecParallelEnv(make("cook_serve-v0", backend="path"), fast=False)
+    _same(fast.reset(seed=0), core.reset(seed=0), "reset")
+    step = {"jaco": np.full(7, np.nan, dtype=np.float32), "baxter": np.zeros(7, dtype=np.float32)}
+    _same(fast.step(step), core.step(step), "a NaN action")  # the batched core's step
+    assert fast._fast.delegated == 1

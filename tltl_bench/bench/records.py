@@ -115,11 +115,13 @@ NOT_NUMBERS = (
     "tltl_bench/gym.py",
     "tltl_bench/envs/pettingzoo.py",
     "tltl_bench/envs/fast.py",
+    "tltl_bench/envs/kitchen/path_model.py",
 )
 """The package's files that make no number of a record: the command line, the runner and its Ray
 executor (they choose what runs, and where; the seeds and options they pass are in each record), the records, the leaderboard, its
 aggregate statistics and the figures; the Gymnasium registrations, which no run imports
-(`tests/test_gym.py`); and the PettingZoo front with its fast step, through which no run steps (`tests/test_clients.py`).
+(`tests/test_gym.py`); and the PettingZoo front with its fast step and the path kitchen's N = 1 model under it, through which no run
+steps (`tests/test_clients.py`).
 A change to them leaves every record current."""
 
 

@@ -18,10 +18,20 @@ The core's ``shield_on`` and ``horizon`` are read every step; the shield's and t
 the margins, the action bounds, the arena) when the fast step is made.
 
 A core is stepped this way when `unsupported` finds nothing it lacks: a world with a model
-(`MODELS`), actions of at most `MAX_NORM_DIM` components, and none of the core's options that the fast
-step does not carry out (goal features, tightened predicates, coupled or look-ahead barriers, the
-kitchen's release guard, barriers chosen by the values). Otherwise the front
-steps the batched core, as it always has.
+(`MODELS`: nav2d's `Nav2dModel`, the path kitchen's `PathKitchenModel`), actions of at most
+`MAX_NORM_DIM` components, and none of the core's options that the fast step does not carry out (goal
+features, tightened predicates, barriers chosen by the values). Otherwise the front steps the batched
+core, as it always has.
+
+**Coupled and look-ahead barriers** (the kitchen's). The model gives the values of each agent's barrier
+columns at the three states its shield predicts (under every agent's action, the same two steps on,
+and with the other agents held still: `SpecCore.shield_calls`) and, in the steps where a condition
+breaks, their Jacobians by each agent's action; `_Posed3` poses the conditions and `_solve_coupled`
+decides and solves the QPs as `correct_jointly` does (each agent's own QP, the joint QP over the stacked
+actions where a coupled condition breaks, before or after the own corrections, and the fallbacks), with
+the same kernels and solver calls. A step in which the world's release guard acts (a gripper letting go
+of what it holds, about one step in a hundred under the expert), or whose actions are not all finite,
+is left to the batched core: `FastStep.step` returns None and the front takes the core's step.
 """
 
 from __future__ import annotations
@@ -37,6 +47,8 @@ import numpy as np
 import torch
 
 from tltl_bench.envs.core import SpecCore
+from tltl_bench.envs.kitchen.path import PathKitchenWorld
+from tltl_bench.envs.kitchen.path_model import PathKitchenModel
 from tltl_bench.envs.nav2d import Nav2dWorld
 from tltl_bench.logic.robustness import RHO_MAX
 from tltl_bench.qp import solve_piqp
@@ -48,9 +60,10 @@ _F32 = np.float32
 _NO_CORRECTION = _F32(0.0)
 _INTERVENED = _F32(1e-7)
 """‖ā‖ above this is an intervention (`CBFShield._finish`, a float32 comparison)."""
-MAX_NORM_DIM = 3
-"""`norm` sums as torch does up to this many components; a world whose actions have more is stepped by
-the batched core (`unsupported`)."""
+MAX_NORM_DIM = 7
+"""`norm` sums as torch does up to this many components (measured: torch 2.13 on x86-64 with AVX2;
+`tests/test_fast_front.py` checks it); a world whose actions have more is stepped by the batched core
+(`unsupported`)."""
 
 
 @contextlib.contextmanager
@@ -73,13 +86,33 @@ def single_threaded():
 
 
 def norm(v: np.ndarray) -> np.ndarray:
-    """‖v‖ over the last axis of a float32 array as torch's `vector_norm` computes it on CPU: the squares
-    summed by fused multiply-adds, v₀² then each further vᵢ² added and rounded once (the same bits for up
-    to three components; beyond, torch sums in vector lanes and the two may differ in the last bit)."""
+    """‖v‖ over the last axis of a float32 array as torch's `vector_norm` computes it on CPU (up to
+    `MAX_NORM_DIM` components): of two or three, v₀² then each further vᵢ² added by a fused
+    multiply-add (rounded once); of four to seven, the first four squares, each rounded, added in
+    order, then each further one by a fused multiply-add."""
+    d = v.shape[-1]
+    if d > MAX_NORM_DIM:
+        raise ValueError(f"norm: torch's order is known for up to {MAX_NORM_DIM} components, got {d}")
     acc = v[..., 0] * v[..., 0]
-    for k in range(1, v.shape[-1]):
+    plain = 4 if d >= 4 else 1
+    for k in range(1, plain):
+        acc = acc + v[..., k] * v[..., k]
+    for k in range(plain, d):
         x = v[..., k].astype(np.float64)
         acc = (acc.astype(np.float64) + x * x).astype(_F32)
+    return np.sqrt(acc)
+
+
+@numba.njit(cache=True, nogil=True)
+def _norm(v):
+    """`norm` of one float32 vector, compiled."""
+    d = v.shape[0]
+    acc = v[0] * v[0]
+    plain = 4 if d >= 4 else 1
+    for k in range(1, plain):
+        acc = acc + v[k] * v[k]
+    for k in range(plain, d):
+        acc = np.float32(np.float64(acc) + np.float64(v[k]) * np.float64(v[k]))
     return np.sqrt(acc)
 
 
@@ -186,7 +219,10 @@ def _nav2d_values(pos, action, step, centres, radii, half, values, jac, predicte
         jac[r + 2, 0], jac[r + 2, 1], jac[r + 3, 0], jac[r + 3, 1] = zero, step, zero, -step
 
 
-MODELS: dict[type, Callable[[object], WorldModel]] = {Nav2dWorld: Nav2dModel}
+MODELS: dict[type, Callable[[object], WorldModel]] = {
+    Nav2dWorld: Nav2dModel,
+    PathKitchenWorld: PathKitchenModel,
+}
 """World class → its `WorldModel`'s factory (of the world); `register_model` adds one."""
 
 
@@ -210,9 +246,10 @@ def unsupported(core: SpecCore) -> str | None:
         return "goal features"
     if core.tighten or core.catch_up:
         return "tightened predicates"
-    if core._coupled is not None or core._ahead:
+    model = MODELS[type(core.world)]
+    if (core._coupled is not None or core._ahead) and not hasattr(model, "shield_values"):
         return "coupled or look-ahead barriers"
-    if getattr(core.world, "release_guard", None) is not None:
+    if getattr(core.world, "release_guard", None) is not None and not hasattr(model, "releases"):
         return "a release guard"
     if not all(rt.shield._static for rt in core.runtimes.values()):
         return "a shield whose barriers depend on the values"
@@ -264,6 +301,23 @@ class _Agent:
         self.used = sh._used.numpy()
         self.delta = sh._delta.index_select(0, sh._used).numpy().astype(_F32)
         self.keep = _F32(1.0 - cfg.alpha)
+        # the coupled barriers' conditions with the other agents held still (`correct_jointly`)
+        self.alone = core._coupled is not None and cfg.alone
+        self.delta_alone = self.delta * _F32(cfg.alone_margin)
+        self.num_predicates = len(c.predicates)
+        coupled = [cols for cols in (core._coupled or {}).get(agent, {}).values()]
+        self.coupled_columns = (
+            torch.unique(torch.cat(coupled)) if coupled else torch.zeros(0, dtype=torch.long)
+        )
+        self.coupled_used = np.isin(self.used, self.coupled_columns.numpy())
+        # per state, each barrier slot's predicate column, the sign of its h and whether it is real
+        self.col, self.sign, self.ok_slot = sh._col.numpy(), sh._sign.numpy().astype(_F32), sh._ok.numpy()
+        coupled_cols = self.coupled_columns.numpy()
+        # each coupled column's row among the shield's columns `used` (`FastStep._Posed3.cross_block`)
+        self.coupled_rows = np.array(
+            [int(np.nonzero(self.used == c)[0][0]) for c in coupled_cols], dtype=np.int64
+        )
+        self._slots: dict[int, tuple] = {}
         dims = np.arange(self.action_dim) if cfg.dims is None else np.asarray(cfg.dims, dtype=np.int64)
         self.dims = dims
         self.s_low = np.broadcast_to(np.asarray(cfg.action_low, dtype=_F32), (len(dims),))
@@ -284,6 +338,17 @@ class _Agent:
         self.low_buf = np.empty(1, _F32)
         self.ints = np.empty(6, i64)
         self.floats = np.empty(3, _F32)
+
+    def slots_at(self, q: int) -> tuple:
+        """At FSPA state q, per barrier slot: (its column is coupled, and the slot is real too, its
+        place among the coupled columns or −1, and whether `joint._cross_block` keeps its term (K, 1))."""
+        out = self._slots.get(q)
+        if out is None:
+            cols, real, coupled = self.col[q], self.ok_slot[q], self.coupled_columns.numpy()
+            is_coupled = np.isin(cols, coupled)
+            where = np.array([int(np.nonzero(coupled == c)[0][0]) if c in coupled else -1 for c in cols])
+            out = self._slots[q] = (is_coupled, is_coupled & real, where, ((where >= 0) & real)[:, None])
+        return out
 
     def after(self, q: int, values: np.ndarray, action: np.ndarray):
         """`AgentRuntime.step` at one environment and the front's barrier report, in one compiled pass
@@ -327,10 +392,7 @@ def _after_step(values, q, action, tables, rho_max, adv, long, flt, b, is_trap, 
         reward, c, j = task_best[0], task_clause[0], task_literal[0]
     waiting = waiting and not use
     if waiting:  # −‖a‖, summed as torch's `vector_norm` does (`norm`)
-        acc = action[0] * action[0]
-        for k in range(1, action.shape[0]):
-            acc = np.float32(np.float64(acc) + np.float64(action[k]) * np.float64(action[k]))
-        reward = -np.sqrt(acc)
+        reward = -_norm(action)
     eq11 = reward
     kernels.barrier_values(q, long, flt, b, values, h, low)
     violated = is_trap[qn] and not is_trap[qt]
@@ -354,6 +416,119 @@ def _after_step(values, q, action, tables, rho_max, adv, long, flt, b, is_trap, 
     floats[0], floats[1], floats[2] = reward, eq11, low[0]
 
 
+@numba.njit(cache=True, nogil=True)
+def _coupled_need(q, long, flt, b, values_t, predicted, used, action, dims, s_low, s_high, delta, delta_alone, keep,
+                  ahead, alone, h, rhs, need, low):  # fmt: skip
+    """`FastStep._needs_qp` of one agent: `kernels.barrier_test` of its own conditions (the values
+    `predicted[0]` at the joint prediction), of the look-ahead ones (`predicted[1]` against
+    `predicted[0]`) and of the coupled ones with the others held still (`predicted[2]`, margins
+    `delta_alone`)."""
+    nd = len(dims)
+    lb, ub = np.empty((1, nd), np.float32), np.empty((1, nd), np.float32)
+    for d in range(nd):
+        lb[0, d], ub[0, d] = s_low[d] - action[dims[d]], s_high[d] - action[dims[d]]
+    u = len(used)
+    kernels.barrier_test(
+        q, long, flt, b, values_t, predicted[0:1, :u], lb, ub, delta, keep, h, rhs, need, low
+    )
+    if need[0]:
+        return True
+    if ahead:  # h(ŝ₂) − δ ≥ (1 − α)(h(ŝ₁) − δ)
+        first = np.zeros_like(values_t)
+        for j in range(u):
+            first[0, used[j]] = predicted[0, j]
+        kernels.barrier_test(
+            q, long, flt, b, first, predicted[1:2, :u], lb, ub, delta, keep, h, rhs, need, low
+        )
+        if need[0]:
+            return True
+    if alone:
+        kernels.barrier_test(q, long, flt, b, values_t, predicted[2:3, :u], lb, ub, delta_alone, keep, h, rhs, need,
+                             low)  # fmt: skip
+        if need[0]:
+            return True
+    return False
+
+
+class _Posed3:
+    """One agent's shield conditions of one step with coupled and look-ahead barriers, posed as
+    `CBFShield._pose` poses them at one environment: the own conditions at the joint prediction, the
+    look-ahead ones (Jacobian ∇h(ŝ₂) − (1 − α)∇h(ŝ₁)) and the coupled ones with the other agents held
+    still, in that order (the slots of `CBFShield._barrier_slots`)."""
+
+    def __init__(self, fast: FastStep, agent: str, proposed: Mapping[str, np.ndarray]) -> None:
+        self.g = g = fast._agents[agent]
+        self.fallback = g.shield.config.fallback
+        q = fast.q[agent]
+        g.q_buf[0] = q
+        vals, jac, jac_b = fast.model.shield_jacobians(agent, proposed, g.used, g.coupled_used, fast._joint)
+        a_sub = proposed[agent][g.dims]
+        self.a_sub, self.lb, self.ub = a_sub, g.s_low - a_sub, g.s_high - a_sub
+        lb, ub = self.lb[None], self.ub[None]
+        values_t = fast.values[agent][None]
+        keep = g.keep
+        sets, need = [], False  # (rhs (1, b), Jacobian rows (U, A)), alone last
+        need |= fast._test(g, values_t, vals[0][None], lb, ub, g.delta)
+        sets.append((g.rhs.copy(), jac[0]))
+        cross = [jac_b[0]]
+        if fast._ahead:
+            first = np.zeros_like(values_t)
+            first[0, g.used] = vals[0]
+            need |= fast._test(g, first, vals[1][None], lb, ub, g.delta)
+            sets.append((g.rhs.copy(), jac[1] - keep * jac[0]))
+            cross.append(jac_b[1] - keep * jac_b[0])
+        self.alone = g.alone
+        if g.alone:
+            need |= fast._test(g, values_t, vals[2][None], lb, ub, g.delta_alone)
+            sets.append((g.rhs.copy(), jac[2]))
+            cross.append(None)  # the other agents held still: no terms in their corrections
+        self.need, self.sets, self.cross = need, sets, cross
+        self.cols, self.sign, self.real = g.col[q], g.sign[q], g.ok_slot[q]
+        self.slots = g.slots_at(q)
+        self.rhs = np.concatenate([r[0] for r, _ in sets])
+        self.coupled = np.tile(self.slots[1], len(sets))
+        self.agent = agent
+        self._problem = None
+
+    def problem(self):
+        """`CBFShield._rows` of the one environment: G (1, K, D), h (1, K), lb, ub (1, D), the real rows
+        (1, K) and the hold (1, D)."""
+        if self._problem is None:
+            g, b, nd = self.g, self.g.width, len(self.g.dims)
+            Gs, hs, sels = [], [], []
+            for k, (rhs, rows) in enumerate(self.sets):
+                out = (
+                    np.empty((1, b, nd), _F32), np.empty((1, b), _F32), np.empty((1, b), np.bool_),
+                    np.empty((1, nd), _F32), np.empty((1, nd), _F32), np.empty((1, nd), _F32),
+                )  # fmt: skip
+                kernels.assemble(
+                    g.zero, g.q_buf, g.long, g.flt, g.ok, b, np.ascontiguousarray(rows[None]), g.dims, rhs,
+                    self.lb[None], self.ub[None], self.a_sub[None], *out,
+                )  # fmt: skip
+                G, h, sel, lb, ub, hold = out
+                if self.alone and k == len(self.sets) - 1:
+                    sel = sel & self.slots[0][None]
+                Gs.append(G), hs.append(h), sels.append(sel)
+            self._problem = (np.concatenate(Gs, axis=1), np.concatenate(hs, axis=1), lb, ub,
+                             np.concatenate(sels, axis=1), hold)  # fmt: skip
+        return self._problem
+
+    def cross_block(self, other: _Posed3) -> np.ndarray:
+        """`joint._cross_block`: (1, K, D_other) the terms of these conditions in the other agent's
+        correction: −sign·∂h/∂a_other of each coupled barrier, 0 elsewhere."""
+        g, d = self.g, len(other.g.dims)
+        _coupled, _real_coupled, where, keep = self.slots
+        blocks = []
+        for jac in self.cross:
+            if jac is None:
+                blocks.append(np.zeros((len(self.cols), d), dtype=_F32))
+                continue
+            got = jac[g.coupled_rows][:, other.g.dims]  # (C, D): the coupled columns' rows
+            rows = got[np.maximum(where, 0)]
+            blocks.append(np.where(keep, (-self.sign)[:, None] * rows, np.zeros_like(rows)))
+        return np.concatenate(blocks)[None]
+
+
 class FastStep:
     """`SpecCore.step` of a one-environment core (`unsupported` says which), on NumPy arrays.
 
@@ -368,7 +543,17 @@ class FastStep:
         self.core = core
         self.model = MODELS[type(core.world)](core.world)
         self.agents = tuple(core.agents)
+        # Coupled and look-ahead barriers (`correct_jointly`): the fast step tests them, and leaves the
+        # steps whose actions break one to the batched core (`step` returns None), as it does the
+        # steps in which the world's release guard acts.
+        self._joint = core._coupled is not None
+        self._ahead = core._ahead
+        self._delegates = self._joint or self._ahead
+        self._guard = getattr(core.world, "release_guard", None) is not None
+        self.delegated = 0  # steps left to the batched core (`step`), counted
+        self.solved = dict.fromkeys(("own", "joint", "fallback"), 0)  # the coupled QPs, by kind
         self._agents = {a: _Agent(core, a) for a in self.agents}
+        self._used = {a: self._agents[a].used for a in self.agents}
         self.q = dict.fromkeys(self.agents, 0)
         self.values = {}
         self.t = 0
@@ -447,9 +632,119 @@ class FastStep:
         G, h, sel, lb_ix, ub_ix, hold = out
         return G, h, lb_ix, ub_ix, sel, hold
 
-    def _shield(self, proposed: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float, bool]]:
+    def _test(self, g: _Agent, values_t: np.ndarray, sub: np.ndarray, lb, ub, delta) -> bool:
+        """`kernels.barrier_test` of one set of conditions: whether the action breaks one (or its
+        bounds)."""
+        kernels.barrier_test(
+            g.q_buf, g.long, g.flt, g.width, values_t, sub, lb, ub, delta, g.keep, g.h, g.rhs, g.need, g.low_buf
+        )  # fmt: skip
+        return bool(g.need[0])
+
+    def _needs_qp(self, proposed: Mapping[str, np.ndarray]) -> bool:
+        """Whether some agent's shield must solve a QP this step with coupled or look-ahead barriers
+        (`CBFShield._pose`: its own conditions at the joint prediction, the look-ahead ones, and the
+        coupled ones with the others held still, each as `correct_jointly` poses it; `_coupled_need`)."""
+        predicted = self.model.shield_values(proposed, self._used, self._joint)  # (agents, 3, U)
+        for i, a in enumerate(self.agents):
+            g = self._agents[a]
+            g.q_buf[0] = self.q[a]
+            if _coupled_need(
+                g.q_buf, g.long, g.flt, g.width, self.values[a][None], predicted[i], g.used, proposed[a], g.dims,
+                g.s_low, g.s_high, g.delta, g.delta_alone, g.keep, self._ahead, g.alone, g.h, g.rhs, g.need,
+                g.low_buf,
+            ):  # fmt: skip
+                return True
+        return False
+
+    def _solve_coupled(self, proposed: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float, bool]]:
+        """`correct_jointly` of one environment with coupled and look-ahead barriers, on NumPy arrays:
+        each agent's conditions posed (`_Posed3`), its own QP where a condition breaks and no coupled
+        one does, the joint QP where a coupled condition is broken by the RL actions or by the own
+        corrections added together, the fallbacks; each agent's action, ‖ā‖ and whether it fell back."""
+        agents, t = self.agents, torch.from_numpy
+        posed = [_Posed3(self, a, proposed) for a in agents]
+        below = min(self._agents[a].shield.config.piqp_below for a in agents)
+        joint = any(bool((p.coupled & (p.rhs < 0)).any()) for p in posed)
+        corr: list[np.ndarray | None] = [None] * len(agents)
+        fell = [False] * len(agents)
+        todo = [k for k, p in enumerate(posed) if p.need and not joint]
+        for k in todo:
+            x, ok = self._solve_one(posed[k].problem(), below, len(todo), posed[k].fallback)
+            corr[k], fell[k] = x, not ok
+            self.solved["own"] += 1
+            self.solved["fallback"] += not ok
+        if not joint:  # `_broken_by_corrections`: the own corrections, added, may break a coupled one
+            for i, p in enumerate(posed):
+                partners = [j for j in range(len(agents)) if j != i and corr[j] is not None]
+                if not partners or not any(bool(np.abs(corr[j]).max() > 0) for j in partners):
+                    continue
+                if not p.coupled.any():
+                    continue
+                G, h, _lb, _ub, sel, _hold = (t(v) for v in p.problem())
+                lhs = torch.zeros_like(h)
+                if corr[i] is not None:
+                    lhs = lhs + (G @ t(corr[i])[None, :, None])[..., 0]
+                for j in partners:
+                    g = t(p.cross_block(posed[j]))
+                    lhs = lhs + (g @ t(corr[j])[None, :, None])[..., 0]
+                if bool((sel & (lhs > h + 1e-6)).any()):
+                    joint = True
+        if joint:  # `_solve_joint`: one QP over the stacked corrections
+            parts = [p.problem() for p in posed]
+            widths, dims = [part[0].shape[1] for part in parts], [len(p.g.dims) for p in posed]
+            G = np.zeros((1, sum(widths), sum(dims)), dtype=_F32)
+            r0 = 0
+            for i, p in enumerate(posed):
+                c0 = 0
+                for j, other in enumerate(posed):
+                    block = parts[i][0] if i == j else p.cross_block(other)
+                    G[:, r0 : r0 + widths[i], c0 : c0 + dims[j]] = block
+                    c0 += dims[j]
+                r0 += widths[i]
+            problem = (G, *(np.concatenate([part[k] for part in parts], axis=1) for k in range(1, 6)))
+            fallback = "recover" if any(p.fallback == "recover" for p in posed) else "hold"
+            x, ok = self._solve_one(problem, below, 1, fallback)
+            self.solved["joint"] += 1
+            self.solved["fallback"] += not ok
+            c0 = 0
+            for i in range(len(agents)):
+                corr[i], fell[i] = x[c0 : c0 + dims[i]], not ok
+                c0 += dims[i]
+        out = {}
+        for k, a in enumerate(agents):
+            g = self._agents[a]
+            correction = np.zeros(g.action_dim, dtype=_F32)
+            if corr[k] is not None:
+                correction[g.dims] = corr[k]
+            out[a] = (
+                proposed[a] + correction,
+                norm(correction) if corr[k] is not None else _NO_CORRECTION,
+                fell[k],
+            )
+        return out
+
+    @staticmethod
+    def _solve_one(problem, below: int, rows: int, fallback: str) -> tuple[np.ndarray, bool]:
+        """One problem solved as `joint._solve` (piqp below `below` rows in all, else the batched
+        solver) and `joint._recovered` solve it."""
+        t = torch.from_numpy
+        if rows < below:
+            x, ok = _piqp(*problem)
+        else:
+            xs, oks = _solve([tuple(t(v) for v in problem)], 0)
+            x, ok = xs[0].numpy(), bool(oks[0])
+        if not ok and fallback == "recover":
+            x = recover(*(t(v) for v in problem))[0].numpy()
+        return x.astype(_F32), ok
+
+    def _shield(self, proposed: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float, bool]] | None:
         """Each agent's corrected action, ‖ā‖ and whether its QP fell back (`correct_jointly` without
-        coupled barriers)."""
+        coupled barriers); None where coupled or look-ahead barriers need a QP (`_needs_qp`)."""
+        if self._delegates:
+            if self._needs_qp(proposed):
+                with single_threaded():
+                    return self._solve_coupled(proposed)
+            return {a: (proposed[a] + _F32(0.0), _NO_CORRECTION, False) for a in self.agents}
         posed = {a: self._pose(a, proposed[a]) for a in self.agents}
         todo = [a for a in self.agents if posed[a][0]]
         out = {a: (proposed[a], _NO_CORRECTION, False) for a in self.agents}
@@ -490,22 +785,34 @@ class FastStep:
     # -- the step ----------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, np.ndarray]):
         """One step from every agent's (A,) float32 action: per agent the world features followed by
-        the one-hot FSPA state, the reward, terminated, truncated and a `FastInfo` (dicts by agent)."""
+        the one-hot FSPA state, the reward, terminated, truncated and a `FastInfo` (dicts by agent).
+        None, with nothing changed, where the step is the batched core's to take: a step in which the
+        world's release guard acts (`SpecCore._keep_hold`), or, with a model of compiled rules (the
+        kitchen's), an action that is not finite."""
         if self._moved():
             self.load()
         if all(np.isfinite(a).all() for a in actions.values()):
             return self._step(actions)
+        if self._delegates:
+            self.delegated += 1
+            return None
         with np.errstate(all="ignore"):  # as torch: an inf or NaN action propagates without a warning
             return self._step(actions)
 
     def _step(self, actions: Mapping[str, np.ndarray]):
         core, model = self.core, self.model
         shielded = self._shield(actions) if core.shield_on else None
+        if core.shield_on and shielded is None:
+            self.delegated += 1
+            return None
         executed = {}
         for a in self.agents:
             g = self._agents[a]
             act = actions[a] if shielded is None else shielded[a][0]
             executed[a] = np.minimum(np.maximum(act, g.low), g.high)
+        if core.shield_on and self._guard and model.releases(executed):
+            self.delegated += 1
+            return None
         model.step(executed)
         self.t += 1
         obs, rewards, terminated, truncated, infos = {}, {}, {}, {}, {}

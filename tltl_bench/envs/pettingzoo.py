@@ -8,7 +8,7 @@ Nothing the benchmark runs steps through this front: training, evaluation, the s
 and the demonstrations run the batched core (`tests/test_clients.py` checks that a run never steps a
 front), so its code is not part of the fingerprint of a record's numbers (`tltl_bench.bench.records`).
 
-Where the core allows it (`tltl_bench.envs.fast.unsupported`: nav2d), a step is taken by `FastStep`, the
+Where the core allows it (`tltl_bench.envs.fast.unsupported`: nav2d and the path kitchen), a step is taken by `FastStep`, the
 core's step on NumPy arrays of the one environment, with the same numbers (`tests/test_fast_front.py`)
 and a fraction of the batched core's per-step overhead (`benchmarks/bench_fronts.py`).
 """
@@ -187,7 +187,11 @@ class SpecParallelEnv(ParallelEnv):
                 full[a] = np.asarray(actions[a], dtype=np.float32).reshape(dim)
             else:  # an agent that is done (or gave no action) stands still
                 full[a] = np.zeros(dim, dtype=np.float32)
-        obs, rew, term, trunc, infos = fast.step(full)
+        out = fast.step(full)
+        if out is None:  # a step the batched core takes (`FastStep.step`)
+            with single_threaded():
+                return self._step(actions)
+        obs, rew, term, trunc, infos = out
         fast.store()  # the core (and a world a caller holds) as the step left it
         o = {}
         for a in live:
