@@ -8,8 +8,8 @@ did. Both take the same pre-drawn random actions (an agent whose episode ended i
 episode is reset, as a client's loop does) in alternating rounds (ABAB…), so that the ratio holds on a
 shared, noisy machine; each figure is the median over the rounds, and ``results/perf/bench_fronts.json``
 holds them with the rounds' paired ratios (`perf`) and, for a fast front, the share of its steps it
-left to the batched core (the kitchen's release-guard steps). The robosuite kitchen's front has no fast step
-(its world is MuJoCo's): its cost against bare robosuite is `bench_kitchen.py`'s.
+left to the batched core (the kitchen's release-guard steps). The robosuite kitchen's front
+(its fast step too, MuJoCo stepping its world) is timed against bare robosuite by `bench_kitchen.py`.
 """
 
 from __future__ import annotations

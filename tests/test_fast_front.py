@@ -258,3 +258,23 @@ def test_the_path_kitchen_unshielded_and_with_actions_not_finite():
     step = {"jaco": np.full(7, np.nan, dtype=np.float32), "baxter": np.zeros(7, dtype=np.float32)}
     _same(fast.step(step), core.step(step), "a NaN action")  # the batched core's step
     assert fast._fast.delegated == 1
+
+
+def test_the_robosuite_kitchens_fast_step_is_the_cores():
+    # MuJoCo steps both worlds; the fast step's predicates, shield (its joint QPs) and reward are the core's
+    fast, core = SpecParallelEnv(make("cook_serve-v0")), SpecParallelEnv(make("cook_serve-v0"), fast=False)
+    assert fast.fast and not core.fast
+    rng = np.random.default_rng(0)
+    _same(fast.reset(seed=0), core.reset(seed=0), "reset")
+    for n in range(30):
+        state = core.core.world.get_state()
+        step = {}
+        for a, other in (("jaco", "baxter"), ("baxter", "jaco")):
+            act = rng.uniform(-1, 1, 7).astype(np.float32) * np.float32(0.3)
+            act[:3] += np.clip(8.0 * (state.eef_pos[other][0].numpy() - state.eef_pos[a][0].numpy()), -1, 1)
+            step[a] = act
+        _same(fast.step(step), core.step(step), f"step {n}")
+        for a in step:
+            assert fast.explain(a) == core.explain(a)
+    assert fast._fast.solved["joint"] > 5
+    fast.close(), core.close()

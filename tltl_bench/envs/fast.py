@@ -48,7 +48,7 @@ import torch
 
 from tltl_bench.envs.core import SpecCore
 from tltl_bench.envs.kitchen.path import PathKitchenWorld
-from tltl_bench.envs.kitchen.path_model import PathKitchenModel
+from tltl_bench.envs.kitchen.path_model import PathKitchenModel, RobosuiteKitchenModel
 from tltl_bench.envs.nav2d import Nav2dWorld
 from tltl_bench.logic.robustness import RHO_MAX
 from tltl_bench.qp import solve_piqp
@@ -232,6 +232,18 @@ def register_model(world_type: type, factory: Callable[[object], WorldModel]) ->
     MODELS[world_type] = factory
 
 
+NAMED_MODELS: dict[str, Callable[[object], WorldModel]] = {
+    "tltl_bench.envs.kitchen.world.KitchenWorld": RobosuiteKitchenModel
+}
+"""World classes given by name (``module.Class``) → their `WorldModel`'s factory: worlds whose module
+this one does not import (the robosuite kitchen's imports robosuite)."""
+
+
+def model_of(world_type: type) -> Callable[[object], WorldModel] | None:
+    """The `WorldModel` factory of a world class (`MODELS`, then `NAMED_MODELS`), or None."""
+    return MODELS.get(world_type) or NAMED_MODELS.get(f"{world_type.__module__}.{world_type.__qualname__}")
+
+
 def unsupported(core: SpecCore) -> str | None:
     """Why `FastStep` cannot step `core` (None: it can)."""
     if type(core) is not SpecCore:
@@ -240,13 +252,13 @@ def unsupported(core: SpecCore) -> str | None:
         return "the fast step runs one environment"
     if max(core.world.action_dim.values()) > MAX_NORM_DIM:
         return f"actions of more than {MAX_NORM_DIM} components (‖a‖ is summed in another order)"
-    if type(core.world) not in MODELS:
+    if model_of(type(core.world)) is None:
         return f"no N = 1 model of {type(core.world).__name__}"
     if core.goal_features:
         return "goal features"
     if core.tighten or core.catch_up:
         return "tightened predicates"
-    model = MODELS[type(core.world)]
+    model = model_of(type(core.world))
     if (core._coupled is not None or core._ahead) and not hasattr(model, "shield_values"):
         return "coupled or look-ahead barriers"
     if getattr(core.world, "release_guard", None) is not None and not hasattr(model, "releases"):
@@ -541,7 +553,7 @@ class FastStep:
         if why is not None:
             raise ValueError(f"FastStep cannot step this core: {why}")
         self.core = core
-        self.model = MODELS[type(core.world)](core.world)
+        self.model = model_of(type(core.world))(core.world)
         self.agents = tuple(core.agents)
         # Coupled and look-ahead barriers (`correct_jointly`): the fast step tests them, and leaves the
         # steps whose actions break one to the batched core (`step` returns None), as it does the

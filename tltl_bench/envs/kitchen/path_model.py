@@ -110,7 +110,12 @@ class _Constants:
 
     def __init__(self, world: PathKitchenWorld) -> None:
         lay, rules, lib = world.layout, world.rules, world.library
-        carry, gain, rot_carry, rot_gain, dt = (c.numpy().reshape(2, -1) for c in world._dynamics_constants())
+        if hasattr(world, "_dynamics_constants"):  # the path level's own step
+            carry, gain, rot_carry, rot_gain, dt = (
+                c.numpy().reshape(2, -1) for c in world._dynamics_constants()
+            )
+        else:  # a world that steps itself (robosuite): its step's constants are not the model's
+            carry, gain, rot_carry, rot_gain, dt = np.zeros((2, 3)), np.zeros((2, 3)), *np.ones((3, 2, 1))
         self.carry, self.gain = carry.astype(_F32), gain.astype(_F32)
         self.rot = np.stack([rot_carry[:, 0], rot_gain[:, 0], dt[:, 0]], axis=1).astype(_F32)  # (2, 3)
         self.half_z = rules.half_z.numpy().astype(_F32)
@@ -156,7 +161,7 @@ class _Constants:
         )
         self.ketchup_tilt = float(rules.ketchup_tilt)
         self.hold_orientation = bool(world.hold_orientation)
-        self.gain_noise = world.gain_noise > 0
+        self.gain_noise = getattr(world, "gain_noise", 0.0) > 0
         # the predicate library's constants, per agent
         self.home = np.stack([lib.home[a].numpy() for a in AGENTS]).astype(_F32)
         self.box_lo = np.stack([lib.box_lo[a].numpy() for a in AGENTS]).astype(_F32)
@@ -1141,6 +1146,18 @@ class PathKitchenModel:
         )  # fmt: skip
         self.S[:] = torch.cat([p.reshape(-1) for p in parts]).numpy()
 
+    def _load_kitchen_state(self, s: KitchenState) -> None:
+        """Read a `KitchenState` (environment 0) alone: the path level's own fields (its angular
+        velocities, switch target, customer spot, gain factors) are left as they are."""
+        per = lambda d: (d[AGENTS[0]][0], d[AGENTS[1]][0])  # noqa: E731
+        head = (*per(s.eef_pos), *per(s.eef_quat), *per(s.eef_vel), *per(s.gripper), *per(s.attached),
+                *(h.to(torch.float32) for h in per(s.held)))  # fmt: skip
+        self.S[:_W] = torch.cat([p.reshape(-1) for p in head]).numpy()
+        tail = (s.obj_pos[0], s.obj_quat[0], s.switch_angle[0], s.cook_time[0], s.ketchup_time[0],
+                s.hotdog_ready[0], s.customer_time[0], s.t[0])  # fmt: skip
+        self.S[_O : _SC + _TARGET] = torch.cat([p.reshape(-1) for p in tail]).numpy()
+        self.S[_KN:_SP] = torch.cat([s.knob_pos[0], s.stand_pos[0]]).numpy()
+
     def store(self, world: PathKitchenWorld) -> None:
         """Write the state into environment 0 of `world` as a new state (the world's own step never
         writes into a state's tensors; callers keep states): a copy of the state, whose tensors are
@@ -1247,10 +1264,31 @@ class PathKitchenModel:
         _observe_flat(self.S, self.C, AGENTS.index(agent), out)
 
 
+class RobosuiteKitchenModel(PathKitchenModel):
+    """The robosuite kitchen's one environment (`world.KitchenWorld`) for the fast front: MuJoCo steps
+    it (the world's own `step`, its state read back after), and its predicates, observation and
+    shield predictions are `PathKitchenModel`'s compiled ones on that state (the same library, the
+    same linear model with the world's own fitted dynamics)."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+        super().__init__(world)
+
+    def load(self, world) -> None:
+        self._load_kitchen_state(world._state)
+
+    def store(self, world) -> None:
+        """Nothing to write: the world holds its own state (`step` reads it back)."""
+
+    def step(self, actions: Mapping[str, np.ndarray]) -> None:
+        self.world.step({a: torch.from_numpy(np.array(actions[a], dtype=_F32)[None]) for a in AGENTS})
+        self._load_kitchen_state(self.world._state)
+
+
 def _library_key(key: str) -> str:
     """`key` as `LIBRARY` spells it (``On(sausage,grill)`` → ``On(sausage, grill)``)."""
     name, args = parse_key(key)
     return f"{name}({', '.join(args)})" if args else name
 
 
-__all__ = ["LIBRARY", "PathKitchenModel"]
+__all__ = ["LIBRARY", "PathKitchenModel", "RobosuiteKitchenModel"]
