@@ -20,7 +20,6 @@ both agents and both observations bit for bit.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -43,7 +42,6 @@ from tltl_bench.envs.kitchen.predicates import (
 from tltl_bench.envs.kitchen.rules import DROP_LIMIT, ROLL
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.logic.ast import parse_key
-from tltl_bench.util.lazy import DeferredFields
 
 _F32 = np.float32
 _K = len(OBJECTS)
@@ -1092,11 +1090,28 @@ class _Cut:
 
 
 @dataclass(frozen=True)
-class _Stored(DeferredFields, KitchenState):
+class _Stored(KitchenState):
     """The state `PathKitchenModel.store` gives its world: a `KitchenState` whose tensors are made when
-    first read, from a copy of the model's state (the fast front reads none of them)."""
+    first read, from a copy of the model's state (the fast front reads none of them). Made by `of`,
+    without its fields: a field's first read finds none (`__getattr__`) and sets it from the copy.
+    Made the dataclass way (`dataclasses.replace`), it is a plain state."""
 
-    _deferred = tuple(f for f in KitchenState.__dataclass_fields__ if f != "origin")
+    @classmethod
+    def of(cls, cut: _Cut) -> _Stored:
+        state = object.__new__(cls)
+        object.__setattr__(state, "_cut", cut)
+        object.__setattr__(state, "origin", None)
+        return state
+
+    def __getattr__(self, name: str):
+        if name in _STATE_FIELDS and "_cut" in self.__dict__:
+            value = self.__dict__["_cut"].field(name)
+            object.__setattr__(self, name, value)
+            return value
+        raise AttributeError(name)
+
+
+_STATE_FIELDS = frozenset(f for f in KitchenState.__dataclass_fields__ if f != "origin")
 
 
 class PathKitchenModel:
@@ -1117,6 +1132,7 @@ class PathKitchenModel:
                 raise ValueError(f"no N = 1 model of the kitchen's predicates {unknown}")
             self.columns[a] = np.array([LIBRARY.index(_library_key(k)) for k in keys], dtype=np.int64)
         self.S = np.zeros(STATE_SIZE, dtype=_F32)
+        self._stored_target, self._stored_target_tensor = None, None  # see `store`
         self._views = {
             k: self.S[at : at + math.prod(shape)].reshape(shape) for k, (at, shape) in STATE.items()
         }
@@ -1163,12 +1179,12 @@ class PathKitchenModel:
         writes into a state's tensors; callers keep states): a copy of the state, whose tensors are
         made when first read (`_Stored`)."""
         S = self.S.copy()
-        cut = _Cut(S)
-        field = cut.field
-        world._state = _Stored(**{name: functools.partial(field, name) for name in _Stored._deferred})
-        target = S[_SC + _TARGET]
-        if target != world._switch_target[0]:  # the world replaces it, never writes into it
+        world._state = _Stored.of(_Cut(S))
+        target = float(S[_SC + _TARGET])
+        if target != self._stored_target or world._switch_target is not self._stored_target_tensor:
+            # the world replaces it, never writes into it: the one it holds stays while it is the same
             world._switch_target = torch.from_numpy(S[_SC + _TARGET : _SC + _TARGET + 1])
+            self._stored_target, self._stored_target_tensor = target, world._switch_target
         w = S[_W : _W + 6].reshape(2, 1, 3)
         world._ang_vel = {AGENTS[0]: torch.from_numpy(w[0]), AGENTS[1]: torch.from_numpy(w[1])}
 
