@@ -108,7 +108,7 @@ def _episodes(options: dict, seed: int, steps: int, shield_every: int = 1) -> di
 
 
 def test_the_model_steps_and_reads_as_the_world():
-    counts = _episodes({}, seed=2, steps=600, shield_every=4)
+    counts = _episodes({}, seed=2, steps=600, shield_every=8)
     assert counts["grasps"] >= 3 and counts["releases"] >= 3
     assert counts["cooked"] > 0 and counts["ketchup"] > 0 and counts["ready"] == 1 and counts["customer"] == 1
 
