@@ -711,11 +711,14 @@ def _observe(i, pos, quat, vel, grip, att, obj, oquat, sc, knob, stand, geom, se
 
 
 @numba.njit(cache=True, nogil=True)
-def _predict(i, joint, kind, act, pos, vel, grip, att, obj, model, rate, pos_out, grip_out, obj_out):
+def _predict(
+    i, joint, kind, act, pos, vel, grip, att, obj, model, rate, pos_out, grip_out, obj_out, reread=True
+):
     """The state the shield predicts for agent i (`SpecCore.shield_prediction`, the kitchen's
     `linearize_joint`): the other agent first (with `joint`), then agent i, each under its action by
     the linear model (`KitchenState.predict`; `kind` 1: two steps on), and agent i's end effector as
-    `linearize_plan` reads it, moved by the displacement recomputed from the prediction."""
+    `linearize_plan` reads it, moved by the displacement recomputed from the prediction (without
+    `reread`: at p + δ, the state `predict` makes, which the cross Jacobians' differences start from)."""
     pos_out[:] = pos
     grip_out[:] = grip
     obj_out[:] = obj
@@ -726,7 +729,7 @@ def _predict(i, joint, kind, act, pos, vel, grip, att, obj, model, rate, pos_out
         delta = np.empty(3, np.float32)
         for d in range(3):
             delta[d] = model[b, kind, 0, d] * vel[b, d] + model[b, kind, 1, d] * act[b, d]
-        if b == i:
+        if b == i and reread:  # as `linearize_plan` reads it (without `reread`: `predict`'s own state)
             for d in range(3):
                 delta[d] = (pos[i, d] + delta[d]) - pos[i, d]
         for d in range(3):
@@ -982,7 +985,7 @@ def _shield_jacobians(S, C, act, i, cols, coupled, joint, vals, jac, cross):
             continue
         # the other agent's z ± FD_STEP at the state `predict` made (its hand at p + δ)
         o = 1 - i
-        _predicted_state(i, step, act, pos, vel, grip, att, obj, model, rate, pr, gr, orr)
+        _predict(i, True, step, act, pos, vel, grip, att, obj, model, rate, pr, gr, orr, False)
         raw_o = grip[o] + rate * act[o, 6]
         slope_o = rate * (one if raw_o > 0 and raw_o < 1 else zero)
         h, two_h = np.float32(1e-3), np.float32(2e-3)
@@ -1012,29 +1015,6 @@ def _shield_jacobians(S, C, act, i, cols, coupled, joint, vals, jac, cross):
                     else:
                         cross[kind, j, 6] = slope_j * slope_o
     return True
-
-
-@numba.njit(cache=True, nogil=True)
-def _predicted_state(i, step, act, pos, vel, grip, att, obj, model, rate, pos_out, grip_out, obj_out):
-    """The state `KitchenState.predict` makes for agent i under every agent's action (the other
-    first): its hand at p + δ, not re-read as `_predict` reads it."""
-    pos_out[:] = pos
-    grip_out[:] = grip
-    obj_out[:] = obj
-    zero, one = np.float32(0.0), np.float32(1.0)
-    for b in (1 - i, i):
-        delta = np.empty(3, np.float32)
-        for d in range(3):
-            delta[d] = model[b, step, 0, d] * vel[b, d] + model[b, step, 1, d] * act[b, d]
-            pos_out[b, d] = pos[b, d] + delta[d]
-        grip_out[b] = min(max(grip[b] + rate * act[b, 6], zero), one)
-        carries = False
-        for k in range(_K):
-            carries = carries or att[b, k] != 0
-        if carries:
-            for k in range(_K):
-                for d in range(3):
-                    obj_out[k, d] = obj_out[k, d] + att[b, k] * delta[d]
 
 
 @numba.njit(cache=True, nogil=True)
