@@ -1,2 +1,3 @@
 """What every layer of the package may use: the lazy fields of a result (`lazy`) and the helpers of
-the compiled (numba) loops (`compiled`). Nothing here imports another part of the package."""
+the compiled (numba) loops and the choice of route by device (`compiled`), and the count of host round
+trips (`syncs`). Nothing here imports another part of the package."""
