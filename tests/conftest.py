@@ -12,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "tasks"
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # `from strategies import ...`
+sys.path.insert(0, str(ROOT))  # the package of this checkout, whichever one the environment installed
 
 
 def require_system(tool: str, package: str) -> None:

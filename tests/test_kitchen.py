@@ -531,7 +531,8 @@ def test_the_robosuite_shield_predicts_where_a_released_plate_comes_to_rest():
         lifted = state.obj("red")[0].clone()
         assert float(lifted[2]) > float(grasp[2] - w.library.red_rim[2]) + 0.025  # in the air
         assert w.release_guard("baxter", state, torch.tensor([[0.0] * 7])) is None  # still held
-        rows, released, kept, keep = w.release_guard("baxter", state, let_go)
+        rows, released, kept, keep, lets_go = w.release_guard("baxter", state, let_go)
+        assert lets_go.all()
         assert rows.tolist() == [0] and keep[0, 6] == 0.0
         predicted = released.obj("red")[0]
         assert float(predicted[2]) < float(lifted[2]) - 0.025  # down on the counter

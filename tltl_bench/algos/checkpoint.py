@@ -39,6 +39,8 @@ def run_key(env_id: str, env_options: Mapping, config, seed: int) -> dict:
         hyper.get("curriculum_mix") == "uniform"
     ):  # the default before the option existed: old checkpoints resume
         del hyper["curriculum_mix"]
+    if hyper.get("device") == "cpu":  # likewise
+        del hyper["device"]
     return {"env_id": env_id, "env_options": dict(env_options), "config": hyper, "seed": int(seed)}
 
 

@@ -307,7 +307,12 @@ class Trainer:
 
 
 def _plain(values: dict) -> dict:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+    """Hyperparameters as a record keeps them: tuples as lists, and the default device (the CPU) left
+    out, so that a record made before there was a choice of device is the same run as one made now."""
+    out = {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+    if out.get("device") == "cpu":
+        del out["device"]
+    return out
 
 
 def list_methods(directory: str | Path | None = None) -> list[str]:

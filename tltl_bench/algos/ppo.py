@@ -40,6 +40,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from tltl_bench.algos.checkpoint import open_checkpoint, run_key, save_atomic
+from tltl_bench.envs.core import on_device
+from tltl_bench.envs.registry import checked_device
 from tltl_bench.envs.torchrl import CURRICULUM_MIXES, SpecTorchEnv, make_torch_env
 
 CHECKPOINT_VERSION = 1
@@ -72,6 +74,8 @@ class PPOConfig:
             of FSPA edges to acceptance (0: the paper's Eq. 11 reward alone; see `progress_shaping`).
         norm_steps: steps of random rollouts that fit the observation normalisation.
         checkpoint_every: iterations between checkpoints.
+        device: where the environments, the networks and the updates run (``"cpu"``, ``"cuda"``):
+            the environments take the tensor route there (`tltl_bench.util.compiled.route`).
     """
 
     frames: int
@@ -93,9 +97,14 @@ class PPOConfig:
     progress_bonus: float = 0.0
     norm_steps: int = 50
     checkpoint_every: int = 1
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
+        try:  # whether this machine has it is asked when training starts (`train_ppo`)
+            self.device = str(torch.device(self.device))
+        except (RuntimeError, TypeError):
+            raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {self.device!r}") from None
         if not self.frames_per_batch:
             self.frames_per_batch = 128 * self.num_envs
         if self.frames <= 0 or self.num_envs <= 0:
@@ -365,7 +374,8 @@ def train_ppo(
     on_policy: Callable[[dict, Callable], None] | None = None,
     reward_model: RewardModel | None = None,
 ) -> TrainResult:
-    """Train one policy per agent with PPO.
+    """Train one policy per agent with PPO, on `config.device` (the environments, the networks and the
+    updates all run in that device's context).
 
     Args:
         env_id: a registered environment (``"nav2d-v0"``).
@@ -393,6 +403,24 @@ def train_ppo(
     Returns:
         the trained policies and the metrics history.
     """
+    device = checked_device(config.device)
+    with on_device(device):
+        return _train_ppo(env_id, env_options, config, seed, checkpoint_path=checkpoint_path,
+                          on_iteration=on_iteration, on_policy=on_policy, reward_model=reward_model)  # fmt: skip
+
+
+def _train_ppo(
+    env_id: str,
+    env_options: Mapping[str, object],
+    config: PPOConfig,
+    seed: int,
+    *,
+    checkpoint_path: str | os.PathLike | None = None,
+    on_iteration: Callable[[dict], None] | None = None,
+    on_policy: Callable[[dict, Callable], None] | None = None,
+    reward_model: RewardModel | None = None,
+) -> TrainResult:
+    """`train_ppo` in its device's context."""
     torch.manual_seed(seed)
     options = dict(env_options)
     key = run_key(env_id, options, config, seed)
@@ -400,6 +428,7 @@ def train_ppo(
 
     base = make_torch_env(
         env_id,
+        device=config.device,
         num_envs=config.num_envs,
         curriculum=config.curriculum,
         curriculum_mix=config.curriculum_mix,

@@ -82,9 +82,10 @@ class BatchedWorld:
     # predicted under `action`; without it the core differentiates `predicates ∘ predict` by autograd.
     #
     # Optional, for the shield's discrete part: `release_guard(agent, state, action) -> (rows, released,
-    # kept, keep) | None`: where `action` lets go of a held object, those rows (M,), the state predicted
-    # there with the object at rest and with it kept in hand, and the action that keeps it (M, A). The
-    # core keeps hold where letting go would break a barrier the kept state does not (`Core.step`).
+    # kept, keep, lets_go) | None`: where `action` lets go of a held object, those rows (M,), the state
+    # predicted there with the object at rest and with it kept in hand, the action that keeps it (M, A),
+    # and (M,) which rows let go (all, except on the tensor route, where the rows are every environment).
+    # The core keeps hold where letting go would break a barrier the kept state does not (`Core.step`).
     #
     # Optional, for starts in the middle of a task from a `tltl_bench.envs.stages.StageBank`:
     # `snapshot() -> dict[str, Tensor]` (the whole state, leading dimension N) and

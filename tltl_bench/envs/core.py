@@ -19,6 +19,8 @@ Step of one agent (all N environments at once):
 
 from __future__ import annotations
 
+import contextlib
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
@@ -32,6 +34,7 @@ from tltl_bench.rl.joint import correct_jointly
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig
 from tltl_bench.util import lazy
+from tltl_bench.util import compiled, lazy
 from tltl_bench.util.autograd import linearize_by_autograd
 from tltl_bench.util.lazy import DeferredFields
 
@@ -39,6 +42,24 @@ GOAL_LITERALS = 2
 """The literals of the reward's clause described by `SpecCore.goal`."""
 GOAL_BOUND = 10.0
 """Goal features are clipped to ±this."""
+
+
+def on_device(device: torch.device | str):
+    """The block in which tensors made without a device are made on `device` (torch's device context;
+    nothing on the CPU, so the CPU's steps pay nothing for it)."""
+    dev = torch.device(device)
+    return contextlib.nullcontext() if dev.type == "cpu" else dev
+
+
+def _on_own_device(method):
+    """Run a `SpecCore` method in its device's context (`on_device`)."""
+
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        with on_device(self.device):
+            return method(self, *args, **kwargs)
+
+    return run
 
 
 def act_until_done(act, agents, done: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -143,6 +164,8 @@ class SpecCore:
         if int(catch_up) < 0:
             raise ValueError(f"catch_up must be >= 0 steps, got {catch_up}")
         self.world = world
+        #: where the tensors live: the device `make` built the core on (`on_device`)
+        self.device = torch.get_default_device()
         self.goal_features = bool(goal_features)
         self._stages = stages
         self.agents = tuple(world.agents)
@@ -177,6 +200,7 @@ class SpecCore:
         # agent's shield asks for the per-agent rule, the columns of each agent's predicates that
         # depend on each other agent's action.
         self._coupled = None
+        self._alone_columns: dict[tuple, torch.Tensor] = {}  # (agent, others) → their coupled columns
         joint = all(rt.shield.config.coupling == "joint" for rt in self.runtimes.values())
         if shield and joint and len(self.agents) > 1 and hasattr(world, "linearize_joint"):
             found = {a: {b: c for b, c in world.coupled_columns(a).items() if len(c)} for a in self.agents}
@@ -202,7 +226,13 @@ class SpecCore:
         self.t = torch.zeros(n, dtype=torch.long)
         self.done = {a: torch.zeros(n, dtype=torch.bool) for a in self.agents}
         self.values: dict[str, torch.Tensor] = {}
-        self.generator = torch.Generator().manual_seed(0)
+        self.generator = torch.Generator(device=self.device).manual_seed(0)
+        # The action bounds as tensors, made once (a tensor made from numbers in a step is a copy)
+        self._action_bounds = {
+            a: (torch.as_tensor(world.action_low[a], dtype=torch.float32),
+                torch.as_tensor(world.action_high[a], dtype=torch.float32))
+            for a in self.agents
+        }  # fmt: skip
         self._goal: dict[str, torch.Tensor] = {}  # the last observation's goal features
         self._goal_columns = {a: self._task_columns(a) for a in self.agents}
         self._goal_lookup = {}  # per predicate column: its place among those `goal` reads
@@ -299,8 +329,10 @@ class SpecCore:
             if others and shield.config.alone:
                 # Each agent's share of a coupled barrier, with the others held still.
                 vals_alone, jac_alone, _ = self.shield_prediction(a, state, actions, joint=False)
-                columns = torch.unique(torch.cat([self._coupled[a][b] for b in others]))
-                alone = (vals_alone, jac_alone, columns)
+                key = (a, tuple(others))
+                if key not in self._alone_columns:  # fixed by the agents: made once
+                    self._alone_columns[key] = torch.unique(torch.cat([self._coupled[a][b] for b in others]))
+                alone = (vals_alone, jac_alone, self._alone_columns[key])
             calls.append((shield, self.q[a], actions[a], self.values[a], vals_pred, jac, ahead, alone))
         return calls, cross
 
@@ -384,6 +416,7 @@ class SpecCore:
         if seed is not None:
             self.generator.manual_seed(int(seed))
 
+    @_on_own_device
     def reset(self, seed: int | None = None, mask: torch.Tensor | None = None,
               initial_states: Mapping[str, torch.Tensor] | None = None, strict: bool = False,
               at_rest: bool = False):  # fmt: skip
@@ -512,6 +545,7 @@ class SpecCore:
         k = idx.clamp(min=0)
         return {a: torch.where(hit, bank.q[k, bank.agents.index(a)], natural[a]) for a in self.agents}
 
+    @_on_own_device
     def step(self, actions: Mapping[str, torch.Tensor]):
         """Step every environment; returns obs, rewards, terminated, truncated, info (dicts by agent)."""
         state = self.world.get_state()
@@ -525,9 +559,8 @@ class SpecCore:
             shield_out = dict(zip(self.agents, correct_jointly(calls, cross)))
         for a in self.agents:
             act = shield_out[a].action if a in shield_out else proposed[a]
-            low = torch.as_tensor(self.world.action_low[a], dtype=act.dtype)
-            high = torch.as_tensor(self.world.action_high[a], dtype=act.dtype)
-            executed[a] = torch.clamp(act, low, high)
+            low, high = self._action_bounds[a]
+            executed[a] = torch.clamp(act, low.to(act.dtype), high.to(act.dtype))
         kept = self._keep_hold(state, executed) if self.shield_on else {}
         self.world.step(executed)
         new_state = self.world.get_state()
@@ -577,15 +610,18 @@ class SpecCore:
             found = guard(a, state, executed[a])
             if found is None:
                 continue
-            rows, released, kept, keep = found
+            rows, released, kept, keep, lets_go = found
             shield = self.runtimes[a].shield
             q = self.q[a].index_select(0, rows)
             now = self.predicates(a, self.world.state_rows(state, rows))
             h_go, _ = shield.barrier_values(q, self.predicates(a, released), now)
             h_keep, _ = shield.barrier_values(q, self.predicates(a, kept), now)
             delta = shield.barrier_margins(q, now)
-            bad = (h_go < torch.minimum(h_keep, delta)).any(dim=1)  # NaN: no barrier there
-            if bool(bad.any()):
+            bad = (h_go < torch.minimum(h_keep, delta)).any(dim=1) & lets_go  # NaN: no barrier there
+            if compiled.tensor_route(bad):  # every row was posed (`release_guard`): kept by a select
+                executed[a] = torch.where(bad[:, None], keep.to(executed[a].dtype), executed[a])
+                out[a] = bad
+            elif bool(bad.any()):
                 rows, keep = rows[bad], keep[bad].to(executed[a].dtype)
                 executed[a] = executed[a].index_copy(0, rows, keep)
                 out[a] = torch.zeros(self.num_envs, dtype=torch.bool).index_fill(0, rows, True)

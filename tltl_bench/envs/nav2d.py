@@ -79,6 +79,7 @@ class Nav2dWorld(BatchedWorld):
         self.action_high = {"robot": 1.0}
         self.shield_dims = {"robot": None}
         self.pos = torch.zeros(self.num_envs, 2)
+        self._walls = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # ∇ of Inside(w)
 
     def reset(self, mask: torch.Tensor, generator: torch.Generator) -> None:
         n = int(mask.sum())
@@ -127,7 +128,7 @@ class Nav2dWorld(BatchedWorld):
         d = pred[:, None, :] - self.centres[None]
         norm = torch.linalg.vector_norm(d, dim=-1, keepdim=True)
         towards = torch.where(norm > 0, -d / norm.clamp_min(1e-12), torch.zeros_like(d))
-        walls = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]).expand(len(pred), 4, 2)
+        walls = self._walls.expand(len(pred), 4, 2)
         return values, self.step_size * torch.cat([towards, walls], dim=1)
 
     def observe(self, agent: str) -> torch.Tensor:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import torch
+
 from tltl_bench.logic.errors import closest
 
 
@@ -55,7 +57,7 @@ _FRONT_OPTIONS = {
 }
 
 
-def make(env_id: str, **options):
+def make(env_id: str, device: str | torch.device = "cpu", **options):
     """Make a registered environment's batched core, a `tltl_bench.envs.core.SpecCore` of ``num_envs``
     environments (default 1). The fronts over it: `make_parallel_env` (PettingZoo, N = 1),
     `tltl_bench.envs.torchrl.make_torch_env` (TorchRL, batched) and ``gymnasium.make("tltl_bench/...")``
@@ -63,22 +65,46 @@ def make(env_id: str, **options):
 
     Args:
         env_id: for example ``"nav2d-v0"``.
+        device: where the environments' tensors live (``"cuda"``, ``"cuda:1"``): the world, the
+            automata, the shield and the QPs are made there and every step runs there (the tensor
+            route, `tltl_bench.util.compiled.route`). A world that is not torch (robosuite's MuJoCo)
+            runs on the CPU only.
         **options: the environment's own options (see its docstring).
 
     Raises:
         KeyError: for an unknown id; the message lists the known ones.
         TypeError: for an option of a front (``render_mode``), or a factory that made no `SpecCore`.
+        ValueError: for a device this machine does not have.
     """
-    from tltl_bench.envs.core import SpecCore
+    from tltl_bench.envs.core import SpecCore, on_device
 
     for key, why in _FRONT_OPTIONS.items():
         if key in options:
             raise TypeError(f"{env_id}: {why}")
+    dev = checked_device(device)
     factory = _factory(env_id)
-    core = factory(**options)
+    with on_device(dev):
+        core = factory(**options)
     if not isinstance(core, SpecCore):
         raise TypeError(f"the factory of {env_id} made a {type(core).__name__}, not a SpecCore")
     return core
+
+
+def checked_device(device: str | torch.device) -> torch.device:
+    """`device` as a torch device, or a ValueError that says why this machine cannot use it."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device {device!r} is not a device torch knows ({err}); use 'cpu' or 'cuda'") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: this machine has no CUDA device (torch {torch.__version__}, "
+                             f"built {'with' if torch.version.cuda else 'without'} CUDA); use device='cpu'")  # fmt: skip
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise ValueError(f"device {device!r}: the environments run on 'cpu' or 'cuda'")
+    return dev
 
 
 def make_parallel_env(env_id: str, render_mode: str | None = None, **options):

@@ -52,7 +52,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from tltl_bench.envs.core import AgentStepInfo, SpecCore
+from tltl_bench.envs.core import AgentStepInfo, SpecCore, on_device
 
 INFO_FLOAT = ("cbf_min", "shield_correction")
 INFO_BOOL = ("shield_intervened", "shield_fallback", "violated", "accepted")
@@ -183,7 +183,11 @@ class SpecTorchEnv(EnvBase):
             raise ValueError(f"curriculum_mix must be one of {CURRICULUM_MIXES}, got {curriculum_mix!r}")
         if done_mode not in ("all", "any"):
             raise ValueError(f"done_mode must be 'all' or 'any', got {done_mode!r}")
-        super().__init__(device="cpu", batch_size=torch.Size([core.num_envs]))
+        super().__init__(device=core.device, batch_size=torch.Size([core.num_envs]))
+        with on_device(core.device):  # its own tensors live where the core's do
+            self._set_up(core, curriculum, curriculum_mix, done_mode, seed)
+
+    def _set_up(self, core: SpecCore, curriculum, curriculum_mix, done_mode, seed) -> None:
         self.core = core
         self.agents = tuple(core.agents)
         self.curriculum = float(curriculum)
@@ -262,6 +266,10 @@ class SpecTorchEnv(EnvBase):
         self.core.seed(seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        with on_device(self.core.device):
+            return self._reset_here(tensordict)
+
+    def _reset_here(self, tensordict: TensorDictBase | None) -> TensorDictBase:
         n = self.core.num_envs
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         mask = torch.ones(n, dtype=torch.bool) if reset is None else reset.reshape(n).to(torch.bool)
@@ -281,6 +289,10 @@ class SpecTorchEnv(EnvBase):
         return self._output(obs, infos, rewards=None, root_done=self._root_done())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with on_device(self.core.device):
+            return self._step_here(tensordict)
+
+    def _step_here(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.core.num_envs
         actions = {}
         for a in self.agents:
@@ -427,7 +439,8 @@ def make_torch_env(
         curriculum, curriculum_mix: see `SpecTorchEnv`.
         done_mode: see `SpecTorchEnv`.
         seed: seed of the environment's generator.
-        **options: the environment's own options (``shield``, ``knowledge``, ``horizon``, ...).
+        **options: the environment's own options (``shield``, ``knowledge``, ``horizon``, ...), and
+            ``device`` (`tltl_bench.envs.registry.make`: the env's device is its core's).
 
     Returns:
         a `SpecTorchEnv` over the environment's batched core.

@@ -3,6 +3,12 @@ barriers' joint QPs over the agents' stacked actions, and the recovering fallbac
 
 `CBFShield` (`tltl_bench.rl.shield`) poses each agent's conditions; `correct_jointly` decides which rows
 need which QP and solves them (`tltl_bench.qp`: the batched solver, or piqp for a few rows).
+
+On the tensor route (`tltl_bench.util.compiled.route`: a GPU) the rows are not gathered: every row's QP
+is posed and solved, and masks keep the answers of the rows that need them (a gather of the rows that
+need a QP has a size that only the device knows, so the host would wait for it). A row that needs no
+correction has ā = 0 as its QP's answer (the RL action keeps every condition and its bounds), so
+both routes give the same corrections, to the solver's tolerance.
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from tltl_bench.qp import solve_batch, solve_piqp
-from tltl_bench.util import lazy
+from tltl_bench.util import compiled, lazy
 
 
 def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,8 +47,11 @@ def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:
     return res.x, res.feasible
 
 
-def _recovered(problem, x: torch.Tensor, ok: torch.Tensor, fallback: str) -> torch.Tensor:
-    """x with the infeasible problems' answers replaced by the recovering fallback's (`recover`)."""
+def _recovered(problem, x: torch.Tensor, ok: torch.Tensor, fallback: str, dense: bool = False) -> torch.Tensor:
+    """x with the infeasible problems' answers replaced by the recovering fallback's (`recover`; with
+    `dense`, computed for every problem and kept where infeasible)."""
+    if dense:
+        return torch.where(ok[:, None], x, recover(*problem).to(x.dtype)) if fallback == "recover" else x
     bad = torch.nonzero(~ok).flatten()
     if len(bad) and fallback == "recover":
         x = x.clone()
@@ -94,26 +103,29 @@ def correct_jointly(calls, cross=None) -> list:
     """
     posed = [sh._pose(*args) for sh, *args in calls]
     n = posed[0].action.shape[0] if posed else 0
+    dev = posed[0].action.device if posed else torch.device("cpu")
+    dense = bool(posed) and compiled.tensor_route(posed[0].action)
+    every = torch.arange(n, device=dev)
     cross = {k: v for k, v in (cross or {}).items() if len(v[0])}
     group = sorted({i for key in cross for i in key})
-    below = min((p.shield.config.piqp_below for p in posed), default=0)
-    joint = torch.zeros(n, dtype=torch.bool)
+    below = 0 if dense else min((p.shield.config.piqp_below for p in posed), default=0)
+    joint = torch.zeros(n, dtype=torch.bool, device=dev)
     coupled: dict[int, torch.Tensor] = {}  # per agent of the group: (N, K) its barrier slots that are coupled
     if group:
         for i in group:
             p = posed[i]
             cols, _sign, real = p.shield._barrier_slots(p)
             mine = [v[0] for (a, _b), v in cross.items() if a == i]
-            mask = torch.zeros(real.shape, dtype=torch.bool)
+            mask = torch.zeros(real.shape, dtype=torch.bool, device=dev)
             if mine:
-                mask = torch.isin(cols, torch.unique(torch.cat(mine))) & real
+                mask = torch.isin(cols, torch.cat(mine).to(dev)) & real
             coupled[i] = mask
             # A coupled condition the RL actions break: the agents share its correction.
             joint |= (mask & (p.all_rhs() < 0)).any(dim=1)
     corr: list[torch.Tensor | None] = [None] * len(posed)
     fell: list[torch.Tensor | None] = [None] * len(posed)
-    own = [torch.nonzero(p.need & ~joint).flatten() if group and k in group else torch.nonzero(p.need).flatten()
-           for k, p in enumerate(posed)]  # fmt: skip
+    want = [p.need & ~joint if group and k in group else p.need for k, p in enumerate(posed)]
+    own = [every if dense else torch.nonzero(w).flatten() for w in want]  # the rows posed
     todo = [k for k, ix in enumerate(own) if len(ix)]
     if todo:
         problems = [posed[k].shield._rows(posed[k], own[k]) for k in todo]
@@ -126,18 +138,24 @@ def correct_jointly(calls, cross=None) -> list:
             start = 0
             for t in ts:
                 k, stop = todo[t], start + len(own[todo[t]])
-                xk = _recovered(problems[t], x[start:stop], ok[start:stop], posed[k].shield.config.fallback)
                 p = posed[k]
-                corr[k] = torch.zeros(n, len(p.dims), dtype=p.action.dtype)
+                xk = _recovered(problems[t], x[start:stop], ok[start:stop], p.shield.config.fallback, dense)
+                failed = ~ok[start:stop]
+                if dense:  # only the rows that need a correction take it
+                    xk, failed = torch.where(want[k][:, None], xk, 0.0), failed & want[k]
+                corr[k] = torch.zeros(n, len(p.dims), dtype=p.action.dtype, device=dev)
                 corr[k][own[k]] = xk.to(p.action.dtype)
-                fell[k] = torch.zeros(n, dtype=torch.bool)
-                fell[k][own[k]] = ~ok[start:stop]
+                fell[k] = torch.zeros(n, dtype=torch.bool, device=dev)
+                fell[k][own[k]] = failed
                 start = stop
     if group:
-        joint |= _broken_by_corrections(posed, group, cross, coupled, corr, joint)
-        rows = torch.nonzero(joint).flatten()
-        if len(rows):
-            _solve_joint(posed, group, cross, rows, corr, fell, below)
+        joint |= _broken_by_corrections(posed, group, cross, coupled, corr, joint, dense)
+        if dense:
+            _solve_joint(posed, group, cross, every, corr, fell, below, where=joint)
+        else:
+            rows = torch.nonzero(joint).flatten()
+            if len(rows):
+                _solve_joint(posed, group, cross, rows, corr, fell, below)
     return [p.shield._finish(p, corr[k], fell[k]) for k, p in enumerate(posed)]
 
 
@@ -163,9 +181,10 @@ def _cross_block(p, rows: torch.Tensor, entry, dims: torch.Tensor) -> torch.Tens
     for (slot_col, sign, real), j in parts:
         d = len(dims)
         if j is None:
-            blocks.append(torch.zeros(*slot_col.shape, d, dtype=sign.dtype))
+            blocks.append(torch.zeros(*slot_col.shape, d, dtype=sign.dtype, device=sign.device))
             continue
-        place = torch.full((int(max(slot_col.max(), cols.max())) + 1,), -1, dtype=torch.long)
+        # Every barrier's column and every coupled column is one of the agent's predicate columns.
+        place = torch.full((len(p.shield.compiled.predicates),), -1, dtype=torch.long, device=sign.device)
         place[cols] = torch.arange(len(cols))
         where = place[slot_col]  # (B, K): the barrier's place among `cols`, −1 if not coupled
         got = lazy.rows(j, rows, cols).index_select(2, dims).to(sign.dtype)  # (B, C, D_j)
@@ -176,20 +195,23 @@ def _cross_block(p, rows: torch.Tensor, entry, dims: torch.Tensor) -> torch.Tens
     return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
 
 
-def _broken_by_corrections(posed, group, cross, coupled, corr, joint, tol: float = 1e-6) -> torch.Tensor:
+def _broken_by_corrections(
+    posed, group, cross, coupled, corr, joint, dense: bool = False, tol: float = 1e-6
+) -> torch.Tensor:
     """(N,) the rows (not yet `joint`) where the corrections the agents' own QPs found, added together,
-    break one of their coupled conditions."""
+    break one of their coupled conditions (with `dense`, tested in every row and masked)."""
     n = len(joint)
-    out = torch.zeros(n, dtype=torch.bool)
+    out = torch.zeros(n, dtype=torch.bool, device=joint.device)
     for i in group:
         p = posed[i]
         partners = [(j, entry) for (a, j), entry in cross.items() if a == i and corr[j] is not None]
         if not partners:
             continue
-        moved = torch.zeros(n, dtype=torch.bool)
+        moved = torch.zeros(n, dtype=torch.bool, device=joint.device)
         for j, _entry in partners:
             moved |= corr[j].abs().amax(dim=1) > 0
-        rows = torch.nonzero(moved & ~joint & coupled[i].any(dim=1)).flatten()
+        candidate = moved & ~joint & coupled[i].any(dim=1)
+        rows = torch.arange(n, device=joint.device) if dense else torch.nonzero(candidate).flatten()
         if not len(rows):
             continue
         G, h, _lb, _ub, sel, _hold = p.shield._rows(p, rows)
@@ -200,19 +222,23 @@ def _broken_by_corrections(posed, group, cross, coupled, corr, joint, tol: float
             g = _cross_block(p, rows, entry, posed[j].dims).to(G.dtype)
             lhs = lhs + (g @ corr[j][rows].to(G.dtype)[..., None])[..., 0]
         bad = (sel & (lhs > h + tol)).any(dim=1)
-        out[rows[bad]] = True
+        if dense:
+            out |= candidate & bad
+        else:
+            out[rows[bad]] = True
     return out
 
 
-def _solve_joint(posed, group, cross, rows, corr, fell, below) -> None:
+def _solve_joint(posed, group, cross, rows, corr, fell, below, where: torch.Tensor | None = None) -> None:
     """The joint QPs of `rows` over the stacked corrections of the agents of `group` (see
-    `correct_jointly`); writes each agent's share into `corr` and `fell` (in place)."""
+    `correct_jointly`); writes each agent's share into `corr` and `fell` (in place); with `where`
+    ((B,) bool), only in those of the rows (the tensor route poses every row)."""
     parts = [posed[i].shield._rows(posed[i], rows) for i in group]
     dims = [len(posed[i].dims) for i in group]
     widths = [part[0].shape[1] for part in parts]
     dtype = parts[0][0].dtype
     B, K, D = len(rows), sum(widths), sum(dims)
-    G = torch.zeros(B, K, D, dtype=dtype)
+    G = torch.zeros(B, K, D, dtype=dtype, device=rows.device)
     r0 = 0
     for a, i in enumerate(group):
         c0 = 0
@@ -231,15 +257,19 @@ def _solve_joint(posed, group, cross, rows, corr, fell, below) -> None:
                     for k in range(1, 6)))  # fmt: skip
     x, ok = _solve([problem], below)
     fallback = "recover" if any(posed[i].shield.config.fallback == "recover" for i in group) else "hold"
-    x = _recovered(problem, x, ok, fallback)
+    x = _recovered(problem, x, ok, fallback, dense=where is not None)
     c0 = 0
     for a, i in enumerate(group):
         p = posed[i]
         if corr[i] is None:
-            corr[i] = torch.zeros(len(p.need), dims[a], dtype=p.action.dtype)
-            fell[i] = torch.zeros(len(p.need), dtype=torch.bool)
-        corr[i][rows] = x[:, c0 : c0 + dims[a]].to(p.action.dtype)
-        fell[i][rows] = ~ok
+            corr[i] = torch.zeros(len(p.need), dims[a], dtype=p.action.dtype, device=rows.device)
+            fell[i] = torch.zeros(len(p.need), dtype=torch.bool, device=rows.device)
+        share, failed = x[:, c0 : c0 + dims[a]].to(p.action.dtype), ~ok
+        if where is not None:
+            share = torch.where(where[:, None], share, corr[i][rows])
+            failed = torch.where(where, failed, fell[i][rows])
+        corr[i][rows] = share
+        fell[i][rows] = failed
         c0 += dims[a]
 
 
@@ -261,7 +291,8 @@ def recover(G, h, lb, ub, mask, hold, weight: float = RECOVER_WEIGHT) -> torch.T
     hn = torch.where(real, h / scale, torch.zeros_like(h))
     eye = torch.eye(K, dtype=G.dtype, device=G.device).expand(B, K, K)
     zeros = torch.zeros(B, K, dtype=G.dtype, device=G.device)
-    P = torch.cat([torch.ones(D, dtype=G.dtype), torch.full((K,), float(weight), dtype=G.dtype)])
+    P = torch.cat([torch.ones(D, dtype=G.dtype, device=G.device),
+                   torch.full((K,), float(weight), dtype=G.dtype, device=G.device)])  # fmt: skip
     res = solve_batch(
         torch.cat([Gn, -eye], dim=2),
         hn,

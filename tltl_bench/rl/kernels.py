@@ -1,11 +1,17 @@
 """The shield's compiled kernels (numba, over the fixed tables of `CBFShield`): each row's barrier values,
 the test of the RL action against the linearised conditions, and the assembly of the QPs of the rows
-that need one. `CBFShield` calls them on the host's arrays; the general torch path computes the same."""
+that need one. `CBFShield` calls them on the host's arrays; the general torch path computes the same.
+
+Each has its tensor route's twin (`*_tensors`, `tltl_bench.util.compiled.route`): the same formulas as
+batched tensor operations on the tables' device, bit for bit the loops' results."""
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+import torch
+
+from tltl_bench.util import compiled
 
 
 @numba.njit(cache=True, nogil=True)
@@ -72,3 +78,41 @@ def assemble(ix, q, long, flt, ok, b, rows, dims, rhs, lb, ub, a_sub, G, h, sel,
             if v > hi:
                 v = hi
             lb_ix[t, d], ub_ix[t, d], hold[t, d] = lo, hi, v
+
+
+def barrier_values_tensors(q, long, flt, b, values):
+    """`barrier_values` on tensors: (N, b) h (0 in unused slots) and (N,) cbf_min."""
+    lq, fq = long.index_select(0, q), flt.index_select(0, q)
+    unused = fq[:, b : 2 * b] != 0
+    v = values.gather(1, lq[:, :b]) * fq[:, :b]
+    h = torch.where(unused, torch.zeros_like(v), v)
+    cbf_min = compiled.first_min(torch.where(unused, torch.full_like(v, torch.inf), v))  # NaN wins
+    return h, cbf_min
+
+
+def barrier_test_tensors(q, long, flt, b, values_t, sub, lb, ub, delta, keep):
+    """`barrier_test` on tensors: (N, b) h_t and rhs, (N,) need and cbf_min; `delta` the (U,) margins
+    of the predicted values' columns, `keep` = 1 − α as a number."""
+    h_t, cbf_min = barrier_values_tensors(q, long, flt, b, values_t)
+    lq, fq = long.index_select(0, q), flt.index_select(0, q)
+    unused = fq[:, b : 2 * b] != 0
+    c = lq[:, b : 2 * b]
+    d = delta.index_select(0, c.reshape(-1)).reshape(c.shape)
+    r = (sub.gather(1, c) * fq[:, :b] - d) - keep * (h_t - d)
+    rhs = torch.where(unused, torch.zeros_like(r), r)
+    need = ((rhs < 0) & ~unused).any(dim=1) | ((lb > 0) | (ub < 0)).any(dim=1)
+    return h_t, rhs, need, cbf_min
+
+
+def assemble_tensors(ix, q, long, flt, ok, b, rows, dims, rhs, lb, ub, a_sub):
+    """`assemble` on tensors: G (B, b, D), h (B, b), the real barriers (B, b), the bounds and the
+    fallback hold (B, D) of rows `ix`."""
+    qi = q.index_select(0, ix)
+    lq, fq = long.index_select(0, qi), flt.index_select(0, qi)
+    jac = rows.index_select(2, dims)  # (B, U, D)
+    g = jac.gather(1, lq[:, b : 2 * b, None].expand(-1, -1, len(dims)))
+    G = -(fq[:, :b, None] * g)  # the sign is ±1: the product is exact
+    h = torch.nan_to_num(rhs.index_select(0, ix), nan=0.0, posinf=torch.inf, neginf=-torch.inf)
+    lo, hi = lb.index_select(0, ix), ub.index_select(0, ix)
+    hold = torch.clamp(-a_sub.index_select(0, ix), lo, hi)
+    return G, h, ok.index_select(0, qi), lo, hi, hold

@@ -197,6 +197,24 @@ class CompiledFSPA:
         act = [bool(a) for c, m in enumerate(n_lit) for a in self.lit_actionable[c, :m].tolist()]
         task = [bool(self.task_column[i]) for i in cols]
         host = compiled.host
+        # The same tables for the tensor route (`_advance_tensors`), with each clause's literals padded
+        # to the widest, on the automaton's device.
+        real = self.lit_sign != 0
+        task_lit = self.task_column.to(self.device)[self.lit_index] & real
+        self._tensor_tables = (
+            clause,
+            edge,
+            self.out_valid,
+            progress,
+            self.lit_index,
+            self.lit_sign < 0,
+            self.lit_actionable & real,
+            ~self.lit_actionable & real,
+            task_lit,
+            task_lit & (self.lit_sign > 0),
+            torch.tensor([m < width for m in n_lit], dtype=torch.bool, device=self.device),
+            self.edge_dst if self.num_edges else torch.zeros(1, dtype=torch.long, device=self.device),
+        )
         self._kernel_tables = (
             host(clause),
             host(edge),
@@ -218,6 +236,9 @@ class CompiledFSPA:
         task clause of D(q), open or not (the one whose least task literal is largest: the way out a
         waiting state is rewarded for), with that least literal, its position, and whether the clause
         has a positive task literal)."""
+        if compiled.tensor_route(values):
+            rho_max = float(np.asarray(RHO_MAX, dtype=str(values.dtype).removeprefix("torch.")))
+            return _advance_tensors(values, q, self._tensor_tables, rho_max)
         vals = compiled.host(values)
         n = vals.shape[0]
         q_next, edge = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
@@ -440,3 +461,65 @@ def _advance_parallel(values, q, tables, rho_max, out, chunks):
         stop = min(n, start + per)
         if start < stop:
             _advance_range(values, q, tables, rho_max, out, start, stop)
+
+
+def _scan(x: torch.Tensor, mask: torch.Tensor, lowest: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """What a loop over the last axis keeps when it takes an entry of `mask` strictly below (`lowest`)
+    or above the least (greatest) so far, starting from +inf (−inf): that value and its index, the
+    first of equal ones (+inf (−inf) and −1 where no entry qualifies; NaN never does). The value is read
+    at the index, so that the sign of a zero is the loop's."""
+    start = torch.inf if lowest else -torch.inf
+    ok = mask & ((x < start) if lowest else (x > start))  # NaN and the start value never qualify
+    masked = torch.where(ok, x, start)
+    extreme = masked.amin(dim=-1, keepdim=True) if lowest else masked.amax(dim=-1, keepdim=True)
+    at = compiled.first_index(ok & (masked == extreme))
+    value = x.gather(-1, at.clamp(min=0)[..., None])[..., 0]
+    return torch.where(at >= 0, value, start), at
+
+
+def _pick(t: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+    """t[i, at[i]] for (N, K) t and (N,) at ≥ 0."""
+    return t.gather(1, at[:, None])[:, 0]
+
+
+def _advance_tensors(values, q, tables, rho_max):
+    """`_advance_range` as batched tensor formulas over every environment at once (the tensor route:
+    no value leaves the device), with the same results bit for bit: the same mins and maxes, the same
+    ties (the first clause and literal), the same NaN rule (a NaN literal is passed over)."""
+    (out_clause, out_edge, out_valid, out_progress, lit_col, lit_neg, lit_act, lit_env, lit_task,
+     lit_pos, padded, edge_dst) = tables  # fmt: skip
+    n, (K, L) = values.shape[0], (out_clause.shape[1], lit_col.shape[1])
+    c = out_clause.index_select(0, q)  # (N, K) the clauses out of each environment's state
+    flat = c.reshape(-1)
+
+    def per_literal(table: torch.Tensor) -> torch.Tensor:
+        return table.index_select(0, flat).reshape(n, K, L)
+
+    v = values.gather(1, per_literal(lit_col).reshape(n, K * L)).reshape(n, K, L)
+    v = torch.where(per_literal(lit_neg), -v, v)
+    act, env, task = per_literal(lit_act), per_literal(lit_env), per_literal(lit_task)
+    act_min, j_min = _scan(v, act, lowest=True)  # (N, K)
+    env_min, _ = _scan(v, env, lowest=True)
+    task_min, j_task = _scan(v, task, lowest=True)
+    j_first = compiled.first_index(act)
+    positive = per_literal(lit_pos).any(dim=-1)
+    pad = torch.where(padded.index_select(0, flat).reshape(n, K), rho_max, torch.inf).to(v.dtype)
+    all_min = torch.minimum(torch.minimum(pad, act_min), env_min)
+    valid = out_valid.index_select(0, q)
+    progress = out_progress.index_select(0, q)
+    _, k_top = _scan(all_min, valid, lowest=False)
+    win, k_win = _scan(act_min, progress & (env_min > 0), lowest=False)
+    t_win, k_t = _scan(task_min, progress & (j_task >= 0), lowest=False)
+    k_top, kw, kt = k_top.clamp(min=0), k_win.clamp(min=0), k_t.clamp(min=0)
+    edge = _pick(out_edge.index_select(0, q), k_top)
+    q_next = edge_dst.index_select(0, edge)
+    j_at = _pick(j_min, kw)
+    j_win = torch.where(j_at >= 0, j_at, _pick(j_first, kw).clamp(min=0))
+    none = k_win < 0
+    clause = torch.where(none, -1, _pick(c, kw))
+    literal = torch.where(none, -1, j_win)
+    no_task = k_t < 0
+    task_clause = torch.where(no_task, -1, _pick(c, kt))
+    task_literal = torch.where(no_task, -1, _pick(j_task, kt))
+    task_positive = ~no_task & _pick(positive, kt)
+    return q_next, edge, win, clause, literal, task_clause, t_win, task_literal, task_positive

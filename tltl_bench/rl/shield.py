@@ -225,6 +225,7 @@ class CBFShield:
         self._uniform = not isinstance(self.config.margin, Mapping)
         self._compile_barriers()
         self._dims: dict[int, torch.Tensor] = {}
+        self._bound_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _compile_barriers(self) -> None:
         """Per-state tables of the barriers, when which barriers exist does not depend on the state.
@@ -370,6 +371,8 @@ class CBFShield:
     def _values(self, q, values):
         """The static layout's (N, B) barrier values (0 in unused slots) and (N,) least, in one
         compiled pass."""
+        if compiled.tensor_route(values):
+            return kernels.barrier_values_tensors(q, self._long, self._float, self._width, values)
         v = compiled.host(values)
         n, b = v.shape[0], self._width
         h, cbf_min = np.empty((n, b), dtype=v.dtype), np.empty(n, dtype=v.dtype)
@@ -381,6 +384,11 @@ class CBFShield:
         barriers' Jacobian rows, `rows` (B, U, A) over the barriers' columns `_used`, on the shielded
         dimensions `dims`), h (B, K) = rhs (NaN as 0), the real barriers (B, K), the bounds and the
         fallback hold = −a_rl clipped to them (B, D)."""
+        if compiled.tensor_route(rows):
+            return kernels.assemble_tensors(
+                ix, q, self._long, self._float, self._ok, self._width, rows, dims, rhs.to(rows.dtype),
+                lb.to(rows.dtype), ub.to(rows.dtype), a_sub.to(rows.dtype),
+            )  # fmt: skip
         r = compiled.host(rows)
         B, b, nd = len(ix), self._width, len(dims)
         out = (
@@ -404,6 +412,13 @@ class CBFShield:
         the QP (a condition broken, or the action out of its own bounds) and its smallest barrier; the
         margins δ times `scale`."""
         cfg, b = self.config, self._width
+        if compiled.tensor_route(values_t):
+            delta = self._delta.index_select(0, self._used).to(values_t.dtype)
+            keep = float(np.asarray(1.0 - cfg.alpha, dtype=str(values_t.dtype).removeprefix("torch.")))
+            return kernels.barrier_test_tensors(
+                q, self._long, self._float, b, values_t, sub.to(values_t.dtype), lb, ub,
+                delta * scale if scale != 1.0 else delta, keep,
+            )  # fmt: skip
         vt, vp = compiled.host(values_t), compiled.host(sub.to(values_t.dtype))
         n = vt.shape[0]
         h_t, rhs = np.empty((n, b), dtype=vt.dtype), np.empty((n, b), dtype=vt.dtype)
@@ -498,9 +513,7 @@ class CBFShield:
         if dims is None:
             dims = torch.arange(a_dim) if cfg.dims is None else torch.as_tensor(cfg.dims, dtype=torch.long)
             dims = self._dims.setdefault(a_dim, dims.to(action.device))
-        dtype = action.dtype
-        low = torch.as_tensor(cfg.action_low, dtype=dtype, device=action.device).expand(len(dims))
-        high = torch.as_tensor(cfg.action_high, dtype=dtype, device=action.device).expand(len(dims))
+        low, high = self._bounds(len(dims), action.dtype, action.device)
         a_sub = action.index_select(1, dims)
         lb = low - a_sub
         ub = high - a_sub
@@ -527,6 +540,18 @@ class CBFShield:
             h_show, _ = self._layout(h_t, sel, pos, torch.nan, with_mask=False)
             slots = (cols, sign, sel)
         return _Posed(self, action, dims, h_show, cbf_min, need, q, rhs, lb, ub, a_sub, jac_pred, slots)
+
+    def _bounds(self, d: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(d,) the bounds of the total action on the shielded dimensions, as tensors (made once per
+        dtype and device: a tensor made from numbers in a step is a copy the device waits for)."""
+        key = (d, dtype, device)
+        got = self._bound_cache.get(key)
+        if got is None:
+            cfg = self.config
+            got = tuple(torch.as_tensor(v, dtype=dtype, device=device).expand(d)
+                        for v in (cfg.action_low, cfg.action_high))  # fmt: skip
+            self._bound_cache[key] = got
+        return got
 
     def _rows(self, posed: _Posed, ix: torch.Tensor):
         """The QPs of rows `ix`: G (B, K, D), h (B, K) with G ā ≤ h the linearised conditions on the

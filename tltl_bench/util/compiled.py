@@ -17,6 +17,7 @@ times slower than the same loop on one thread.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 from collections.abc import Iterator
@@ -35,16 +36,17 @@ def _checked(name: str) -> str:
     return name
 
 
+_CPU_ROUTE = _checked(os.environ.get("TLTL_BENCH_ROUTE") or "compiled")  # read once, at import
+
+
 def route(device: torch.device | str) -> str:
     """The route of the steps on tensors of `device`: ``"compiled"`` (numba loops on host arrays) on the
-    CPU, ``"tensor"`` (batched torch on the device) elsewhere; `forced`, then ``TLTL_BENCH_ROUTE``,
-    override the CPU's choice (a CUDA tensor always takes the tensor route)."""
-    if torch.device(device).type != "cpu":
+    CPU, ``"tensor"`` (batched torch on the device) elsewhere; `forced`, then ``TLTL_BENCH_ROUTE`` (read
+    when the package is imported), override the CPU's choice (a CUDA tensor always takes the tensor
+    route)."""
+    if (device.type if isinstance(device, torch.device) else torch.device(device).type) != "cpu":
         return "tensor"
-    if _forced:
-        return _forced[-1]
-    env = os.environ.get("TLTL_BENCH_ROUTE")
-    return _checked(env) if env else "compiled"
+    return _forced[-1] if _forced else _CPU_ROUTE
 
 
 def tensor_route(t: torch.Tensor) -> bool:
@@ -60,6 +62,46 @@ def forced(name: str) -> Iterator[None]:
         yield
     finally:
         _forced.pop()
+
+
+def first_index(hit: torch.Tensor) -> torch.Tensor:
+    """The tensor route's form of a loop's "first one that qualifies": the index of the first True along
+    the last axis of `hit` (−1 where there is none)."""
+    width = hit.shape[-1]
+    at = torch.arange(width, device=hit.device).expand(hit.shape)
+    first = torch.where(hit, at, width).amin(dim=-1)
+    return torch.where(first < width, first, -1)
+
+
+def first_min(x: torch.Tensor) -> torch.Tensor:
+    """The least entry along the last axis as a loop ``if v < low: low = v`` (from +inf) finds it, but
+    with NaN winning as in a tensor min: the first of equal entries, so that the sign of a zero is the
+    loop's (a tensor min may return either zero)."""
+    low = x.amin(dim=-1, keepdim=True)
+    at = first_index(x == low)  # none where low is NaN
+    return torch.where(at >= 0, x.gather(-1, at.clamp(min=0)[..., None])[..., 0], low[..., 0])
+
+
+_KEYS: collections.OrderedDict[int, tuple[torch.Tensor, tuple[int, ...]]] = collections.OrderedDict()
+_KEYS_KEPT = 256
+
+
+def key_of(index: torch.Tensor) -> tuple[int, ...]:
+    """An index tensor's entries as a tuple (a cache key: the columns a lazy value is asked for). On the
+    tensor route the tuple of a tensor seen before is remembered (the last `_KEYS_KEPT` tensors, held
+    so that their ids stay theirs), so that the fixed column sets a step asks for again and again are
+    read back from the device once; an index tensor is never written in place."""
+    if not tensor_route(index):
+        return tuple(index.tolist())
+    got = _KEYS.get(id(index))
+    if got is not None and got[0] is index:
+        _KEYS.move_to_end(id(index))
+        return got[1]
+    key = tuple(index.tolist())
+    _KEYS[id(index)] = (index, key)
+    if len(_KEYS) > _KEYS_KEPT:
+        _KEYS.popitem(last=False)
+    return key
 
 
 def chunks(n: int, minimum: int) -> int:

@@ -2,7 +2,8 @@
 
 On a GPU, a step that reads a value back (``bool(mask.any())``, ``t.item()``, ``t.nonzero()``, a boolean
 mask as an index, ``t.cpu()``) waits for every kernel queued before it, and the device idles while the
-host decides. The tensor route (`tltl_bench.util.compiled.route`) makes none inside a step.
+host decides; so does a tensor made from host data (``torch.tensor([...])``, ``torch.as_tensor(0.5)``),
+whose copy to the device waits for the stream. The tensor route (`tltl_bench.util.compiled.route`) makes none inside a step.
 `HostSyncs` counts them on any device, the CPU included, by watching the tensor calls that make them
 (a torch function mode), so a test on a machine without a GPU checks the GPU route's step for them::
 
@@ -30,6 +31,8 @@ _READ_BACK = frozenset(
     }
 )  # fmt: skip
 _MOVES = frozenset({"cpu", "to", "numpy"})
+# Tensors made from host data (a list, a number, an array): on a GPU a copy that waits for the device.
+_FROM_HOST = frozenset({"tensor", "as_tensor", "asarray", "from_numpy"})
 
 
 def _host_bound(name: str, args, kwargs) -> bool:
@@ -72,6 +75,8 @@ class HostSyncs(TorchFunctionMode):
             hit = f"{name} with a boolean mask"
         elif name in _MOVES and _host_bound(name, args, kwargs):
             hit = f"{name} to the host"
+        elif name in _FROM_HOST and args and not isinstance(args[0], torch.Tensor):
+            hit = f"{name} of host data"
         else:
             hit = None
         if hit is not None:
@@ -90,7 +95,7 @@ class HostSyncs(TorchFunctionMode):
 
 
 def _where() -> str:
-    for frame in reversed(traceback.extract_stack()[:-3]):
+    for frame in reversed(traceback.extract_stack()[:-2]):
         path = frame.filename.replace("\\", "/")
         if "/tltl_bench/" in path and not path.endswith("util/syncs.py"):
             return f"{path.split('/tltl_bench/')[-1]}:{frame.lineno} {frame.name}"

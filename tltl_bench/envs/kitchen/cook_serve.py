@@ -213,6 +213,8 @@ v0: first release (scene, predicates, specs, shield model, a robosuite and a pat
 
 from __future__ import annotations
 
+import torch
+
 import dataclasses
 import json
 import math
@@ -314,6 +316,11 @@ def make_cook_serve(
         raise ValueError(
             f"cook_serve-v0 runs one robosuite simulation per environment (num_envs=1), got num_envs={num_envs}; "
             "run several environments in several processes"
+        )
+    if backend == "robosuite" and torch.get_default_device().type != "cpu":
+        raise ValueError(
+            f"cook_serve-v0: the robosuite backend steps MuJoCo on the CPU, got device "
+            f"{str(torch.get_default_device())!r}; the path backend runs on a GPU (backend='path')"
         )
     from tltl_bench.envs.core import SpecCore
     from tltl_bench.envs.kitchen.layout import Layout

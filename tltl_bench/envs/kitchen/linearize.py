@@ -17,6 +17,7 @@ import torch
 from tltl_bench.envs.kitchen.predicates import FAMILIES, PredicatePlan
 from tltl_bench.envs.kitchen.state import KitchenState, Prediction
 from tltl_bench.logic.ast import parse_key
+from tltl_bench.util import compiled
 
 FD_STEP = 1e-3
 """The central-difference step of `linearize_plan`: 1 mm of end-effector displacement, 0.001 of gripper."""
@@ -118,7 +119,7 @@ def linearize_plan(plan: PredicatePlan, state: KitchenState, agent: str) -> tupl
         with torch.no_grad():
             if cols is None:
                 return plan(moved_state, agent)
-            key = tuple(cols.tolist())
+            key = compiled.key_of(cols)
             if key not in known:
                 known[key] = plan.subplan(cols)(moved_state, agent)
             return known[key]
@@ -133,7 +134,7 @@ def linearize_plan(plan: PredicatePlan, state: KitchenState, agent: str) -> tupl
         part = plan.subplan(cols)
         with torch.no_grad():
             if part.exact_gradient:  # a few operations on every row beat 8 evaluations on b of them
-                g = part.gradient(moved_state, agent, known.get(tuple(cols.tolist())))
+                g = part.gradient(moved_state, agent, known.get(compiled.key_of(cols)))
                 jz = g if whole else g.index_select(0, ix)
             else:
                 jz = torch.zeros(b, len(cols), 4, dtype=dtype)

@@ -92,6 +92,7 @@ import torch
 from tltl_bench.envs.kitchen.layout import ACTION_DIM, AGENTS, OBJECTS, Layout, load_dynamics
 from tltl_bench.envs.kitchen.rules import KitchenBackend, draw, object_positions
 from tltl_bench.envs.kitchen.state import KitchenState
+from tltl_bench.util import compiled
 
 ROT_SCALE = 10.0
 """Orientation increment per unit of the position gain (rad/m): robosuite's OSC allows 0.5 rad / 5 cm."""
@@ -318,8 +319,13 @@ class PathKitchenWorld(KitchenBackend):
         are the same to the bit. Tensors of the old state are never written in place (callers keep
         states): the rules that change the object poses write new tensors, and a pose no rule changes
         is shared with the old state.
+
+        On the tensor route (a GPU, `tltl_bench.util.compiled.route`) nothing is gathered or skipped on
+        what the values say (the host would wait for the device to say it): each rule runs on every
+        row, and a select keeps its result in the rows it concerns, the same numbers to the bit.
         """
         lay, s, n = self.layout, self._state, self.num_envs
+        dense = compiled.tensor_route(s.t)
         act = torch.stack(
             [torch.as_tensor(actions[a], dtype=torch.float32).reshape(n, -1)[:, :ACTION_DIM] for a in AGENTS]
         ).clamp(-1.0, 1.0)  # (2, N, A)
@@ -331,13 +337,13 @@ class PathKitchenWorld(KitchenBackend):
         # closing with a full hand does nothing: only empty hands grasp or toggle
         closing = (g0 < 0.5) & (g1 >= 0.5) & (torch.stack([s.held[a] for a in AGENTS]) < 0)
         opening = (g1 < 0.5) & (g0 >= 0.5)
-        any_opening = opening.any(dim=1).tolist()
+        any_opening = [True] * len(AGENTS) if dense else opening.any(dim=1).tolist()
         grip, held, attached = self._split("gripper", g1), dict(s.held), dict(s.attached)
         carrying = {}  # per agent, (N,) where its hand moves objects (its attached row is nonzero)
         obj_pos, obj_quat = s.obj_pos, s.obj_quat
         target = self._switch_target
         # the environments where some hand closes, and the old state there (both grasps read it)
-        cand = torch.nonzero(closing.any(dim=0)).flatten()
+        cand = torch.arange(n, device=s.t.device) if dense else torch.nonzero(closing.any(dim=0)).flatten()
         before = s.rows(cand) if len(cand) else None
         for i, a in enumerate(AGENTS):
             carry = attached[a].any(dim=1)
@@ -349,11 +355,18 @@ class PathKitchenWorld(KitchenBackend):
                     held[a], attached[a], target = closed
                     carry = carry.index_copy(0, cand, attached[a].index_select(0, cand).any(dim=1))
             if any_opening[i]:  # the held object (and what its plate carries) comes to rest
-                rows = torch.nonzero(opening[i] & carry).flatten()
-                if len(rows):  # the other opening hands hold nothing: their attached rows are 0 already
-                    obj_pos = self.rules.settle(obj_pos, attached, a, rows, s)
-                    attached[a] = attached[a].index_fill(0, rows, 0.0)
-                    carry = carry.index_fill(0, rows, False)
+                lets_go = opening[i] & carry
+                if dense:  # every row, kept where a hand lets go
+                    settled = self.rules.settle(obj_pos, attached, a, cand, s, where=lets_go)
+                    obj_pos = torch.where(lets_go[:, None, None], settled, obj_pos)
+                    attached[a] = attached[a].masked_fill(lets_go[:, None], 0.0)
+                    carry = carry & ~lets_go
+                else:
+                    rows = torch.nonzero(lets_go).flatten()
+                    if len(rows):  # the other opening hands hold nothing: their attached rows are 0 already
+                        obj_pos = self.rules.settle(obj_pos, attached, a, rows, s)
+                        attached[a] = attached[a].index_fill(0, rows, 0.0)
+                        carry = carry.index_fill(0, rows, False)
                 held[a] = held[a].masked_fill(opening[i], -1)
             carrying[a] = carry
         # the linear end-effector model (exactly `KitchenState.predict`), both agents at once
@@ -375,7 +388,8 @@ class PathKitchenWorld(KitchenBackend):
         # the switch: the dial turns towards its target, π/6 per step
         angle = s.switch_angle + (target - s.switch_angle).clamp(-SWITCH_RATE, SWITCH_RATE)
         t = s.t + 1
-        rows, green = self.rules.arrivals(t, s.customer_time, self._customer_spot)  # the green plate put down
+        # the green plate put down where the customer arrives
+        rows, green = self.rules.arrivals(t, s.customer_time, self._customer_spot, obj_pos if dense else None)
         if len(rows):
             obj_pos = obj_pos.index_put((rows, torch.full_like(rows, _GREEN)), green)
         new = KitchenState(
@@ -445,8 +459,9 @@ class PathKitchenWorld(KitchenBackend):
         object, against the obstacles its hand does not carry (a bun on Baxter's plate is not one)."""
         lay = self.layout
         out = delta
+        dense = compiled.tensor_route(delta)  # every row, kept where the hand carries
         for i, a in enumerate(AGENTS):
-            rows = torch.nonzero(carrying[a]).flatten()
+            rows = torch.arange(delta.shape[1], device=delta.device) if dense else torch.nonzero(carrying[a]).flatten()
             if len(rows) == 0:
                 continue
             k = held[a].index_select(0, rows).clamp(min=0)
@@ -483,6 +498,8 @@ class PathKitchenWorld(KitchenBackend):
             d = torch.cat([dxy, dz[:, None]], dim=1)
             if out is delta:
                 out = delta.clone()
+            if dense:
+                d = torch.where(carrying[a][:, None], d, delta[i])
             out[i].index_copy_(0, rows, d)
         return out
 
@@ -499,11 +516,12 @@ class PathKitchenWorld(KitchenBackend):
         q = eef_pos + delta
         low = eef_pos[..., 2] < floor + SLIDE_LIFT
         stuck = low & (over_body(eef_pos) | over_body(q))
-        if bool(stuck.any()):
+        dense = compiled.tensor_route(delta)  # no test read back: the selects leave the other rows as they are
+        if dense or bool(stuck.any()):
             delta = torch.cat([delta[..., :2].masked_fill(stuck[..., None], 0.0), delta[..., 2:]], dim=-1)
             q = eef_pos + delta
         stop = over_body(q) & (eef_pos[..., 2] >= floor - 1e-4) & (q[..., 2] < floor)
-        if not bool(stop.any()):
+        if not dense and not bool(stop.any()):
             return delta
         dz = torch.where(stop, floor - eef_pos[..., 2], delta[..., 2])
         return torch.cat([delta[..., :2], dz[..., None]], dim=-1)
@@ -517,7 +535,9 @@ class PathKitchenWorld(KitchenBackend):
         Jaco's first: a position gets ``(p + a_j·δ_j) + a_b·δ_b`` (the term of the hand that does not
         hold the object is ``0·δ``, which leaves it unchanged), an orientation is turned by the hand
         that holds it; only an object attached to both hands (no rule makes one) is turned twice."""
-        rows = torch.nonzero(carrying["jaco"] | carrying["baxter"]).flatten()
+        moving = carrying["jaco"] | carrying["baxter"]
+        dense = compiled.tensor_route(delta)  # every row, kept where a hand carries
+        rows = torch.arange(len(moving), device=delta.device) if dense else torch.nonzero(moving).flatten()
         if len(rows) == 0:
             return obj_pos, obj_quat
         att = torch.stack([attached[a].index_select(0, rows) for a in AGENTS])  # (2, M, K)
@@ -526,7 +546,7 @@ class PathKitchenWorld(KitchenBackend):
         on = att > 0
         quat = obj_quat.index_select(0, rows)  # (M, K, 4)
         r = rot.index_select(2, rows)[..., None]  # (4, 2, M, 1)
-        if bool((on[0] & on[1]).any()):
+        if dense or bool((on[0] & on[1]).any()):  # (one hand's turn leaves the rows of the other's alone)
             for i in range(len(AGENTS)):
                 turned = _unit_quats(_quat_mul(r[:, i], _components(quat)))
                 quat = torch.where(on[i][..., None], turned, quat)
@@ -534,6 +554,8 @@ class PathKitchenWorld(KitchenBackend):
             r = torch.where(on[0], r[:, 0], r[:, 1])  # (4, M, K) the rotation of each object's hand
             turned = _unit_quats(_quat_mul(r, _components(quat)))
             quat = torch.where((on[0] | on[1])[..., None], turned, quat)
+        if dense:
+            pos = torch.where(moving[:, None, None], pos, obj_pos)  # `+ 0·δ` would turn a −0 into +0
         return obj_pos.index_copy(0, rows, pos), obj_quat.index_copy(0, rows, quat)
 
     # -- snapshots (mid-task starts, `tltl_bench.envs.stages`) -----------------------------------------

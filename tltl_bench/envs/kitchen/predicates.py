@@ -48,6 +48,7 @@ import torch
 from tltl_bench.envs.kitchen.layout import AGENTS, FACES, OBJECTS, Layout
 from tltl_bench.envs.kitchen.state import KitchenState
 from tltl_bench.logic.ast import format_key, parse_key
+from tltl_bench.util import compiled
 
 BOUND = 2.0
 
@@ -147,6 +148,7 @@ class PredicateLibrary:
         self.forearm = {a: t(list(layout.forearm[a])) for a in AGENTS}
         self.shoulder = {a: t(list(r[0])) for a, r in layout.reach.items() if r is not None}
         self.forearm_sq = {a: float(v @ v) for a, v in self.forearm.items()}
+        self.forearm_dot = {(a, b): float(v @ w) for a, v in self.forearm.items() for b, w in self.forearm.items()}
         self._constants: dict[object, torch.Tensor] = {}
         self._tiles: dict[object, torch.Tensor] = {}
 
@@ -211,7 +213,7 @@ class PredicatePlan:
 
     def subplan(self, columns: torch.Tensor) -> PredicatePlan:
         """The plan of the predicates in `columns` (positions in `keys`), in that order (cached)."""
-        key = tuple(columns.tolist())
+        key = compiled.key_of(columns)
         sub = self._subplans.get(key)
         if sub is None:
             sub = self._subplans.setdefault(key, PredicatePlan(self.library, [self.keys[i] for i in key]))
@@ -252,9 +254,10 @@ class PredicatePlan:
         values = self(state, agent) if values is None else values
         if values.numel() == 0:
             return grads
-        low, high = torch.aminmax(values)  # one pass: usually no value is clamped
-        if low.item() > -BOUND and high.item() < BOUND:
-            return grads
+        if not compiled.tensor_route(values):  # the tensor route multiplies by ones rather than read back
+            low, high = torch.aminmax(values)  # one pass: usually no value is clamped
+            if low.item() > -BOUND and high.item() < BOUND:
+                return grads
         return grads * (values.abs() < BOUND).unsqueeze(-1)
 
 
@@ -454,7 +457,7 @@ def forearm_gap(lib: PredicateLibrary, state: KitchenState, agent: str) -> torch
     d1 = lib.tiled(("forearm", agent), lib.forearm[agent], n)
     d2 = lib.tiled(("forearm", other), lib.forearm[other], n)
     a, e = lib.forearm_sq[agent], lib.forearm_sq[other]
-    b = float(lib.forearm[agent] @ lib.forearm[other])
+    b = lib.forearm_dot[agent, other]
     r = p1 - p2
     c, f = (r * d1).sum(1), (r * d2).sum(1)
     denom = a * e - b * b  # > 0: the two forearms are not parallel
@@ -480,6 +483,8 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
     """v / ‖v‖ along the last axis (0 where v = 0)."""
     norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
     unit = v / norm.clamp_min(1e-12)
+    if compiled.tensor_route(norm):  # no value read back: the select, the same numbers
+        return torch.where(norm > 0, unit, 0.0)
     if norm.numel() and norm.amin().item() > 0:  # the usual case: one reduction, not a broadcast select
         return unit
     return torch.where(norm > 0, unit, 0.0)

@@ -42,6 +42,7 @@ from tltl_bench.envs.kitchen.layout import (
 from tltl_bench.envs.kitchen.linearize import coupled_columns, linearize_joint, linearize_plan
 from tltl_bench.envs.kitchen.predicates import PredicateLibrary, is_actionable
 from tltl_bench.envs.kitchen.state import KitchenState, observation
+from tltl_bench.util import compiled
 
 DROP_LIMIT = 0.015
 """A sausage let go with its bottom more than this (metres) above the surface below it rolls (`ROLL`)."""
@@ -173,13 +174,19 @@ class KitchenRules:
 
     # -- the customer (rule 8) ----------------------------------------------------------------------
     def arrivals(
-        self, t: torch.Tensor, customer_time: torch.Tensor, spot: torch.Tensor
+        self, t: torch.Tensor, customer_time: torch.Tensor, spot: torch.Tensor, obj_pos: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rule 8: the rows (M,) where the customer arrives at step `t`, and where the green plate goes
-        down there ((M, 3), in `spot`'s dtype: the spot drawn at reset, on the counter)."""
-        rows = torch.nonzero(t == customer_time).flatten()
+        down there ((M, 3), in `spot`'s dtype: the spot drawn at reset, on the counter). Given the
+        objects' positions `obj_pos` (the tensor route's way), every row, with the green plate where it
+        is in the rows the customer does not arrive in."""
+        arrive = t == customer_time
+        rows = torch.arange(len(t), device=t.device) if obj_pos is not None else torch.nonzero(arrive).flatten()
         spot = spot.index_select(0, rows)
-        return rows, torch.cat([spot, torch.full((len(rows), 1), self.layout.plate_z, dtype=spot.dtype)], 1)
+        green = torch.cat([spot, torch.full((len(rows), 1), self.layout.plate_z, dtype=spot.dtype)], 1)
+        if obj_pos is not None:
+            green = torch.where(arrive[:, None], green, obj_pos[:, _GREEN].to(green.dtype))
+        return rows, green
 
     # -- rules 1, 3 and 4: grasps and the switch -----------------------------------------------------
     def grasp(self, agent, before, rows, closing, held, attached, target):
@@ -200,7 +207,7 @@ class KitchenRules:
         taken = (att_other.index_select(1, slots) > 0) & is_obj  # held by the other agent (or on its plate)
         ok = (dist <= lay.grasp_radius) & ~taken
         act = closing & ok.any(dim=1)  # the nearest available point is within reach
-        if not bool(act.any()):
+        if not compiled.tensor_route(act) and not bool(act.any()):  # (the tensor route computes it all)
             return None
         best = torch.where(ok, dist, math.inf).argmin(dim=1)
         choice = objs[best]  # (M,)
@@ -235,12 +242,13 @@ class KitchenRules:
         )
 
     # -- a release: where the object comes to rest ---------------------------------------------------
-    def settle(self, obj_pos, attached, agent, rows, state: KitchenState):
+    def settle(self, obj_pos, attached, agent, rows, state: KitchenState, where: torch.Tensor | None = None):
         """The object `agent` releases in the environments `rows`, and what moves with it, comes to rest
         on the surface below it (computed on those rows only; returns `obj_pos` with those rows
         changed, a new tensor), on the highest usable surface (`_support`); a sausage let go more than
         `DROP_LIMIT` above it rolls first (`_roll`, in the direction of the hand's motion in `state`,
-        the state before the step)."""
+        the state before the step). `where` (on `rows`): the rows that really let go, where `rows` are
+        more (the tensor route's every row); the others' results are to be thrown away."""
         other = AGENTS[1 - AGENTS.index(agent)]
         pos = obj_pos.index_select(0, rows)
         att = attached[agent].index_select(0, rows)
@@ -253,7 +261,12 @@ class KitchenRules:
         busy = (att + attached[other].index_select(0, rows)) > 0  # moving objects support nothing
         support = self._support(p, pos, held, bottom, busy)
         drops = (held == _SAUSAGE) & (bottom - support > DROP_LIMIT)
-        if bool(drops.any()):  # it rolls, and comes to rest on what lies under it there
+        if where is not None:  # the rows of `where` as if only they were `rows`: rolled where one drops
+            rolled = self._roll(p, pos, att, drops, rows, agent, state)
+            some = (drops & where).any()
+            p, pos = torch.where(some, rolled[0], p), torch.where(some, rolled[1], pos)
+            support = torch.where(some, self._support(p, pos, held, bottom, busy), support)
+        elif bool(drops.any()):  # it rolls, and comes to rest on what lies under it there
             p, pos = self._roll(p, pos, att, drops, rows, agent, state)
             support = self._support(p, pos, held, bottom, busy)
         dz = support + self.half_z[held] - p[:, 2]
@@ -333,8 +346,9 @@ class KitchenRules:
             & (held_jaco != _SAUSAGE)
             & (new.hotdog_ready < 1)
         )
-        rows = torch.nonzero(heating | ketchup_held | finishing).flatten()
-        if len(rows) > n // 2:  # most of the batch: the plan on all rows is cheaper than indexing
+        dense = compiled.tensor_route(heating)  # the tensor route: every row, nothing read back
+        rows = None if dense else torch.nonzero(heating | ketchup_held | finishing).flatten()
+        if dense or len(rows) > n // 2:  # most of the batch: the plan on all rows is cheaper than indexing
             rules = self.cooking(new, "jaco")
             tilted = self.tilt(new.obj_quat) >= self.ketchup_tilt
             return rules[:, 0] > 0, rules[:, 1] > 0, (rules[:, 2] > 0) & tilted
@@ -434,15 +448,19 @@ class KitchenBackend(BatchedWorld):
         (and what its plate carries) has come to rest (`KitchenRules.settle`: straight down onto the
         highest surface under it, as the path level puts it and as robosuite's physics lets it fall),
         the state it gives with the gripper held instead, and that action (the gripper command 0, the
-        rest unchanged). None where nothing is let go."""
+        rest unchanged), and (M,) which of the rows let go: all of them, but on the tensor route, where
+        the rows are every environment's (and their results are to be used only where they let go).
+        None where nothing is let go."""
         act = torch.as_tensor(action, dtype=torch.float32).clamp(-1.0, 1.0)
         g0 = state.gripper[agent]
         g1 = (g0 + self.layout.gripper_rate * act[:, 6]).clamp(0.0, 1.0)
-        rows = torch.nonzero((g0 >= 0.5) & (g1 < 0.5) & state.attached[agent].any(dim=1)).flatten()
+        lets_go = (g0 >= 0.5) & (g1 < 0.5) & state.attached[agent].any(dim=1)
+        dense = compiled.tensor_route(lets_go)
+        rows = torch.arange(len(lets_go), device=lets_go.device) if dense else torch.nonzero(lets_go).flatten()
         if not len(rows):
             return None
         attached = dict(state.attached)
-        obj_pos = self.rules.settle(state.obj_pos, attached, agent, rows, state)
+        obj_pos = self.rules.settle(state.obj_pos, attached, agent, rows, state, where=lets_go if dense else None)
         attached[agent] = attached[agent].index_fill(0, rows, 0.0)
         held = {**state.held, agent: state.held[agent].index_fill(0, rows, -1)}
         let_go = replace(state, obj_pos=obj_pos, attached=attached, held=held).rows(rows)
@@ -450,7 +468,7 @@ class KitchenBackend(BatchedWorld):
         keep = act.clone()
         keep[:, 6] = 0.0
         released = self.predict(agent, let_go, act)
-        return rows, released, self.predict(agent, state.rows(rows), keep), keep
+        return rows, released, self.predict(agent, state.rows(rows), keep), keep, lets_go.index_select(0, rows)
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `state.observation`, shared by every backend."""

@@ -15,6 +15,7 @@ import torch
 
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS
 from tltl_bench.util.lazy import DeferredFields
+from tltl_bench.util import compiled
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,8 @@ class KitchenState:
         ``g' = clip(g + gripper_rate·a[6], 0, 1)``; objects attached to the agent's gripper move with it.
         Everything else is held constant (the other agent is not predicted). Differentiable in `action`.
         """
-        carry = torch.as_tensor(np.multiply(damping, dt), dtype=action.dtype)  # damping·dt in double first
-        gain = torch.as_tensor(gain, dtype=action.dtype)
+        carry = _constant(np.multiply(damping, dt), action)  # damping·dt in double first
+        gain = _constant(gain, action)
         delta = carry * self.eef_vel[agent] + gain * action[:, :3]
         raw = self.gripper[agent] + gripper_rate * action[:, 6]
         grip = torch.clamp(raw, 0.0, 1.0)
@@ -134,7 +135,8 @@ class KitchenState:
         ``x + 0·δ = x``, so the result is the dense one to the bit. Under autograd (an action that
         requires grad) the dense formula keeps the graph exactly as it was.
         """
-        dense = delta.requires_grad and torch.is_grad_enabled()
+        # the tensor route takes the dense formula too: a gather of the rows has a size the host must read
+        dense = (delta.requires_grad and torch.is_grad_enabled()) or compiled.tensor_route(delta)
         rows = None if dense else torch.nonzero(attached.any(dim=1)).flatten()
         if rows is None or 2 * len(rows) > len(attached):  # most rows: the dense formula beats indexing
             return self.obj_pos + attached[..., None] * delta[:, None, :]
@@ -144,6 +146,20 @@ class KitchenState:
             attached.index_select(0, rows)[..., None] * delta.index_select(0, rows)[:, None, :]
         )
         return self.obj_pos.index_copy(0, rows, moved)
+
+
+_CONSTANTS: dict[tuple, torch.Tensor] = {}
+
+
+def _constant(value, like: torch.Tensor) -> torch.Tensor:
+    """`value` (a number or numbers) as a tensor of `like`'s dtype and device, made once (a tensor made
+    from numbers in a step is a copy the device waits for)."""
+    arr = np.asarray(value)
+    key = (arr.shape, arr.dtype.str, arr.tobytes(), like.dtype, like.device)
+    got = _CONSTANTS.get(key)
+    if got is None:
+        got = _CONSTANTS.setdefault(key, torch.as_tensor(arr, dtype=like.dtype, device=like.device))
+    return got
 
 
 @dataclass(frozen=True)
