@@ -27,6 +27,11 @@ prints just that table.
 ``--record`` instead writes ``results/perf/bench_kitchen_path.json`` (`perf`): for each N and for the
 robosuite backend, in this checkout, 5 repeats of at least a second each of whole steps after the
 warm-up.
+
+``--device cuda [--sizes N ...]`` times the path backend on a GPU (the tensor route,
+`tltl_bench.util.compiled.route`), by default at N = 4096, 16,384 and 65,536: whole steps after the
+warm-up, 5 repeats of at least a second each (the device finishes its queue before the clock is read),
+and writes ``results/perf/bench_kitchen_path_<card>.json`` with the card's name.
 """
 
 from __future__ import annotations
@@ -209,6 +214,42 @@ def record(warm: int, threads: int, repeats: int = 5) -> None:
     print(f"wrote {perf.write('bench_kitchen_path', figures, threads=threads)}")
 
 
+DEVICE_SIZES = (4096, 16_384, 65_536)
+
+
+def device_record(device: str, sizes, warm: int, threads: int, repeats: int = 5) -> None:
+    """Env steps/s of the path backend on `device` at each N in `sizes` (`record`'s figures, on a GPU),
+    into ``results/perf/bench_kitchen_path_<card>.json``."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import perf
+
+    card = torch.cuda.get_device_name(torch.device(device))
+    print(f"device: {device} ({card}), after {warm} random steps\n")
+    print("| N | env steps/s (reward + shield) | repeats |\n| ---: | ---: | ---: |")
+    figures = {}
+    for n in sizes:
+        core = make("cook_serve-v0", backend="path", num_envs=n, shield=True, device=device)
+        with torch.device(device):
+            acts = [{a: t.to(device) for a, t in act.items()} for act in _actions(n, 8)]
+        warm_up(core, warm, acts)
+        i = [0]
+
+        def steps(k: int = 10, core=core, acts=acts, i=i, n=n) -> int:
+            for _ in range(k):
+                core.step(acts[i[0] % len(acts)])
+                i[0] += 1
+            torch.cuda.synchronize(device)  # the queue is done before the clock is read
+            return k * n
+
+        samples = [perf.rate(steps) for _ in range(repeats)]
+        figures[f"path, N = {n}"] = perf.figure(samples, "env steps/s", quoted=True)
+        print(f"| {n:,} | {statistics.median(samples):,.0f} | {repeats} |", flush=True)
+        del core
+    slug = "".join(c if c.isalnum() else "_" for c in card).strip("_").lower()
+    path = perf.write(f"bench_kitchen_path_{slug}", figures, threads, notes=f"device: {device} ({card})")
+    print(f"\nwrote {path}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="steps per size (default: by size)")
@@ -243,9 +284,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     parser.add_argument("--record", action="store_true", help="write results/perf/bench_kitchen_path.json")
+    parser.add_argument("--device", default="cpu", help="cuda: time the path backend on a GPU (see above)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=None, help="with --device: the N to time")
     args = parser.parse_args(argv if argv is not None else [])
     torch.set_num_threads(args.threads)
     _load(args.root)
+    if args.device != "cpu":
+        device_record(args.device, args.sizes or DEVICE_SIZES, args.warmup, args.threads)
+        return 0
     if args.worker:  # one timing in this process, for a --baseline run: print it as JSON
         n, steps, warm = args.worker
         core = make("cook_serve-v0", backend="path", num_envs=n, shield=True)

@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/bench_train.py [--task cook_serve|nav2d|all] [--repeats R]
 [--rounds K] [--baseline DIR | --baseline-set KEY=VALUE ... | --seeds S ... [--iterations I]]
-[--threads T] [--out FILE]``; prints a markdown table and writes ``results/perf/bench_train.json``
+[--threads T] [--device D] [--out FILE]``; prints a markdown table and writes ``results/perf/bench_train.json``
 (with ``--seeds``: ``bench_train_seeds.json``; `perf`).
 
 Each task is measured at its default configuration: the `ppo-fspa-cbf-kb` method file's budget, batch
@@ -32,6 +32,10 @@ paired ratios (this round's median over the baseline's). ``--baseline-set KEY=VA
 the baseline this checkout with those values of the method's configuration for the task instead
 (``--baseline-set epochs=2 --baseline-set minibatch=8192``: a lever, timed against the default in the
 same way). The machine's speed drifts, so only figures of one run compare.
+
+``--device cuda`` measures on a GPU: the environments, the policies and the updates run there (the
+method's ``device``, `tltl_bench.algos.ppo.PPOConfig`), the baseline too; the card's name goes into the
+record's notes.
 """
 
 from __future__ import annotations
@@ -52,13 +56,9 @@ def measure(task_name: str, repeats: int, threads: int, overrides: dict | None =
     """The three figures for one task, in the checkout on ``sys.path`` (this one or a baseline), with
     `overrides` of the method's configuration for the task."""
     import torch
-    from tensordict.nn import TensorDictSequential
-    from torchrl.collectors import Collector
 
     from tltl_bench.algos.config import load_method
-    from tltl_bench.algos.ppo import make_actor, train_ppo
     from tltl_bench.bench.tasks import get_task
-    from tltl_bench.envs.torchrl import make_torch_env
 
     torch.set_num_threads(threads)
     method = load_method("ppo-fspa-cbf-kb")
@@ -69,15 +69,38 @@ def measure(task_name: str, repeats: int, threads: int, overrides: dict | None =
             raise SystemExit(f"--baseline-set: the configuration has no {key!r}")
         setattr(config, key, value)
     options = {**task.options, **method.env_options()}
+    device = getattr(config, "device", "cpu")
+    if device != "cpu":
+        from tltl_bench.envs.core import on_device
+
+        with on_device(device):
+            return _measured(task, config, options, repeats, device)
+    return _measured(task, config, options, repeats, device)
+
+
+def _measured(task, config, options: dict, repeats: int, device: str) -> dict:
+    """`measure`'s figures, in the device's context."""
+    import torch
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+
+    from tltl_bench.algos.ppo import make_actor, train_ppo
+    from tltl_bench.envs.torchrl import make_torch_env
+
     n = config.num_envs
-    env = make_torch_env(task.env_id, num_envs=n, curriculum=config.curriculum, seed=0, **options)
+    placed = {"device": device} if device != "cpu" else {}
+    env = make_torch_env(task.env_id, num_envs=n, curriculum=config.curriculum, seed=0, **placed, **options)
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from perf import rate
 
+    def done() -> None:  # what was queued on the device is finished before the clock is read
+        if device != "cpu":
+            torch.cuda.synchronize(device)
+
     def timed(fn, frames: int) -> list[float]:
         fn()  # warm-up: compilation, caches, the stage bank
-        return [rate(lambda: (fn(), frames)[1]) for _ in range(repeats)]
+        return [rate(lambda: (fn(), done(), frames)[2]) for _ in range(repeats)]
 
     steps = max(1, min(32, config.frames_per_batch // n))
     state = {"td": env.reset()}
@@ -201,6 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="the JSON record (default results/perf/bench_train.json)"
     )
+    parser.add_argument("--device", default="cpu", help="where to train (cuda: a GPU; the baseline too)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
                         help="time S seeds trained together against one after another (3 5: both)")  # fmt: skip
     parser.add_argument("--iterations", type=int, default=4, help="with --seeds: iterations a seed")
@@ -226,6 +250,13 @@ def main(argv: list[str] | None = None) -> None:
     if overrides:
         args.baseline = ROOT
 
+    placed = {"device": args.device} if args.device != "cpu" else {}
+    card = ""
+    if placed:
+        import torch
+
+        card = torch.cuda.get_device_name(torch.device(args.device))
+        print(f"device: {args.device} ({card})")
     tasks = TASKS if args.task == "all" else (args.task,)
     print(f"frames/s: median over {args.rounds} rounds × {args.repeats} repeats, {args.threads} torch threads"
           + (", this checkout and the baseline in alternation" if args.baseline else "") + "\n")  # fmt: skip
@@ -238,11 +269,10 @@ def main(argv: list[str] | None = None) -> None:
     for task in tasks:
         sides = {"this": [], "baseline": []}
         for _ in range(args.rounds):
-            sides["this"].append(_run_checkout(ROOT, task, args.repeats, args.threads))
+            sides["this"].append(_run_checkout(ROOT, task, args.repeats, args.threads, placed or None))
             if args.baseline is not None:
-                sides["baseline"].append(
-                    _run_checkout(args.baseline.resolve(), task, args.repeats, args.threads, overrides)
-                )
+                sides["baseline"].append(_run_checkout(args.baseline.resolve(), task, args.repeats, args.threads,
+                                                       {**placed, **overrides} or None))  # fmt: skip
         for side, runs in sides.items():
             if not runs:
                 continue
@@ -275,6 +305,8 @@ def main(argv: list[str] | None = None) -> None:
     notes = f"baseline: {args.baseline}" if args.baseline else ""
     if overrides:
         notes = "baseline: this checkout with " + ", ".join(f"{k}={v}" for k, v in overrides.items())
+    if card:
+        notes = "; ".join(x for x in (f"device: {args.device} ({card})", notes) if x)
     path = perf.write("bench_train", figures, args.threads, notes=notes, out=args.out)
     print(f"\nwrote {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
 

@@ -160,3 +160,102 @@ def _forced_tensor(fn, *args):
         out = fn(*args)
     assert syncs.count == 0, syncs.report()
     return out
+
+
+# -- whole steps -----------------------------------------------------------------------------------------
+def _pair(env_id: str, n: int, **options):
+    """The same environment twice, on the compiled and on the tensor route."""
+    loops = make(env_id, num_envs=n, **options)
+    with compiled.forced("tensor"):
+        tensors = make(env_id, num_envs=n, **options)
+    return loops, tensors
+
+
+def _compare_steps(outs_a, outs_b, t: int, exact: bool) -> None:
+    obs_a, rew_a, term_a, trunc_a, info_a = outs_a
+    obs_b, rew_b, term_b, trunc_b, info_b = outs_b
+    for agent in obs_a:
+        for name, x, y in (("observation", obs_a, obs_b), ("reward", rew_a, rew_b),
+                           ("terminated", term_a, term_b), ("truncated", trunc_a, trunc_b)):  # fmt: skip
+            if exact:
+                _same_bits(x[agent], y[agent], f"step {t} {agent} {name}")
+            else:
+                torch.testing.assert_close(x[agent], y[agent], atol=2e-4, rtol=1e-4, msg=f"step {t} {agent} {name}")
+        fields = ["fspa_state", "accepted", "violated", "waiting", "reward_clause", "reward_literal"]
+        if exact:
+            fields += ["cbf_min", "shield_correction", "shield_intervened", "shield_fallback"]
+        for name in fields:
+            _same_bits(getattr(info_a[agent], name), getattr(info_b[agent], name), f"step {t} {agent} {name}")
+
+
+def test_nav2d_steps_are_the_same_on_both_routes_and_read_nothing_back():
+    for shield in (False, True):
+        a, b = _pair("nav2d-v0", 64, shield=shield)
+        a.reset(seed=5)
+        with compiled.forced("tensor"):
+            b.reset(seed=5)
+        g = torch.Generator().manual_seed(5)
+        for t in range(60):
+            # towards the regions, then at random: the shield corrects many of these
+            act = {"robot": torch.rand(64, 2, generator=g) * 2 - 1}
+            out_a = a.step(act)
+            with compiled.forced("tensor"), HostSyncs() as syncs:
+                out_b = b.step(act)
+            assert syncs.count == 0 or t == 0, syncs.report()  # (the first step makes constants)
+            _compare_steps(out_a, out_b, t, exact=not shield)
+            if shield:  # the QPs agree to the solver's tolerance: carry on from one world's state
+                b.world.set_state(a.world.get_state())
+                b.q = dict(a.q)
+                b.values = dict(a.values)
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_the_path_kitchens_steps_are_the_same_on_both_routes_and_read_nothing_back(shield, kitchen):
+    a, b = _pair("cook_serve-v0", 8, backend="path", shield=shield)
+    expert = KitchenExpert(a, noise=0.3, seed=2)
+    mid = {agent: torch.nonzero(~c.is_trap & ~c.accepting).flatten()
+           for agent, c in ((x, a.runtimes[x].compiled) for x in a.agents)}  # fmt: skip
+    g = torch.Generator().manual_seed(3)
+    for start in range(4):  # mid-task starts from the expert's bank: every rule gets its turn
+        starts = {agent: s[torch.randint(len(s), (8,), generator=g)] for agent, s in mid.items()}
+        a.reset(seed=start, initial_states=starts)
+        with compiled.forced("tensor"):
+            b.reset(seed=start, initial_states=starts)
+        for t in range(25):
+            act = expert.actions()
+            out_a = a.step(act)
+            with compiled.forced("tensor"), HostSyncs() as syncs:
+                out_b = b.step(act)
+            # (the first step makes the world's constants, once: they are copies to the device)
+            assert syncs.count == 0 or start == t == 0, syncs.report()
+            _compare_steps(out_a, out_b, t, exact=not shield)
+            if not shield:
+                sa, sb = a.world.get_state(), b.world.get_state()
+                for name in ("obj_pos", "obj_quat", "switch_angle", "cook_time", "ketchup_time", "hotdog_ready"):
+                    _same_bits(getattr(sa, name), getattr(sb, name), f"start {start} step {t} {name}")
+
+
+def test_the_pettingzoo_front_and_robosuite_stay_on_the_cpu():
+    from tltl_bench.envs import make_parallel_env
+
+    with pytest.raises(ValueError, match="PettingZoo front runs one environment on the CPU"):
+        make_parallel_env("nav2d-v0", device="cuda")
+    with pytest.raises(ValueError, match="robosuite backend steps MuJoCo on the CPU"):
+        with torch.device("meta"):  # any device but the CPU: what make() sets for a GPU
+            from tltl_bench.envs.kitchen.cook_serve import make_cook_serve
+
+            make_cook_serve(backend="robosuite")
+
+
+def test_the_device_check_says_when_there_is_no_gpu(capsys):
+    import importlib.util
+    from pathlib import Path
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here: the device check runs in full (benchmarks/device_check.py)")
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "device_check.py"
+    spec = importlib.util.spec_from_file_location("device_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main([]) == 2
+    assert "needs one" in capsys.readouterr().err

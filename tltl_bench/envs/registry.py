@@ -120,6 +120,9 @@ def make_parallel_env(env_id: str, render_mode: str | None = None, **options):
 
     if options.get("num_envs", 1) != 1:
         raise ValueError("the PettingZoo front runs one environment; make() gives the batched core")
+    if torch.device(options.get("device", "cpu")).type != "cpu":
+        raise ValueError("the PettingZoo front runs one environment on the CPU (NumPy in and out); "
+                         "make(..., device=...) gives the batched core on a GPU")  # fmt: skip
     return SpecParallelEnv(make(env_id, **options), render_mode=render_mode, name=env_id.replace("-", "_"))
 
 
