@@ -13,6 +13,11 @@ once: first with the dual active-set method of Goldfarb and Idnani (a shield's Q
 variables and few active rows, so it ends in a few exact steps; a loop over problems compiled with
 numba, in `tltl_bench.qp.kernels`), then, for the rare problems that method cannot settle, with a
 primal-dual interior-point method (`tltl_bench.qp.ipm`).
+
+On a GPU (the tensor route of `tltl_bench.util.compiled.route`) the same methods run as batched
+tensor operations (`tltl_bench.qp.tensor_kernels`, `tltl_bench.qp.ipm.interior_point_fixed`) with no
+value read back to the host: every problem goes through every stage for a fixed number of steps, and
+each problem's answer is chosen from the stages' by ``torch.where`` (`_solve_dense`).
 """
 
 from __future__ import annotations
@@ -23,8 +28,9 @@ from typing import Any
 
 import torch
 
-from tltl_bench.qp import kernels
-from tltl_bench.qp.ipm import interior_point
+from tltl_bench.qp import kernels, tensor_kernels
+from tltl_bench.qp.ipm import interior_point, interior_point_fixed
+from tltl_bench.util import compiled
 from tltl_bench.util.lazy import DeferredFields
 
 __all__ = ["QPResult", "max_violation", "solve_batch"]
@@ -49,17 +55,18 @@ class QPResult(DeferredFields):
             and the complementarity of every row below ``tol``) to a point that satisfies the
             constraints to within ``10 tol`` (relative to the scale of ``h`` and the box).
         iterations: number of iterations run for the batch (the slowest problem's count, of both
-            methods where both ran; 0 when no problem needed an iterative solver).
+            methods where both ran; 0 when no problem needed an iterative solver). On the tensor
+            route it is computed when first read, since it needs values on the host.
         max_violation: ``(N,)`` ``max(Gx - h, lb - x, x - ub, 0)`` over real rows at the returned
             ``x`` (``inf`` for problems whose data contain NaN); computed when first read.
     """
 
     x: torch.Tensor
     feasible: torch.Tensor
-    iterations: int
+    iterations: int | Callable[[], int]
     max_violation: torch.Tensor | Callable[[], torch.Tensor]
 
-    _deferred = ("max_violation",)  # the shield never reads it
+    _deferred = ("iterations", "max_violation")  # the shield reads neither
 
 
 def max_violation(
@@ -151,6 +158,7 @@ def solve_batch(
             infeasible.
         max_iter: iteration limit of each method (interior point: 15-25 iterations are typical
             for n ≤ 8, m ≤ 16; active set: one per row added or dropped, 1-6 typical for a shield).
+            On the tensor route every method runs all of them, finished problems held as they are.
         method: ``"active_set"`` (the batched Goldfarb-Idnani dual method, exact in a few steps
             when few rows are active), ``"ipm"`` (the interior-point method), or ``"auto"``:
             the active-set method, then the interior-point method for the problems it leaves
@@ -167,6 +175,7 @@ def solve_batch(
     """
     lb_in = torch.as_tensor(lb)
     device = lb_in.device
+    tensor = compiled.tensor_route(lb_in)
     if lb_in.ndim != 2:
         raise ValueError(f"lb must be (N, n), got shape {tuple(lb_in.shape)}")
     N, n = lb_in.shape
@@ -206,9 +215,15 @@ def solve_batch(
         if mask_b.shape != (N, m):
             raise ValueError(f"mask must have shape {(N, m)}, got {tuple(mask_b.shape)}")
     Pd = _batched_vector(P_diag, 1.0, N, n, device, "P_diag")
-    if P_diag is not None and not bool(torch.all(torch.isfinite(Pd) & (Pd > 0))):
+    if P_diag is not None:
         # A modelling error rather than a property of one problem: the method needs strict convexity.
-        raise ValueError("P_diag must be finite and positive")
+        # Raising needs the values on the host, so the check reads them where the caller keeps them,
+        # before they are moved: for a constant on the host (the shield's only P_diag, `recover`'s)
+        # the tensor route then waits for no device; a P_diag already on the device costs this one
+        # read-back, before any solving. The shield's step passes none.
+        P_in = torch.as_tensor(P_diag)
+        if not bool(torch.all(torch.isfinite(P_in) & (P_in > 0))):
+            raise ValueError("P_diag must be finite and positive")
     q_w = _batched_vector(q, 0.0, N, n, device, "q")
     if fallback is None:
         # Zeros clipped to the box (clamp gives ub where lb > ub); infinite bounds cannot leak in.
@@ -224,10 +239,15 @@ def solve_batch(
     # The iterative methods see only the real rows: zero rows are constants (handled here) and
     # h = +inf rows are vacuous; dropping both keeps the normal equations well posed.
     G_w = G_w.contiguous()
-    kind, real, row_norm = kernels.classify(G_w, h_w, mask_b, lb_w, ub_w, q_w)
+    kind, real, row_norm = (tensor_kernels if tensor else kernels).classify(G_w, h_w, mask_b, lb_w, ub_w, q_w)
     invalid = kind == kernels.INVALID
     trivial = kind == kernels.TRIVIAL
     need_ipm = kind == kernels.SOLVE
+    if tensor:
+        x_sol, feasible, iterations = _solve_dense(
+            G_w, h_w, real, row_norm, lb_w, ub_w, Pd, q_w, trivial, need_ipm, tol, max_iter, method
+        )
+        return _result(x_sol, feasible, iterations, fb, out_dtype, invalid, G_w, h_w, lb_w, ub_w, mask_b)
 
     x_sol = torch.zeros(N, n, dtype=_WORK_DTYPE, device=device)
     feasible = torch.zeros(N, dtype=torch.bool, device=device)
@@ -271,16 +291,95 @@ def solve_batch(
         x_sol[idx] = torch.where(ok.unsqueeze(1), x_i, 0.0)
         feasible[idx] = ok
 
+    return _result(x_sol, feasible, iterations, fb, out_dtype, invalid, G_w, h_w, lb_w, ub_w, mask_b)
+
+
+# --- Internals ------------------------------------------------------------------------------------
+
+
+def _result(
+    x_sol: torch.Tensor,
+    feasible: torch.Tensor,
+    iterations: int | Callable[[], int],
+    fb: torch.Tensor,
+    out_dtype: torch.dtype,
+    invalid: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    lb: torch.Tensor,
+    ub: torch.Tensor,
+    mask: torch.Tensor,
+) -> QPResult:
+    """The `QPResult` of the solutions: the fallback where infeasible, the violation when read."""
     x_out = torch.where(feasible.unsqueeze(1), x_sol, fb).to(out_dtype)
 
     def violation() -> torch.Tensor:
-        viol = max_violation(x_out.to(_WORK_DTYPE), G_w, h_w, lb_w, ub_w, mask=mask_b)
+        viol = max_violation(x_out.to(_WORK_DTYPE), G, h, lb, ub, mask=mask)
         return torch.where(invalid, float("inf"), viol).to(out_dtype)
 
     return QPResult(x=x_out, feasible=feasible, iterations=iterations, max_violation=violation)
 
 
-# --- Internals ------------------------------------------------------------------------------------
+def _solve_dense(
+    G: torch.Tensor,
+    h: torch.Tensor,
+    real: torch.Tensor,
+    row_norm: torch.Tensor,
+    lb: torch.Tensor,
+    ub: torch.Tensor,
+    Pd: torch.Tensor,
+    q: torch.Tensor,
+    trivial: torch.Tensor,
+    solve: torch.Tensor,
+    tol: float,
+    max_iter: int,
+    method: str,
+) -> tuple[torch.Tensor, torch.Tensor, Callable[[], int] | int]:
+    """The tensor route of `solve_batch`: ``(x, feasible, iterations)`` with no value read back.
+
+    The compiled route selects the problems of each stage (``nonzero``) and skips the stages no
+    problem needs, which needs the host to look at the data. Here every problem goes through every
+    stage: the closed form, the active-set method (`tensor_kernels.active_set`), the interior-point
+    method (`interior_point_fixed`, run on all problems and kept where the active set left a problem
+    unsettled) and the acceptance test; each problem's answer is picked by ``torch.where``. Only the
+    shapes decide what runs. The rows of problems that are not to be solved take no part, so that
+    their data (NaN, an empty box) stay out of the arithmetic of the others' stages. ``iterations``
+    is a function of no argument: its value is on the device.
+    """
+    N, m, n = G.shape
+    free_min = (-q / Pd).clamp(min=lb).clamp(max=ub)  # the closed form of the problems without rows
+    x_sol = torch.where(trivial.unsqueeze(1), free_min, 0.0)
+    if N == 0 or m == 0:  # no problem has a row: nothing is iterative
+        return x_sol, trivial, 0
+    dev = G.device
+    idx = torch.arange(N, device=dev)
+    real = real & solve.unsqueeze(1)
+    x = torch.zeros(N, n, dtype=_WORK_DTYPE, device=dev)
+    converged = certified = torch.zeros(N, dtype=torch.bool, device=dev)
+    unsettled = torch.ones(N, dtype=torch.bool, device=dev)
+    no_steps = torch.zeros(N, dtype=torch.long, device=dev)
+    as_steps = ipm_steps = no_steps
+    if method in ("auto", "active_set"):
+        x, status, as_steps = tensor_kernels.active_set(G, h, real, lb, ub, Pd, q, idx, tol, max_iter)
+        converged, certified = status == kernels.OPTIMAL, status == kernels.INFEASIBLE
+        unsettled = status == kernels.UNSETTLED
+        as_steps = torch.where(solve, as_steps, 0)
+    if method in ("auto", "ipm"):
+        A, b, w = _stack_constraints(G, h, lb, ub, real, row_norm)
+        x_r, conv_r, cert_r, steps_r = interior_point_fixed(A, b, w, m, lb, ub, Pd, q, tol, max_iter)
+        x = torch.where(unsettled.unsqueeze(1), x_r, x)
+        converged = torch.where(unsettled, conv_r, converged)
+        certified = torch.where(unsettled, cert_r, certified)
+        ipm_steps = torch.where(unsettled & solve, steps_r, 0)
+    # As on the compiled route: clamped to the box, and accepted only where the rows really hold.
+    x, ok = tensor_kernels.accept(G, h, real, lb, ub, idx, x, converged & ~certified, _FEAS_SLACK * tol)
+    ok = ok & solve
+    x_sol = torch.where(ok.unsqueeze(1), x, x_sol)
+
+    def iterations() -> int:
+        return int(as_steps.max()) + int(ipm_steps.max())
+
+    return x_sol, trivial | ok, iterations
 
 
 def _output_dtype(tensors: list[torch.Tensor]) -> torch.dtype:
