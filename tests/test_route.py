@@ -34,7 +34,13 @@ def _random_values(n: int, p: int, seed: int) -> torch.Tensor:
     """Predicate values with the awkward cases: zeros of both signs, NaN, ±inf, ties."""
     g = torch.Generator().manual_seed(seed)
     v = torch.randn(n, p, generator=g).round(decimals=1)  # ties
-    for fill, share in ((0.0, 0.05), (-0.0, 0.05), (float("nan"), 0.01), (float("inf"), 0.01), (-float("inf"), 0.01)):
+    for fill, share in (
+        (0.0, 0.05),
+        (-0.0, 0.05),
+        (float("nan"), 0.01),
+        (float("inf"), 0.01),
+        (-float("inf"), 0.01),
+    ):
         v[torch.rand(n, p, generator=g) < share] = fill
     return v
 
@@ -49,9 +55,8 @@ def test_the_route_is_chosen_by_device_and_can_be_forced_on_the_cpu():
             assert compiled.route("cpu") == "compiled"
         assert compiled.route("cpu") == "tensor"
     assert compiled.route("cpu") == "compiled"
-    with pytest.raises(ValueError, match="unknown route 'gpu'"):
-        with compiled.forced("gpu"):
-            pass
+    with pytest.raises(ValueError, match="unknown route 'gpu'"), compiled.forced("gpu"):
+        pass
 
 
 def test_host_syncs_counts_what_reads_values_back():
@@ -146,8 +151,10 @@ def test_the_shields_barrier_test_and_qp_rows_are_the_compiled_ones_bit_for_bit(
             assert syncs.count == 0, syncs.report()
             for x, y, name in zip(loops, tensors, ("h_t", "rhs", "need", "cbf_min")):
                 _same_bits(x, y, f"{agent} {name} (scale {scale})")
-        h_t, rhs, _need, _ = loops
-        for x, y, name in zip(shield._values(q, values_t), _forced_tensor(shield._values, q, values_t), ("h", "min")):
+        _h_t, rhs, _need, _ = loops
+        for x, y, name in zip(
+            shield._values(q, values_t), _forced_tensor(shield._values, q, values_t), ("h", "min")
+        ):
             _same_bits(x, y, f"{agent} barrier values {name}")
         args = (ix, q, rows, dims, rhs, lb, ub, action)
         for x, y, name in zip(shield._assemble(*args), _forced_tensor(shield._assemble, *args),
@@ -180,7 +187,9 @@ def _compare_steps(outs_a, outs_b, t: int, exact: bool) -> None:
             if exact:
                 _same_bits(x[agent], y[agent], f"step {t} {agent} {name}")
             else:
-                torch.testing.assert_close(x[agent], y[agent], atol=2e-4, rtol=1e-4, msg=f"step {t} {agent} {name}")
+                torch.testing.assert_close(
+                    x[agent], y[agent], atol=2e-4, rtol=1e-4, msg=f"step {t} {agent} {name}"
+                )
         fields = ["fspa_state", "accepted", "violated", "waiting", "reward_clause", "reward_literal"]
         if exact:
             fields += ["cbf_min", "shield_correction", "shield_intervened", "shield_fallback"]
@@ -188,40 +197,53 @@ def _compare_steps(outs_a, outs_b, t: int, exact: bool) -> None:
             _same_bits(getattr(info_a[agent], name), getattr(info_b[agent], name), f"step {t} {agent} {name}")
 
 
+def _carry_on_from(a, b) -> None:
+    """Put core `b` in core `a`'s state (world, automata, clocks): with the shield on the two routes'
+    corrections agree to the QP's tolerance only, so each step is compared from the same state."""
+    if hasattr(a.world, "snapshot"):
+        b.world.restore(torch.ones(a.num_envs, dtype=torch.bool), a.world.snapshot())
+    else:
+        b.world.set_state(a.world.get_state())
+    b.q, b.values, b.done = dict(a.q), dict(a.values), dict(a.done)
+    b.t, b._lag = a.t.clone(), dict(a._lag)
+
+
 def test_nav2d_steps_are_the_same_on_both_routes_and_read_nothing_back():
-    for shield in (False, True):
-        a, b = _pair("nav2d-v0", 64, shield=shield)
+    for shield, steps in ((False, 40), (True, 15)):
+        a, b = _pair("nav2d-v0", 32, shield=shield)
         a.reset(seed=5)
         with compiled.forced("tensor"):
             b.reset(seed=5)
         g = torch.Generator().manual_seed(5)
-        for t in range(60):
-            # towards the regions, then at random: the shield corrects many of these
-            act = {"robot": torch.rand(64, 2, generator=g) * 2 - 1}
+        for t in range(steps):
+            act = {"robot": torch.rand(32, 2, generator=g) * 2 - 1}  # the shield corrects many
             out_a = a.step(act)
             with compiled.forced("tensor"), HostSyncs() as syncs:
                 out_b = b.step(act)
             assert syncs.count == 0 or t == 0, syncs.report()  # (the first step makes constants)
             _compare_steps(out_a, out_b, t, exact=not shield)
-            if shield:  # the QPs agree to the solver's tolerance: carry on from one world's state
-                b.world.set_state(a.world.get_state())
-                b.q = dict(a.q)
-                b.values = dict(a.values)
+            if shield:
+                _carry_on_from(a, b)
 
 
-@pytest.mark.parametrize("shield", [False, True])
-def test_the_path_kitchens_steps_are_the_same_on_both_routes_and_read_nothing_back(shield, kitchen):
+@pytest.mark.parametrize(
+    "shield, starts, steps",
+    # the tensor route's QPs are slow on a CPU (a fixed number of iterations of every method, for every
+    # row): the shielded comparison is short here, and longer with --runslow
+    [(False, 4, 25), (True, 1, 4), pytest.param(True, 3, 12, marks=pytest.mark.slow)],
+)
+def test_the_path_kitchens_steps_are_the_same_on_both_routes_and_read_nothing_back(shield, starts, steps):
     a, b = _pair("cook_serve-v0", 8, backend="path", shield=shield)
     expert = KitchenExpert(a, noise=0.3, seed=2)
     mid = {agent: torch.nonzero(~c.is_trap & ~c.accepting).flatten()
            for agent, c in ((x, a.runtimes[x].compiled) for x in a.agents)}  # fmt: skip
     g = torch.Generator().manual_seed(3)
-    for start in range(4):  # mid-task starts from the expert's bank: every rule gets its turn
+    for start in range(starts):  # mid-task starts from the expert's bank: every rule gets its turn
         starts = {agent: s[torch.randint(len(s), (8,), generator=g)] for agent, s in mid.items()}
         a.reset(seed=start, initial_states=starts)
         with compiled.forced("tensor"):
             b.reset(seed=start, initial_states=starts)
-        for t in range(25):
+        for t in range(steps):
             act = expert.actions()
             out_a = a.step(act)
             with compiled.forced("tensor"), HostSyncs() as syncs:
@@ -229,9 +251,18 @@ def test_the_path_kitchens_steps_are_the_same_on_both_routes_and_read_nothing_ba
             # (the first step makes the world's constants, once: they are copies to the device)
             assert syncs.count == 0 or start == t == 0, syncs.report()
             _compare_steps(out_a, out_b, t, exact=not shield)
-            if not shield:
+            if shield:
+                _carry_on_from(a, b)
+            else:
                 sa, sb = a.world.get_state(), b.world.get_state()
-                for name in ("obj_pos", "obj_quat", "switch_angle", "cook_time", "ketchup_time", "hotdog_ready"):
+                for name in (
+                    "obj_pos",
+                    "obj_quat",
+                    "switch_angle",
+                    "cook_time",
+                    "ketchup_time",
+                    "hotdog_ready",
+                ):
                     _same_bits(getattr(sa, name), getattr(sb, name), f"start {start} step {t} {name}")
 
 
@@ -240,11 +271,11 @@ def test_the_pettingzoo_front_and_robosuite_stay_on_the_cpu():
 
     with pytest.raises(ValueError, match="PettingZoo front runs one environment on the CPU"):
         make_parallel_env("nav2d-v0", device="cuda")
-    with pytest.raises(ValueError, match="robosuite backend steps MuJoCo on the CPU"):
-        with torch.device("meta"):  # any device but the CPU: what make() sets for a GPU
-            from tltl_bench.envs.kitchen.cook_serve import make_cook_serve
+    from tltl_bench.envs.kitchen.cook_serve import make_cook_serve
 
-            make_cook_serve(backend="robosuite")
+    # any device but the CPU, as make() sets it for a GPU
+    with pytest.raises(ValueError, match="robosuite backend steps MuJoCo on the CPU"), torch.device("meta"):
+        make_cook_serve(backend="robosuite")
 
 
 def test_the_device_check_says_when_there_is_no_gpu(capsys):

@@ -104,7 +104,9 @@ class PPOConfig:
         try:  # whether this machine has it is asked when training starts (`train_ppo`)
             self.device = str(torch.device(self.device))
         except (RuntimeError, TypeError):
-            raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {self.device!r}") from None
+            raise ValueError(
+                f"device must be a torch device such as 'cpu' or 'cuda', got {self.device!r}"
+            ) from None
         if not self.frames_per_batch:
             self.frames_per_batch = 128 * self.num_envs
         if self.frames <= 0 or self.num_envs <= 0:

@@ -33,7 +33,6 @@ from tltl_bench.logic.spec import Spec
 from tltl_bench.rl.joint import correct_jointly
 from tltl_bench.rl.runtime import AgentRuntime
 from tltl_bench.rl.shield import ShieldConfig
-from tltl_bench.util import lazy
 from tltl_bench.util import compiled, lazy
 from tltl_bench.util.autograd import linearize_by_autograd
 from tltl_bench.util.lazy import DeferredFields

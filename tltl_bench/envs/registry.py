@@ -95,13 +95,17 @@ def checked_device(device: str | torch.device) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
-        raise ValueError(f"device {device!r} is not a device torch knows ({err}); use 'cpu' or 'cuda'") from None
+        raise ValueError(
+            f"device {device!r} is not a device torch knows ({err}); use 'cpu' or 'cuda'"
+        ) from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise ValueError(f"device {device!r}: this machine has no CUDA device (torch {torch.__version__}, "
                              f"built {'with' if torch.version.cuda else 'without'} CUDA); use device='cpu'")  # fmt: skip
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+            raise ValueError(
+                f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
     elif dev.type != "cpu":
         raise ValueError(f"device {device!r}: the environments run on 'cpu' or 'cuda'")
     return dev

@@ -218,12 +218,9 @@ def solve_batch(
     if P_diag is not None:
         # A modelling error rather than a property of one problem: the method needs strict convexity.
         # Raising needs the values on the host, so the check reads them where the caller keeps them,
-        # before they are moved: for a constant on the host (the shield's only P_diag, `recover`'s)
-        # the tensor route then waits for no device; a P_diag already on the device costs this one
-        # read-back, before any solving. The shield's step passes none.
-        P_in = torch.as_tensor(P_diag)
-        if not bool(torch.all(torch.isfinite(P_in) & (P_in > 0))):
-            raise ValueError("P_diag must be finite and positive")
+        # before they are moved; on the tensor route once per tensor (`compiled.check_once`), so that
+        # a constant passed step after step (`recover`'s, the shield's only P_diag) is read back once.
+        compiled.check_once(torch.as_tensor(P_diag), _check_positive)
     q_w = _batched_vector(q, 0.0, N, n, device, "q")
     if fallback is None:
         # Zeros clipped to the box (clamp gives ub where lb > ub); infinite bounds cannot leak in.
@@ -380,6 +377,11 @@ def _solve_dense(
         return int(as_steps.max()) + int(ipm_steps.max())
 
     return x_sol, trivial | ok, iterations
+
+
+def _check_positive(P: torch.Tensor) -> None:
+    if not bool(torch.all(torch.isfinite(P) & (P > 0))):
+        raise ValueError("P_diag must be finite and positive")
 
 
 def _output_dtype(tensors: list[torch.Tensor]) -> torch.dtype:

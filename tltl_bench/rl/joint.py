@@ -47,7 +47,9 @@ def _solve(problems, below: int) -> tuple[torch.Tensor, torch.Tensor]:
     return res.x, res.feasible
 
 
-def _recovered(problem, x: torch.Tensor, ok: torch.Tensor, fallback: str, dense: bool = False) -> torch.Tensor:
+def _recovered(
+    problem, x: torch.Tensor, ok: torch.Tensor, fallback: str, dense: bool = False
+) -> torch.Tensor:
     """x with the infeasible problems' answers replaced by the recovering fallback's (`recover`; with
     `dense`, computed for every problem and kept where infeasible)."""
     if dense:
@@ -291,8 +293,7 @@ def recover(G, h, lb, ub, mask, hold, weight: float = RECOVER_WEIGHT) -> torch.T
     hn = torch.where(real, h / scale, torch.zeros_like(h))
     eye = torch.eye(K, dtype=G.dtype, device=G.device).expand(B, K, K)
     zeros = torch.zeros(B, K, dtype=G.dtype, device=G.device)
-    P = torch.cat([torch.ones(D, dtype=G.dtype, device=G.device),
-                   torch.full((K,), float(weight), dtype=G.dtype, device=G.device)])  # fmt: skip
+    P = _recover_weights(D, K, float(weight), G.dtype, G.device)
     res = solve_batch(
         torch.cat([Gn, -eye], dim=2),
         hn,
@@ -304,6 +305,20 @@ def recover(G, h, lb, ub, mask, hold, weight: float = RECOVER_WEIGHT) -> torch.T
     )
     x = res.x[:, :D].to(hold.dtype)
     return torch.where(res.feasible[:, None], x, hold)
+
+
+_WEIGHTS: dict[tuple, torch.Tensor] = {}
+
+
+def _recover_weights(D: int, K: int, weight: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(D + K,) the recovering QP's diagonal: 1 for the correction, `weight` for the slacks; one tensor
+    per shape, dtype and device, so that the solver checks it once on the tensor route."""
+    key = (D, K, weight, dtype, device)
+    P = _WEIGHTS.get(key)
+    if P is None:
+        P = _WEIGHTS.setdefault(key, torch.cat([torch.ones(D, dtype=dtype, device=device),
+                                                torch.full((K,), weight, dtype=dtype, device=device)]))  # fmt: skip
+    return P
 
 
 def _solve_each(G, h, lb, ub, mask, hold, tol: float = 1e-6):

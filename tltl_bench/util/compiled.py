@@ -104,6 +104,41 @@ def key_of(index: torch.Tensor) -> tuple[int, ...]:
     return key
 
 
+_CHECKED: collections.OrderedDict[int, torch.Tensor] = collections.OrderedDict()
+
+
+def check_once(t: torch.Tensor, check) -> None:
+    """Run `check(t)` (which raises on bad data and may read `t`'s values) once per tensor on the tensor
+    route: a constant passed step after step (the same tensor object) is read back the first time only
+    (the last `_KEYS_KEPT` tensors are remembered, held so that their ids stay theirs; a checked tensor
+    is never written in place). On the compiled route it runs every time, as reading costs nothing."""
+    if not tensor_route(t):
+        check(t)
+        return
+    seen = _CHECKED.get(id(t))
+    if seen is not None and seen is t:
+        _CHECKED.move_to_end(id(t))
+        return
+    check(t)
+    _CHECKED[id(t)] = t
+    if len(_CHECKED) > _KEYS_KEPT:
+        _CHECKED.popitem(last=False)
+
+
+def _start_numba_threads() -> None:
+    """Start numba's threading layer now, once, and give torch back its thread count: started on first
+    use, the layer sets the thread count of the OpenMP runtime it shares with torch to its own (every
+    core), so that a process that had asked torch for one thread (the benchmarks on a shared machine)
+    would run its small tensor operations on all of them, several times slower."""
+    before = torch.get_num_threads()
+    numba.get_num_threads()
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
+_start_numba_threads()
+
+
 def chunks(n: int, minimum: int) -> int:
     """How many chunks (threads) a loop over ``n`` items gets: 1 below ``minimum`` items (splitting
     costs tens of microseconds), else torch's thread count capped by numba's."""

@@ -213,12 +213,12 @@ v0: first release (scene, predicates, specs, shield model, a robosuite and a pat
 
 from __future__ import annotations
 
-import torch
-
 import dataclasses
 import json
 import math
 from pathlib import Path
+
+import torch
 
 ENV_ID = "cook_serve-v0"
 MODEL_ERROR = Path(__file__).resolve().parent / "config" / "model_error.json"

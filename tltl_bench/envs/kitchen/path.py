@@ -461,7 +461,11 @@ class PathKitchenWorld(KitchenBackend):
         out = delta
         dense = compiled.tensor_route(delta)  # every row, kept where the hand carries
         for i, a in enumerate(AGENTS):
-            rows = torch.arange(delta.shape[1], device=delta.device) if dense else torch.nonzero(carrying[a]).flatten()
+            rows = (
+                torch.arange(delta.shape[1], device=delta.device)
+                if dense
+                else torch.nonzero(carrying[a]).flatten()
+            )
             if len(rows) == 0:
                 continue
             k = held[a].index_select(0, rows).clamp(min=0)
@@ -516,7 +520,9 @@ class PathKitchenWorld(KitchenBackend):
         q = eef_pos + delta
         low = eef_pos[..., 2] < floor + SLIDE_LIFT
         stuck = low & (over_body(eef_pos) | over_body(q))
-        dense = compiled.tensor_route(delta)  # no test read back: the selects leave the other rows as they are
+        dense = compiled.tensor_route(
+            delta
+        )  # no test read back: the selects leave the other rows as they are
         if dense or bool(stuck.any()):
             delta = torch.cat([delta[..., :2].masked_fill(stuck[..., None], 0.0), delta[..., 2:]], dim=-1)
             q = eef_pos + delta

@@ -148,7 +148,9 @@ class PredicateLibrary:
         self.forearm = {a: t(list(layout.forearm[a])) for a in AGENTS}
         self.shoulder = {a: t(list(r[0])) for a, r in layout.reach.items() if r is not None}
         self.forearm_sq = {a: float(v @ v) for a, v in self.forearm.items()}
-        self.forearm_dot = {(a, b): float(v @ w) for a, v in self.forearm.items() for b, w in self.forearm.items()}
+        self.forearm_dot = {
+            (a, b): float(v @ w) for a, v in self.forearm.items() for b, w in self.forearm.items()
+        }
         self._constants: dict[object, torch.Tensor] = {}
         self._tiles: dict[object, torch.Tensor] = {}
 

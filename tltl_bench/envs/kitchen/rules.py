@@ -174,14 +174,20 @@ class KitchenRules:
 
     # -- the customer (rule 8) ----------------------------------------------------------------------
     def arrivals(
-        self, t: torch.Tensor, customer_time: torch.Tensor, spot: torch.Tensor, obj_pos: torch.Tensor | None = None
+        self,
+        t: torch.Tensor,
+        customer_time: torch.Tensor,
+        spot: torch.Tensor,
+        obj_pos: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rule 8: the rows (M,) where the customer arrives at step `t`, and where the green plate goes
         down there ((M, 3), in `spot`'s dtype: the spot drawn at reset, on the counter). Given the
         objects' positions `obj_pos` (the tensor route's way), every row, with the green plate where it
         is in the rows the customer does not arrive in."""
         arrive = t == customer_time
-        rows = torch.arange(len(t), device=t.device) if obj_pos is not None else torch.nonzero(arrive).flatten()
+        rows = (
+            torch.arange(len(t), device=t.device) if obj_pos is not None else torch.nonzero(arrive).flatten()
+        )
         spot = spot.index_select(0, rows)
         green = torch.cat([spot, torch.full((len(rows), 1), self.layout.plate_z, dtype=spot.dtype)], 1)
         if obj_pos is not None:
@@ -456,11 +462,15 @@ class KitchenBackend(BatchedWorld):
         g1 = (g0 + self.layout.gripper_rate * act[:, 6]).clamp(0.0, 1.0)
         lets_go = (g0 >= 0.5) & (g1 < 0.5) & state.attached[agent].any(dim=1)
         dense = compiled.tensor_route(lets_go)
-        rows = torch.arange(len(lets_go), device=lets_go.device) if dense else torch.nonzero(lets_go).flatten()
+        rows = (
+            torch.arange(len(lets_go), device=lets_go.device) if dense else torch.nonzero(lets_go).flatten()
+        )
         if not len(rows):
             return None
         attached = dict(state.attached)
-        obj_pos = self.rules.settle(state.obj_pos, attached, agent, rows, state, where=lets_go if dense else None)
+        obj_pos = self.rules.settle(
+            state.obj_pos, attached, agent, rows, state, where=lets_go if dense else None
+        )
         attached[agent] = attached[agent].index_fill(0, rows, 0.0)
         held = {**state.held, agent: state.held[agent].index_fill(0, rows, -1)}
         let_go = replace(state, obj_pos=obj_pos, attached=attached, held=held).rows(rows)
@@ -468,7 +478,13 @@ class KitchenBackend(BatchedWorld):
         keep = act.clone()
         keep[:, 6] = 0.0
         released = self.predict(agent, let_go, act)
-        return rows, released, self.predict(agent, state.rows(rows), keep), keep, lets_go.index_select(0, rows)
+        return (
+            rows,
+            released,
+            self.predict(agent, state.rows(rows), keep),
+            keep,
+            lets_go.index_select(0, rows),
+        )
 
     def observe(self, agent: str) -> torch.Tensor:
         """(N, obs_dim) the agent's world features: `state.observation`, shared by every backend."""

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from tltl_bench.envs.kitchen.layout import AGENTS, OBJECTS
-from tltl_bench.util.lazy import DeferredFields
 from tltl_bench.util import compiled
+from tltl_bench.util.lazy import DeferredFields
 
 
 @dataclass(frozen=True)
