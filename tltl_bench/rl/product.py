@@ -84,7 +84,8 @@ class CompiledFSPA:
             or predicate names (``{"In"}`` covers ``In(A)``), or a function of the key. Default: all.
         predicates: the order of the predicate-value columns the caller will pass (default: the FSPA's
             own, sorted). Predicates the FSPA does not use may be included; they are ignored.
-        device, dtype: where the tensors live.
+        device, dtype: where the tensors live (default: torch's default device, which
+            `tltl_bench.envs.make(..., device=...)` sets while it builds an environment).
         task: the predicate instances the task formula itself names (default: all). Actionable ones are
             the agent's *task literals*: what a state's best task clause (`_advance_range`) is ranked
             by; a predicate only the knowledge base's rules name (a safe box) is the shield's to keep.
@@ -95,12 +96,12 @@ class CompiledFSPA:
         fspa,
         actionable: Actionable | None = None,
         predicates: Iterable[str] | None = None,
-        device: torch.device | str = "cpu",
+        device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         task: Iterable[str] | None = None,
     ) -> None:
         self.fspa = fspa
-        self.device = torch.device(device)
+        self.device = torch.get_default_device() if device is None else torch.device(device)
         self.dtype = dtype
         self.predicates = tuple(predicates) if predicates is not None else tuple(fspa.predicates)
         col = {k: i for i, k in enumerate(self.predicates)}

@@ -83,7 +83,7 @@ class AgentRuntime:
         actionable: which predicate instances the agent can act on (see `CompiledFSPA`).
         knowledge: use the knowledge base (rules conjoined, facts pruning the automaton).
         shield: a `ShieldConfig` to shield actions, or None for none (CBF values are still reported).
-        device: where the tensors live.
+        device: where the tensors live (default: torch's default device, as for `CompiledFSPA`).
     """
 
     def __init__(
@@ -93,7 +93,7 @@ class AgentRuntime:
         actionable: Actionable | None = None,
         knowledge: bool = True,
         shield: ShieldConfig | None = None,
-        device: torch.device | str = "cpu",
+        device: torch.device | str | None = None,
         shield_defaults: ShieldConfig | None = None,
     ) -> None:
         if spec.task is None:

@@ -123,7 +123,7 @@ class KitchenExpert:
     def __init__(self, core, noise: float = 0.0, seed: int = 0) -> None:
         self.core = core
         self.noise = float(noise)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.generator = torch.Generator(device=getattr(core, "device", "cpu")).manual_seed(int(seed))
         world = core.world
         lib = getattr(world, "library", None)
         if lib is None:
